@@ -1,0 +1,5 @@
+import sys
+
+from lbf.cli import main
+
+sys.exit(main())

@@ -1,0 +1,178 @@
+"""In-memory buffers: per-pixel feature statistics, references and per-sample records.
+
+All images are float32, HWC (height, width, channels) numpy arrays.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from lbf import channels as ch
+
+
+class BufferError(ValueError):
+    """A buffer (in memory or on disk) is malformed; the message names file and channel."""
+
+
+@dataclass(frozen=True)
+class FeatureStats:
+    """Per-pixel statistics of one primary feature.
+
+    Each array is float32 of shape (H, W, C), C the feature's component count.
+    ``var`` is the variance of the pixel mean (>= 0); ``half0``/``half1`` are
+    the means of the first and second spp/2 samples.
+    """
+
+    mean: np.ndarray
+    var: np.ndarray
+    half0: np.ndarray
+    half1: np.ndarray
+
+    def stat(self, name: str) -> np.ndarray:
+        """The array of statistic ``name`` (one of channels.STATS)."""
+        return getattr(self, name)
+
+    def crop(self, y0: int, y1: int, x0: int, x1: int) -> "FeatureStats":
+        return FeatureStats(*(np.ascontiguousarray(self.stat(s)[y0:y1, x0:x1]) for s in ch.STATS))
+
+
+@dataclass(frozen=True)
+class SampleRecords:
+    """Per-sample records for RPF.
+
+    ``data`` is float32 of shape (H, W, S, len(channels.SAMPLE_CHANNELS)); S = spp.
+    Screen positions are absolute raster coordinates in pixels; random
+    parameters are in [0, 1).
+    """
+
+    data: np.ndarray
+
+    def channel(self, name: str) -> np.ndarray:
+        """(H, W, S) array of one per-sample channel, e.g. ``'lens.U'``."""
+        return self.data[..., ch.sample_channel_index(name)]
+
+    def feature(self, name: str) -> np.ndarray:
+        """(H, W, S, C) array of one feature's per-sample components."""
+        return self.data[..., ch.sample_feature_slice(name)]
+
+    def crop(self, y0: int, y1: int, x0: int, x1: int) -> "SampleRecords":
+        return SampleRecords(np.ascontiguousarray(self.data[y0:y1, x0:x1]))
+
+
+@dataclass(frozen=True)
+class PixelBuffers:
+    """A noisy render: statistics of every primary feature at ``spp`` samples per pixel.
+
+    ``features`` maps every name in channels.PRIMARY_FEATURES to its FeatureStats.
+    ``attributes`` holds header metadata (seed, scene id, renderer, version...).
+    """
+
+    features: dict[str, FeatureStats]
+    spp: int
+    attributes: dict[str, Any] = field(default_factory=dict)
+    samples: SampleRecords | None = None
+
+    def __post_init__(self) -> None:
+        validate_buffers(self)
+
+    def __getitem__(self, feature: str) -> FeatureStats:
+        return self.features[feature]
+
+    @property
+    def height(self) -> int:
+        return self.features[ch.COLOR].mean.shape[0]
+
+    @property
+    def width(self) -> int:
+        return self.features[ch.COLOR].mean.shape[1]
+
+    @property
+    def color(self) -> np.ndarray:
+        """(H, W, 3) float32 noisy colour mean."""
+        return self.features[ch.COLOR].mean
+
+    def crop(self, y0: int, y1: int, x0: int, x1: int) -> "PixelBuffers":
+        """A rectangular sub-image [y0:y1, x0:x1] (screen positions stay absolute)."""
+        return replace(
+            self,
+            features={k: v.crop(y0, y1, x0, x1) for k, v in self.features.items()},
+            samples=None if self.samples is None else self.samples.crop(y0, y1, x0, x1),
+        )
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A high-spp reference: colour mean and variance of the mean, each (H, W, 3) float32."""
+
+    mean: np.ndarray
+    var: np.ndarray
+    spp: int
+    attributes: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, arr in (("color.mean", self.mean), ("color.var", self.var)):
+            _check_array(arr, name, (None, None, 3), "reference")
+        if self.mean.shape != self.var.shape:
+            raise BufferError(f"reference: color.mean {self.mean.shape} and color.var {self.var.shape} differ in shape")
+
+
+def _check_array(arr: Any, name: str, shape: tuple, where: str) -> None:
+    if not isinstance(arr, np.ndarray):
+        raise BufferError(f"{where}: {name} is {type(arr).__name__}, expected a numpy array")
+    if arr.dtype != np.float32:
+        raise BufferError(f"{where}: {name} has dtype {arr.dtype}, expected float32")
+    if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape)):
+        want = "x".join("*" if s is None else str(s) for s in shape)
+        raise BufferError(f"{where}: {name} has shape {arr.shape}, expected {want}")
+    if arr.size and not np.isfinite(arr).all():
+        bad = int(arr.size - np.count_nonzero(np.isfinite(arr)))
+        raise BufferError(f"{where}: {name} holds {bad} NaN/Inf values")
+
+
+def validate_spp(spp: Any, where: str = "buffers") -> int:
+    """Check spp is an even integer >= 2 (half buffers need it) and return it."""
+    try:
+        value = int(spp)
+    except (TypeError, ValueError):
+        raise BufferError(f"{where}: spp {spp!r} is not an integer") from None
+    if value != spp and not (isinstance(spp, str) and str(value) == spp.strip()):
+        raise BufferError(f"{where}: spp {spp!r} is not an integer")
+    if value < 2 or value % 2:
+        raise BufferError(f"{where}: spp is {value}; LBF needs an even spp >= 2 for its half buffers")
+    return value
+
+
+def validate_buffers(buffers: PixelBuffers, where: str | None = None) -> None:
+    """Raise BufferError naming the first problem: missing feature, shape, dtype, NaN/Inf, spp."""
+    where = where or str(buffers.attributes.get("path", "buffers"))
+    validate_spp(buffers.spp, where)
+    missing = [f for f in ch.PRIMARY_FEATURES if f not in buffers.features]
+    if missing:
+        raise BufferError(f"{where}: missing features {', '.join(missing)}")
+    h, w = buffers.features[ch.COLOR].mean.shape[:2]
+    for feat, comps in ch.PRIMARY_FEATURES.items():
+        for stat in ch.STATS:
+            arr = buffers.features[feat].stat(stat)
+            _check_array(arr, f"{feat}.{stat}", (h, w, len(comps)), where)
+        if (buffers.features[feat].var < 0).any():
+            raise BufferError(f"{where}: {feat}.var has negative values")
+    if buffers.samples is not None:
+        _check_array(buffers.samples.data, "samples", (h, w, buffers.spp, len(ch.SAMPLE_CHANNELS)), where)
+
+
+def buffers_from_arrays(arrays: dict[str, np.ndarray], spp: int, attributes: dict[str, Any] | None = None,
+                        samples: np.ndarray | None = None) -> PixelBuffers:
+    """Build PixelBuffers from ``{'color.mean': (H,W,3), ...}`` arrays (cast to float32)."""
+    feats = {}
+    for feat in ch.PRIMARY_FEATURES:
+        stats = []
+        for stat in ch.STATS:
+            key = f"{feat}.{stat}"
+            if key not in arrays:
+                raise BufferError(f"{(attributes or {}).get('path', 'buffers')}: missing {key}")
+            stats.append(np.ascontiguousarray(arrays[key], dtype=np.float32))
+        feats[feat] = FeatureStats(*stats)
+    return PixelBuffers(feats, int(spp), dict(attributes or {}),
+                        None if samples is None else SampleRecords(np.ascontiguousarray(samples, dtype=np.float32)))

@@ -1,0 +1,244 @@
+"""OpenEXR I/O of the buffer format (see docs/format.md). The only module that reads or writes EXR.
+
+Files:
+- noisy buffers: ``{feature}.{stat}.{component}`` channels for every primary
+  feature and statistic, header attributes ``lbf_kind='buffers'``, ``spp``,
+  ``seed``, ``scene_id``, ``renderer``, ``lbf_version``;
+- reference: ``color.mean.*`` and ``color.var.*``, ``lbf_kind='reference'``;
+- RGB images (denoiser outputs): plain ``R``, ``G``, ``B``;
+- per-sample records (optional, RPF): a sidecar ``<name>.samples.npz``.
+
+Every reader validates and raises BufferError naming the file and channel.
+"""
+from __future__ import annotations
+
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lbf import __version__
+from lbf import channels as ch
+from lbf.buffers import BufferError, PixelBuffers, Reference, SampleRecords, buffers_from_arrays, validate_spp
+from lbf.fsutil import atomic_path
+
+KIND_BUFFERS = "buffers"
+KIND_REFERENCE = "reference"
+KIND_RGB = "rgb"
+SAMPLES_SUFFIX = ".samples.npz"
+
+# Header keys that OpenEXR owns; everything else is ours.
+_EXR_STANDARD_KEYS = {"channels", "compression", "dataWindow", "displayWindow", "lineOrder",
+                      "pixelAspectRatio", "screenWindowCenter", "screenWindowWidth", "type"}
+
+
+def _openexr():
+    import OpenEXR  # imported lazily: keeps `import lbf` light
+
+    return OpenEXR
+
+
+def _header_value(v: Any) -> Any:
+    if isinstance(v, (bool, np.bool_)):
+        return int(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        return float(v)
+    return str(v)
+
+
+def _write_exr(path: str | os.PathLike, planes: dict[str, np.ndarray], attributes: dict[str, Any]) -> None:
+    OpenEXR = _openexr()
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    for k, v in attributes.items():
+        if k in _EXR_STANDARD_KEYS or v is None or k == "path":
+            continue
+        header[k] = _header_value(v)
+    # Strided arrays are written as garbage by the bindings: always contiguous float32.
+    channels = {name: np.ascontiguousarray(a, dtype=np.float32) for name, a in planes.items()}
+    with atomic_path(path) as tmp:
+        OpenEXR.File(header, channels).write(str(tmp))
+
+
+def _read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    path = Path(path)
+    if not path.exists():
+        raise BufferError(f"{path}: no such file")
+    if not path.is_file():
+        raise BufferError(f"{path}: not a regular file")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"\x76\x2f\x31\x01":
+        raise BufferError(f"{path}: not an OpenEXR file")
+    OpenEXR = _openexr()
+    try:
+        exr = OpenEXR.File(str(path), separate_channels=True)
+        header = dict(exr.header())
+        planes = {name: np.asarray(c.pixels) for name, c in exr.channels().items()}
+    except Exception as exc:  # the bindings raise RuntimeError for truncated/corrupt data
+        raise BufferError(f"{path}: unreadable or truncated OpenEXR file ({exc})") from None
+    attrs = {k: v for k, v in header.items() if k not in _EXR_STANDARD_KEYS}
+    attrs["path"] = str(path)
+    return planes, attrs
+
+
+def _gather(planes: dict[str, np.ndarray], names: list[str], path: Path | str) -> np.ndarray:
+    missing = [n for n in names if n not in planes]
+    if missing:
+        raise BufferError(f"{path}: missing channels {', '.join(missing)}")
+    arrs = []
+    for n in names:
+        a = planes[n]
+        if a.dtype not in (np.float32, np.float16):
+            raise BufferError(f"{path}: channel {n} has dtype {a.dtype}, expected float32 or float16")
+        a = a.astype(np.float32, copy=False)
+        if not np.isfinite(a).all():
+            bad = int(a.size - np.count_nonzero(np.isfinite(a)))
+            raise BufferError(f"{path}: channel {n} holds {bad} NaN/Inf values")
+        arrs.append(a)
+    shapes = {a.shape for a in arrs}
+    if len(shapes) != 1:
+        raise BufferError(f"{path}: channels {', '.join(names)} differ in shape")
+    return np.stack(arrs, axis=-1)
+
+
+def _check_kind(attrs: dict[str, Any], kind: str, path: Path | str) -> None:
+    found = attrs.get("lbf_kind")
+    if found is not None and found != kind:
+        raise BufferError(f"{path}: is an lbf {found!r} file, expected {kind!r}")
+
+
+# ---------------------------------------------------------------- noisy buffers
+
+def samples_path(path: str | os.PathLike) -> Path:
+    """Sidecar path of the per-sample records of buffer file ``path``."""
+    p = Path(path)
+    return p.with_name(p.name[: -len(p.suffix)] + SAMPLES_SUFFIX if p.suffix else p.name + SAMPLES_SUFFIX)
+
+
+def write_buffers(path: str | os.PathLike, buffers: PixelBuffers, write_samples: bool = True) -> None:
+    """Write noisy buffers to ``path`` (and their per-sample records to the sidecar, if any)."""
+    planes = {}
+    for feat, comps in ch.PRIMARY_FEATURES.items():
+        for stat in ch.STATS:
+            arr = buffers[feat].stat(stat)
+            for i, name in enumerate(ch.feature_channels(feat, stat)):
+                planes[name] = arr[..., i]
+    attrs = dict(buffers.attributes)
+    attrs.update(lbf_kind=KIND_BUFFERS, spp=int(buffers.spp), lbf_version=__version__)
+    attrs["has_samples"] = int(buffers.samples is not None and write_samples)
+    if buffers.samples is not None and write_samples:
+        write_samples_file(samples_path(path), buffers.samples)
+    _write_exr(path, planes, attrs)
+
+
+def read_buffers(path: str | os.PathLike, load_samples: bool = False) -> PixelBuffers:
+    """Read and validate a noisy buffer file; with ``load_samples`` also its sidecar (required then)."""
+    planes, attrs = _read_exr(path)
+    _check_kind(attrs, KIND_BUFFERS, path)
+    if "spp" not in attrs:
+        raise BufferError(f"{path}: header has no 'spp' attribute")
+    spp = validate_spp(attrs["spp"], str(path))
+    arrays = {}
+    for feat in ch.PRIMARY_FEATURES:
+        for stat in ch.STATS:
+            arrays[f"{feat}.{stat}"] = _gather(planes, ch.feature_channels(feat, stat), path)
+    for feat in ch.PRIMARY_FEATURES:
+        if (arrays[f"{feat}.{ch.VAR}"] < 0).any():
+            raise BufferError(f"{path}: channel group {feat}.var has negative values")
+    samples = None
+    if load_samples:
+        samples = read_samples_file(samples_path(path), expect_hw=arrays[f"{ch.COLOR}.{ch.MEAN}"].shape[:2],
+                                    expect_spp=spp).data
+    try:
+        return buffers_from_arrays(arrays, spp, attrs, samples)
+    except BufferError as exc:
+        raise BufferError(f"{path}: {exc}") from None
+
+
+def write_samples_file(path: str | os.PathLike, samples: SampleRecords) -> None:
+    """Write per-sample records: compressed NPZ with ``data`` (H,W,S,C) float32 and ``channels``."""
+    with atomic_path(path, suffix=".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, data=np.ascontiguousarray(samples.data, np.float32),
+                                channels=np.array(ch.SAMPLE_CHANNELS))
+
+
+def read_samples_file(path: str | os.PathLike, expect_hw: tuple[int, int] | None = None,
+                      expect_spp: int | None = None) -> SampleRecords:
+    """Read and validate a per-sample record sidecar."""
+    path = Path(path)
+    if not path.exists():
+        raise BufferError(f"{path}: no per-sample records (render with --samples to record them)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = z["data"]
+            names = tuple(str(s) for s in z["channels"])
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise BufferError(f"{path}: unreadable per-sample records ({exc})") from None
+    if names != ch.SAMPLE_CHANNELS:
+        missing = [n for n in ch.SAMPLE_CHANNELS if n not in names]
+        raise BufferError(f"{path}: per-sample channels differ from the expected layout"
+                          + (f"; missing {', '.join(missing)}" if missing else ""))
+    if data.dtype != np.float32 or data.ndim != 4:
+        raise BufferError(f"{path}: per-sample data has dtype {data.dtype} shape {data.shape}, expected float32 HxWxSxC")
+    if expect_hw is not None and data.shape[:2] != tuple(expect_hw):
+        raise BufferError(f"{path}: per-sample data is {data.shape[:2]}, image is {tuple(expect_hw)}")
+    if expect_spp is not None and data.shape[2] != expect_spp:
+        raise BufferError(f"{path}: per-sample data has {data.shape[2]} samples per pixel, header says {expect_spp}")
+    if not np.isfinite(data).all():
+        raise BufferError(f"{path}: per-sample data holds {int((~np.isfinite(data)).sum())} NaN/Inf values")
+    return SampleRecords(data)
+
+
+# ---------------------------------------------------------------- references
+
+def write_reference(path: str | os.PathLike, ref: Reference) -> None:
+    planes = {}
+    for stat, arr in ((ch.MEAN, ref.mean), (ch.VAR, ref.var)):
+        for i, name in enumerate(ch.feature_channels(ch.COLOR, stat)):
+            planes[name] = arr[..., i]
+    attrs = dict(ref.attributes)
+    attrs.update(lbf_kind=KIND_REFERENCE, spp=int(ref.spp), lbf_version=__version__)
+    _write_exr(path, planes, attrs)
+
+
+def read_reference(path: str | os.PathLike) -> Reference:
+    """Read and validate a reference file (colour mean and its variance)."""
+    planes, attrs = _read_exr(path)
+    _check_kind(attrs, KIND_REFERENCE, path)
+    mean = _gather(planes, ch.feature_channels(ch.COLOR, ch.MEAN), path)
+    var = _gather(planes, ch.feature_channels(ch.COLOR, ch.VAR), path)
+    try:
+        spp = int(attrs.get("spp", 0))
+    except (TypeError, ValueError):
+        raise BufferError(f"{path}: header spp {attrs.get('spp')!r} is not an integer") from None
+    return Reference(mean, var, spp, attrs)
+
+
+# ---------------------------------------------------------------- plain RGB
+
+def write_rgb(path: str | os.PathLike, image: np.ndarray, attributes: dict[str, Any] | None = None) -> None:
+    """Write an (H, W, 3) float32 image as an RGB EXR (temporary file + rename)."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise BufferError(f"{path}: image has shape {image.shape}, expected HxWx3")
+    attrs = dict(attributes or {})
+    attrs.update(lbf_kind=KIND_RGB, lbf_version=__version__)
+    _write_exr(path, {c: image[..., i] for i, c in enumerate(ch.RGB)}, attrs)
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Read an RGB EXR (channels R, G, B, or an lbf reference's colour mean) as (H, W, 3) float32."""
+    planes, attrs = _read_exr(path)
+    if all(c in planes for c in ch.RGB):
+        return _gather(planes, list(ch.RGB), path)
+    return _gather(planes, ch.feature_channels(ch.COLOR, ch.MEAN), path)
+
+
+def read_header(path: str | os.PathLike) -> dict[str, Any]:
+    """Our header attributes of an EXR file (reads the whole file; cheap at our sizes)."""
+    return _read_exr(path)[1]

@@ -1,0 +1,60 @@
+"""Every denoiser, learned or classical, behind one shape: ``denoise(buffers) -> image``.
+
+A method is a class with a ``name``, a ``needs_samples`` flag (per-sample
+records must be loaded, RPF) and ``denoise(buffers: PixelBuffers) -> (H, W, 3) float32``.
+Classes are imported lazily, so ``lbf denoise --method nlm`` never imports torch.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from lbf.buffers import PixelBuffers
+
+
+@runtime_checkable
+class Denoiser(Protocol):
+    name: str
+    needs_samples: bool
+
+    def denoise(self, buffers: PixelBuffers) -> np.ndarray:
+        """Return the (H, W, 3) float32 filtered colour of ``buffers``."""
+        ...
+
+
+class NoisyInput:
+    """The unfiltered noisy colour mean (the 'input' row of every table)."""
+
+    name = "noisy"
+    needs_samples = False
+
+    def denoise(self, buffers: PixelBuffers) -> np.ndarray:
+        return buffers.color.copy()
+
+
+#: method name -> "module:Class". Each class takes keyword options only.
+METHODS: dict[str, str] = {
+    "noisy": "lbf.methods:NoisyInput",
+    "lbf": "lbf.inference.method:LBFDenoiser",
+    "cbf": "lbf.inference.method:FixedThetaDenoiser",
+    "oidn": "lbf.oidn:OIDNDenoiser",
+    "nlm": "lbf.baselines.nlm:NLMDenoiser",
+    "sure": "lbf.baselines.sure:SUREDenoiser",
+    "lwr": "lbf.baselines.lwr:LWRDenoiser",
+    "rpf": "lbf.baselines.rpf:RPFDenoiser",
+}
+
+
+def method_class(name: str) -> type:
+    """The class behind method ``name``; KeyError lists the known names."""
+    if name not in METHODS:
+        raise KeyError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
+    module, cls = METHODS[name].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def create_method(name: str, **options: Any) -> Denoiser:
+    """Instantiate method ``name`` with keyword ``options``."""
+    return method_class(name)(**options)
