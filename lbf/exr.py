@@ -85,7 +85,25 @@ def _read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str,
     return planes, attrs
 
 
-def _gather(planes: dict[str, np.ndarray], names: list[str], path: Path | str) -> np.ndarray:
+def _replace_nonfinite(a: np.ndarray) -> int:
+    """In place: NaN -> 0, +Inf/-Inf -> the largest/smallest finite value of ``a`` (0 if none); returns the count."""
+    finite = np.isfinite(a)
+    bad = int(a.size - np.count_nonzero(finite))
+    if bad:
+        lo, hi = (float(a[finite].min()), float(a[finite].max())) if bad < a.size else (0.0, 0.0)
+        a[np.isnan(a)] = 0.0
+        a[np.isposinf(a)] = hi
+        a[np.isneginf(a)] = lo
+    return bad
+
+
+def _gather(planes: dict[str, np.ndarray], names: list[str], path: Path | str,
+            nonfinite: dict[str, int] | None = None) -> np.ndarray:
+    """Stack channels ``names`` into (H, W, len(names)) float32.
+
+    NaN/Inf raise BufferError, unless a ``nonfinite`` dict is given: then they are
+    replaced (see _replace_nonfinite) and ``nonfinite[channel]`` counts them.
+    """
     missing = [n for n in names if n not in planes]
     if missing:
         raise BufferError(f"{path}: missing channels {', '.join(missing)}")
@@ -96,8 +114,11 @@ def _gather(planes: dict[str, np.ndarray], names: list[str], path: Path | str) -
             raise BufferError(f"{path}: channel {n} has dtype {a.dtype}, expected float32 or float16")
         a = a.astype(np.float32, copy=False)
         if not np.isfinite(a).all():
-            bad = int(a.size - np.count_nonzero(np.isfinite(a)))
-            raise BufferError(f"{path}: channel {n} holds {bad} NaN/Inf values")
+            if nonfinite is None:
+                bad = int(a.size - np.count_nonzero(np.isfinite(a)))
+                raise BufferError(f"{path}: channel {n} holds {bad} NaN/Inf values")
+            a = np.array(a, dtype=np.float32)  # own copy: never edit the reader's buffer
+            nonfinite[n] = nonfinite.get(n, 0) + _replace_nonfinite(a)
         arrs.append(a)
     shapes = {a.shape for a in arrs}
     if len(shapes) != 1:
@@ -137,22 +158,42 @@ def write_buffers(path: str | os.PathLike, buffers: PixelBuffers, write_samples:
 
 def read_buffers(path: str | os.PathLike, load_samples: bool = False) -> PixelBuffers:
     """Read and validate a noisy buffer file; with ``load_samples`` also its sidecar (required then)."""
+    return _read_buffers(path, load_samples, None)
+
+
+def read_buffers_sanitized(path: str | os.PathLike, load_samples: bool = False) -> tuple[PixelBuffers, dict[str, int]]:
+    """Like read_buffers, but tolerate NaN/Inf: NaN -> 0, +/-Inf -> the channel's finite max/min.
+
+    Returns (buffers, counts): counts maps each channel that held non-finite values
+    (``'samples'`` for the per-sample sidecar) to how many were replaced; empty when clean.
+    """
+    counts: dict[str, int] = {}
+    return _read_buffers(path, load_samples, counts), counts
+
+
+def _read_buffers(path: str | os.PathLike, load_samples: bool, nonfinite: dict[str, int] | None) -> PixelBuffers:
     planes, attrs = _read_exr(path)
     _check_kind(attrs, KIND_BUFFERS, path)
+    missing = [n for n in ch.buffer_channels() if n not in planes]
+    if missing:  # name every missing channel at once, not the first group only
+        raise BufferError(f"{path}: missing channels {', '.join(missing)}")
     if "spp" not in attrs:
         raise BufferError(f"{path}: header has no 'spp' attribute")
     spp = validate_spp(attrs["spp"], str(path))
     arrays = {}
     for feat in ch.PRIMARY_FEATURES:
         for stat in ch.STATS:
-            arrays[f"{feat}.{stat}"] = _gather(planes, ch.feature_channels(feat, stat), path)
+            names = ch.feature_channels(feat, stat)
+            arrays[f"{feat}.{stat}"] = _gather(planes, names, path, nonfinite)
+            for n in names:  # free each plane once stacked: peak memory ~1x the file, not 2x (4K inputs)
+                planes.pop(n)
     for feat in ch.PRIMARY_FEATURES:
         if (arrays[f"{feat}.{ch.VAR}"] < 0).any():
             raise BufferError(f"{path}: channel group {feat}.var has negative values")
     samples = None
     if load_samples:
         samples = read_samples_file(samples_path(path), expect_hw=arrays[f"{ch.COLOR}.{ch.MEAN}"].shape[:2],
-                                    expect_spp=spp).data
+                                    expect_spp=spp, nonfinite=nonfinite).data
     try:
         return buffers_from_arrays(arrays, spp, attrs, samples)
     except BufferError as exc:
@@ -168,8 +209,8 @@ def write_samples_file(path: str | os.PathLike, samples: SampleRecords) -> None:
 
 
 def read_samples_file(path: str | os.PathLike, expect_hw: tuple[int, int] | None = None,
-                      expect_spp: int | None = None) -> SampleRecords:
-    """Read and validate a per-sample record sidecar."""
+                      expect_spp: int | None = None, nonfinite: dict[str, int] | None = None) -> SampleRecords:
+    """Read and validate a per-sample record sidecar (``nonfinite``: as in _gather, key ``'samples'``)."""
     path = Path(path)
     if not path.exists():
         raise BufferError(f"{path}: no per-sample records (render with --samples to record them)")
@@ -190,7 +231,9 @@ def read_samples_file(path: str | os.PathLike, expect_hw: tuple[int, int] | None
     if expect_spp is not None and data.shape[2] != expect_spp:
         raise BufferError(f"{path}: per-sample data has {data.shape[2]} samples per pixel, header says {expect_spp}")
     if not np.isfinite(data).all():
-        raise BufferError(f"{path}: per-sample data holds {int((~np.isfinite(data)).sum())} NaN/Inf values")
+        if nonfinite is None:
+            raise BufferError(f"{path}: per-sample data holds {int((~np.isfinite(data)).sum())} NaN/Inf values")
+        nonfinite["samples"] = nonfinite.get("samples", 0) + _replace_nonfinite(data)
     return SampleRecords(data)
 
 
