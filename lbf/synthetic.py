@@ -68,3 +68,28 @@ def synthetic_buffers(height: int = 32, width: int = 32, spp: int = 8, noise: fl
     ref_color = (clean[ch.TEXTURE1] * (0.2 + 0.8 * clean[ch.VISIBILITY])).astype(np.float32)
     ref = Reference(ref_color, np.zeros_like(ref_color), 1 << 20, {"scene_id": f"synthetic-{seed}"})
     return bufs, ref
+
+
+def write_synthetic_dataset(root, scenes: int = 3, size: int = 24, spp_levels: tuple[int, ...] = (4, 8),
+                            seed: int = 0, with_samples: bool = False):
+    """Write a dataset folder (lbf.dataset layout) of synthetic scenes; returns its Manifest."""
+    from pathlib import Path
+
+    from lbf import exr
+    from lbf.dataset import Manifest, SceneEntry, save_manifest
+
+    root = Path(root)
+    entries = []
+    for i in range(scenes):
+        entry = SceneEntry(id=f"{i:04d}_synthetic", family="synthetic", seed=seed + i, root=root)
+        for spp in spp_levels:
+            bufs, ref = synthetic_buffers(size, size, spp, noise=0.5, seed=seed * 1000 + i * 17 + spp,
+                                          with_samples=with_samples)
+            exr.write_buffers(entry.buffer_path(spp), bufs)
+            entry.spp.append(spp)
+        exr.write_reference(entry.reference_path, ref)
+        entry.ref_spp = ref.spp
+        entries.append(entry)
+    manifest = Manifest(root, entries, config={"generator": "lbf.synthetic"}, versions={"renderer": "synthetic"})
+    save_manifest(manifest)
+    return manifest

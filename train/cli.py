@@ -1,0 +1,47 @@
+"""``lbf train``: train the LBF network end to end through the filter (CPU)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from lbf.config import add_config_arguments, config_from_args, load_config
+from train.config import TrainConfig
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lbf train",
+        description="Train the LBF per-pixel MLP through the differentiable cross-bilateral filter on a dataset "
+                    "made by 'lbf datagen'. The run folder (--out) is the unit of work: config.json, checkpoints/, "
+                    "metrics.csv and loss.png live there, and rerunning the same command resumes it.",
+    )
+    p.add_argument("--config", type=Path, help="JSON file with TrainConfig fields; flags given override it")
+    add_config_arguments(p, TrainConfig)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        base = load_config(args.config, TrainConfig) if args.config else None
+        cfg = config_from_args(TrainConfig, args, base)
+    except (OSError, ValueError, TypeError) as exc:
+        print(f"lbf train: bad config: {exc}", file=sys.stderr)
+        return 2
+    from lbf.dataset import DatasetError
+    from train.loop import RunConfigMismatch, train
+
+    try:
+        summary = train(cfg)
+    except (RunConfigMismatch, DatasetError, ValueError, FileNotFoundError) as exc:
+        print(f"lbf train: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: summary[k] for k in ("run", "epochs", "best_val_relmse")}))
+    print(f"best checkpoint: {Path(cfg.out) / 'checkpoints' / 'best.pt'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

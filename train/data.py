@@ -1,0 +1,164 @@
+"""Training data: (scene, spp) images with their precomputed filter inputs, cached on disk.
+
+Features are computed once per buffer file and cached under a key made of the
+file's identity (path, size, mtime) and the feature code version, so editing
+a dataset or the feature code invalidates the cache by itself.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lbf import __version__
+from lbf.buffers import BufferError
+from lbf.dataset import Manifest, SceneEntry
+from lbf.filter_inputs import FilterInputs
+from lbf.fsutil import atomic_path
+
+CACHE_FORMAT = 1
+
+
+@dataclass
+class TrainingImage:
+    """One noisy image with its filter inputs and the reference colour (H, W, 3) float32."""
+
+    scene_id: str
+    family: str
+    spp: int
+    inputs: FilterInputs
+    reference: np.ndarray
+
+
+class DataProblem(Exception):
+    """A training item that cannot be used; the message names it."""
+
+
+def _file_identity(path: Path) -> dict:
+    st = path.stat()
+    return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _feature_code_digest() -> str:
+    """Digest of the feature extraction source, so a code change invalidates cached features."""
+    import lbf.features as feats
+
+    h = hashlib.sha256(__version__.encode())
+    for p in sorted(Path(feats.__file__).parent.glob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_key(buffer_path: Path, reference_path: Path, code_digest: str) -> str:
+    ident = {"format": CACHE_FORMAT, "buffers": _file_identity(buffer_path),
+             "reference": _file_identity(reference_path), "features": code_digest}
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:24]
+
+
+def _compute(scene: SceneEntry, spp: int) -> tuple[FilterInputs, np.ndarray]:
+    from lbf import exr
+    from lbf.features import prepare_inputs
+
+    buffers = exr.read_buffers(scene.buffer_path(spp))
+    if buffers.spp != spp:
+        raise DataProblem(f"{scene.buffer_path(spp)}: header says spp {buffers.spp}, manifest says {spp}")
+    ref = exr.read_reference(scene.reference_path)
+    if ref.mean.shape != buffers.color.shape:
+        raise DataProblem(f"{scene.reference_path}: reference is {ref.mean.shape[:2]}, buffers are "
+                          f"{buffers.color.shape[:2]}")
+    return prepare_inputs(buffers), ref.mean
+
+
+def load_image(scene: SceneEntry, spp: int, cache_dir: Path, code_digest: str) -> TrainingImage:
+    """Filter inputs of (scene, spp), from the cache or computed and cached. Raises DataProblem."""
+    bpath, rpath = scene.buffer_path(spp), scene.reference_path
+    for p in (bpath, rpath):
+        if not p.exists():
+            raise DataProblem(f"scene {scene.id} spp {spp}: missing {p}")
+    key = cache_key(bpath, rpath, code_digest)
+    cpath = cache_dir / f"{scene.id}_spp{spp:04d}_{key}.npz"
+    if cpath.exists():
+        try:
+            with np.load(cpath) as z:
+                inputs = FilterInputs(z["color"], z["color_var"], z["features"], z["feature_var"], z["secondary"],
+                                      int(z["spp"]))
+                return TrainingImage(scene.id, scene.family, spp, inputs, z["reference"])
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError):
+            cpath.unlink(missing_ok=True)  # a corrupt cache entry is recomputed
+    try:
+        inputs, reference = _compute(scene, spp)
+    except BufferError as exc:
+        raise DataProblem(str(exc)) from None
+    for name in ("color", "color_var", "features", "feature_var", "secondary"):
+        arr = getattr(inputs, name)
+        if not np.isfinite(arr).all():
+            raise DataProblem(f"scene {scene.id} spp {spp}: feature extraction produced NaN/Inf in {name}")
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_path(cpath, suffix=".npz") as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, color=inputs.color, color_var=inputs.color_var, features=inputs.features,
+                     feature_var=inputs.feature_var, secondary=inputs.secondary, spp=inputs.spp,
+                     reference=reference)
+    return TrainingImage(scene.id, scene.family, spp, inputs, reference)
+
+
+def load_images(manifest: Manifest, scene_ids: list[str], spp_levels: tuple[int, ...], cache_dir: Path,
+                progress: bool = True) -> tuple[list[TrainingImage], list[str]]:
+    """Load every (scene, spp) item; returns (images, problems) where each problem names a skipped item."""
+    from tqdm import tqdm
+
+    digest = _feature_code_digest()
+    items = [(manifest.scene(s), spp) for s in scene_ids for spp in spp_levels]
+    images, problems = [], []
+    for scene, spp in tqdm(items, desc="features", unit="img", disable=not progress, leave=False):
+        if spp not in scene.spp and not scene.buffer_path(spp).exists():
+            problems.append(f"scene {scene.id}: spp {spp} not rendered")
+            continue
+        try:
+            images.append(load_image(scene, spp, cache_dir, digest))
+        except DataProblem as exc:
+            problems.append(str(exc))
+    return images, problems
+
+
+def split_scenes(scene_ids: list[str], val_count: int, seed: int) -> tuple[list[str], list[str]]:
+    """Seeded split of scene ids into (train, validation); at least one training scene stays."""
+    ids = sorted(scene_ids)
+    if len(ids) < 2 and val_count > 0:
+        raise ValueError(f"need at least 2 scenes to hold {val_count} out for validation, have {len(ids)}")
+    val_count = min(val_count, len(ids) - 1)
+    order = np.random.default_rng(seed).permutation(len(ids))
+    val = sorted(ids[i] for i in order[:val_count])
+    return [i for i in ids if i not in val], val
+
+
+def fit_standardisation(images: list[TrainingImage], max_pixels: int = 400_000,
+                        seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature mean and std (36,) float32 of the secondary features over the training images.
+
+    spp levels contribute equally because every image contributes the same number of pixels.
+    """
+    rng = np.random.default_rng(seed)
+    per_image = max(1, max_pixels // max(len(images), 1))
+    rows = []
+    for img in images:
+        flat = img.inputs.secondary.reshape(-1, img.inputs.secondary.shape[-1])
+        rows.append(flat[rng.integers(0, flat.shape[0], per_image)])
+    stack = np.concatenate(rows).astype(np.float64)
+    return stack.mean(0).astype(np.float32), stack.std(0).astype(np.float32)
+
+
+def cache_dir_for(data: str, cache: str) -> Path:
+    return Path(cache) if cache else Path(data) / ".lbf_cache"
+
+
+def describe_problems(problems: list[str]) -> str:
+    return "\n".join(f"  skipped: {p}" for p in problems)
+
+
+__all__ = ["TrainingImage", "DataProblem", "load_images", "split_scenes", "fit_standardisation", "cache_dir_for",
+           "describe_problems"]
