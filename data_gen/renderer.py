@@ -1,0 +1,343 @@
+"""Render Mitsuba 3 scenes into lbf buffers (PixelBuffers) and references (Reference).
+
+We draw the camera-sample wavefront ourselves (pixel index ``arange(P*N) // N``,
+pixel offset, lens sample, as Mitsuba's own ``render`` does) and call the
+integrator once per pass, so every sample's features and random numbers come
+back individually. Reconstruction is a box filter: each sample counts only
+for the pixel it was drawn in, so pixel noise stays independent.
+
+Passes: half buffer 0 (the first spp/2 samples of each pixel) and half buffer 1
+are separate passes with distinct seeds; each is split further into time
+strata (motion blur) and into chunks of at most MAX_SAMPLES_PER_PASS samples
+(memory). Statistics accumulate in float64 with the pairwise (Chan et al.)
+update of mean and centred sum of squares.
+
+Needs a Mitsuba variant set by data_gen.mitsuba_setup.init_mitsuba().
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Callable
+
+import numpy as np
+
+from lbf import channels as ch
+from lbf.buffers import BufferError, PixelBuffers, Reference, buffers_from_arrays, validate_spp
+
+#: Upper bound of samples traced in one integrator call (~23 floats each are kept per sample).
+MAX_SAMPLES_PER_PASS = 1 << 22
+DEFAULT_REF_PASS_SPP = 64
+
+SetTime = Callable[[float], None]
+
+# Number of per-sample values the renderer extracts, in SAMPLE_CHANNELS order.
+_NCH = len(ch.SAMPLE_CHANNELS)
+# Slice of the primary features (screen .. visibility) inside SAMPLE_CHANNELS.
+_NPRIMARY = sum(len(c) for c in ch.PRIMARY_FEATURES.values())
+assert ch.SAMPLE_CHANNELS[:_NPRIMARY] == tuple(
+    f"{f}.{c}" for f, comps in ch.PRIMARY_FEATURES.items() for c in comps)
+
+
+def _mi():
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        raise RuntimeError("no Mitsuba variant set: call data_gen.mitsuba_setup.init_mitsuba() first")
+    from data_gen import integrator  # noqa: F401  (registers "lbf_features")
+
+    return mi
+
+
+def renderer_name(max_depth: int) -> str:
+    """The ``renderer`` header attribute, e.g. ``'mitsuba 3.9.1 llvm_ad_rgb lbf_features'``."""
+    mi = _mi()
+    from data_gen.integrator import INTEGRATOR_NAME
+
+    return f"mitsuba {mi.__version__} {mi.variant()} {INTEGRATOR_NAME}"
+
+
+def pass_seed(seed: int, *keys: int) -> int:
+    """A 32-bit sampler seed for one pass, distinct for every (seed, keys) combination."""
+    return int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *[int(k) for k in keys]]).generate_state(1)[0])
+
+
+def split_count(total: int, parts: int) -> list[int]:
+    """``total`` split into ``parts`` near-equal non-negative integers (larger ones first)."""
+    base, extra = divmod(int(total), int(parts))
+    return [base + (1 if i < extra else 0) for i in range(parts)]
+
+
+class _Moments:
+    """Per-pixel sample count, mean and centred sum of squares (float64), merged pass by pass."""
+
+    def __init__(self, npix: int, nch: int):
+        self.counts = np.zeros(npix, np.int64)
+        self.mean = np.zeros((npix, nch), np.float64)
+        self.m2 = np.zeros((npix, nch), np.float64)
+
+    def add(self, p0: int, p1: int, x: np.ndarray) -> None:
+        """Merge samples ``x`` (C, p1-p0, n) of pixels [p0, p1)."""
+        n_b = x.shape[2]
+        mean_b = x.mean(axis=2, dtype=np.float64)
+        # Centre on the pass mean before squaring: no cancellation for features with large offsets.
+        m2_b = np.square(x - mean_b[..., None].astype(x.dtype), dtype=np.float64).sum(axis=2)
+        mean_b, m2_b = mean_b.T, m2_b.T
+        n_a = self.counts[p0:p1, None].astype(np.float64)
+        n = n_a + n_b
+        delta = mean_b - self.mean[p0:p1]
+        self.mean[p0:p1] += delta * (n_b / n)
+        self.m2[p0:p1] += m2_b + delta * delta * (n_a * n_b / n)
+        self.counts[p0:p1] += n_b
+
+
+def _merge(a: _Moments, b: _Moments) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(n, mean, m2) of the union of two accumulators (per pixel)."""
+    na, nb = a.counts[:, None].astype(np.float64), b.counts[:, None].astype(np.float64)
+    n = na + nb
+    delta = b.mean - a.mean
+    mean = a.mean + delta * (nb / n)
+    m2 = a.m2 + b.m2 + delta * delta * (na * nb / n)
+    return n, mean, m2
+
+
+class _PassRunner:
+    """Traces wavefronts of camera samples through LBFFeatureIntegrator for one scene."""
+
+    def __init__(self, scene, max_depth: int, total_spp: int, sensor_index: int = 0):
+        mi = _mi()
+        if mi.is_spectral or mi.is_polarized:
+            raise RuntimeError(f"Mitsuba variant {mi.variant()} is not supported; use an *_rgb variant")
+        self.mi = mi
+        self.scene = scene
+        sensors = scene.sensors()
+        if not sensors:
+            raise ValueError("scene has no sensor")
+        self.sensor = sensors[sensor_index]
+        film = self.sensor.film()
+        self.width, self.height = (int(v) for v in film.crop_size())
+        self.offset = tuple(int(v) for v in film.crop_offset())
+        self.integrator = mi.load_dict({"type": "lbf_features", "max_depth": int(max_depth)})
+        base = self.sensor.sampler()
+        # Samplers that round the sample count (stratified, ldsampler, orthogonal) cannot draw
+        # an arbitrary number of samples per pass: use the independent sampler for those.
+        kind = str(base).split("[", 1)[0]
+        if kind in ("IndependentSampler", "MultiJitterSampler"):
+            self.base_sampler = base
+        else:
+            warnings.warn(f"scene sampler {kind} needs square sample counts; using the independent sampler",
+                          RuntimeWarning, stacklevel=3)
+            self.base_sampler = mi.load_dict({"type": "independent"})
+        self.diff_scale = 1.0 / math.sqrt(max(1, total_spp))
+
+    @property
+    def npix(self) -> int:
+        return self.width * self.height
+
+    def chunks(self, n: int) -> list[tuple[int, int, int, int]]:
+        """Split a pass of n samples per pixel into (p0, p1, s0, s1) pixel-range x sample-range pieces."""
+        per_pass = max(1, MAX_SAMPLES_PER_PASS)
+        if self.npix * n <= per_pass:
+            return [(0, self.npix, 0, n)]
+        if self.npix <= per_pass:
+            step = max(1, per_pass // self.npix)
+            return [(0, self.npix, s, min(n, s + step)) for s in range(0, n, step)]
+        rows = max(1, per_pass // self.width)  # one sample per pixel of a block of rows
+        step_p = rows * self.width
+        return [(p, min(self.npix, p + step_p), s, s + 1) for s in range(n) for p in range(0, self.npix, step_p)]
+
+    def trace(self, p0: int, p1: int, n: int, seed: int, record_features: bool,
+              time_value: float | None) -> np.ndarray:
+        """Per-sample values (C, p1-p0, n) float32 for pixels [p0, p1) with n samples each.
+
+        C = len(SAMPLE_CHANNELS) when ``record_features``, else 3 (colour only).
+        ``time_value`` fills the time channel (None: the ray's own time).
+        """
+        mi = self.mi
+        import drjit as dr
+
+        count = (p1 - p0) * n
+        sampler = self.base_sampler.clone()
+        sampler.set_sample_count(n)
+        sampler.set_samples_per_wavefront(n)
+        sampler.seed(seed, count)
+
+        idx = dr.arange(mi.UInt32, count)
+        if n > 1:
+            idx = idx // n
+        idx += p0
+        py = idx // self.width
+        px = idx - py * self.width
+        pos = mi.Vector2f(mi.Float(px + self.offset[0]), mi.Float(py + self.offset[1]))
+        sample_pos = pos + sampler.next_2d()
+        scale = mi.ScalarVector2f(1.0 / self.width, 1.0 / self.height)
+        adjusted = (sample_pos - mi.ScalarVector2f(self.offset)) * scale
+        aperture = mi.Point2f(0.5)
+        if self.sensor.needs_aperture_sample():
+            aperture = sampler.next_2d()
+        time = mi.Float(self.sensor.shutter_open())
+        if self.sensor.shutter_open_time() > 0:
+            time += sampler.next_1d() * self.sensor.shutter_open_time()
+        wavelength_sample = mi.Float(0.0)  # RGB variants only (checked in __init__)
+        ray, ray_weight = self.sensor.sample_ray_differential(time, wavelength_sample, adjusted, aperture)
+        ray.scale_differential(self.diff_scale)
+
+        f = self.integrator.trace(self.scene, sampler, ray, True, record_features)
+        color = ray_weight * f.color
+        if not record_features:
+            out = [color.x, color.y, color.z]
+        else:
+            t = time if time_value is None else mi.Float(float(time_value))
+            out = [sample_pos.x, sample_pos.y, color.x, color.y, color.z,
+                   f.world.x, f.world.y, f.world.z, f.normal.x, f.normal.y, f.normal.z,
+                   f.texture1.x, f.texture1.y, f.texture1.z, f.texture2.x, f.texture2.y, f.texture2.z,
+                   f.visibility, aperture.x, aperture.y, t, f.light.x, f.light.y]
+            out = [o if dr.width(o) == count else dr.full(mi.Float, o[0], count) for o in out]
+        dr.eval(*out)
+        arr = np.stack([np.asarray(o, dtype=np.float32) for o in out])
+        return arr.reshape(len(out), p1 - p0, n)
+
+
+def _strata_plan(n: int, strata: int, rng_seed: int, key: int) -> list[tuple[int, float | None]]:
+    """(sample count, time) per stratum for n samples; jittered-stratified times in [0, 1)."""
+    k_eff = max(1, min(int(strata), n))
+    rng = np.random.default_rng(pass_seed(rng_seed, 7, key))
+    jitter = rng.random(k_eff)
+    return [(c, (k + float(jitter[k])) / k_eff) for k, c in enumerate(split_count(n, k_eff)) if c > 0]
+
+
+def _check_common(spp: int, time_strata: int, max_depth: int) -> None:
+    if time_strata < 1:
+        raise ValueError(f"time_strata must be >= 1, got {time_strata}")
+    if max_depth < 1 and max_depth != -1:
+        raise ValueError(f"max_depth must be >= 1 (or -1 for unbounded), got {max_depth}")
+
+
+def _sanitize(x: np.ndarray) -> np.ndarray:
+    # A rare NaN/Inf sample (degenerate geometry) would make the whole file invalid.
+    return np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0) if not np.isfinite(x).all() else x
+
+
+def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_samples: bool = False,
+                   set_time: SetTime | None = None, time_strata: int = 1, progress: bool = False) -> PixelBuffers:
+    """Render noisy LBF buffers of a loaded ``mi.Scene`` at ``spp`` (even, >= 2) samples per pixel.
+
+    Returns PixelBuffers (float32 HWC statistics of every primary feature) with
+    attributes ``seed``, ``renderer``, ``max_depth``, ``time_strata``; with
+    ``record_samples`` also SampleRecords (H, W, spp, len(SAMPLE_CHANNELS)),
+    the first spp/2 samples of a pixel being half buffer 0. ``set_time(t)``
+    moves the scene to time t in [0, 1): each half buffer is then rendered as
+    min(time_strata, spp/2) passes at jittered-stratified times.
+    """
+    spp = validate_spp(spp, "render_buffers")
+    _check_common(spp, time_strata, max_depth)
+    runner = _PassRunner(scene, max_depth, spp)
+    h, w, npix = runner.height, runner.width, runner.npix
+    half_n = spp // 2
+    strata = time_strata if set_time is not None else 1
+    acc = [_Moments(npix, _NCH), _Moments(npix, _NCH)]
+    records = np.zeros((npix, spp, _NCH), np.float32) if record_samples else None
+
+    jobs = []
+    for half in (0, 1):
+        slot = half * half_n
+        for k, (n_k, t_k) in enumerate(_strata_plan(half_n, strata, seed, half)):
+            for c, (p0, p1, s0, s1) in enumerate(runner.chunks(n_k)):
+                jobs.append((half, k, c, t_k, p0, p1, s1 - s0, slot + s0))
+            slot += n_k
+    bar = _progress(progress, len(jobs), "render")
+    try:
+        for half, k, c, t_k, p0, p1, n, slot in jobs:
+            if set_time is not None:
+                set_time(float(t_k))
+            x = _sanitize(runner.trace(p0, p1, n, pass_seed(seed, 1, half, k, c), True,
+                                       t_k if set_time is not None else None))
+            acc[half].add(p0, p1, x)
+            if records is not None:
+                records[p0:p1, slot:slot + n] = x.transpose(1, 2, 0)
+            bar.update(1)
+    finally:
+        bar.close()
+
+    n, mean, m2 = _merge(acc[0], acc[1])
+    var = m2 / (n * np.maximum(n - 1, 1))
+    stats = {ch.MEAN: mean, ch.VAR: var, ch.HALF0: acc[0].mean, ch.HALF1: acc[1].mean}
+    arrays: dict[str, np.ndarray] = {}
+    start = 0
+    for feat, comps in ch.PRIMARY_FEATURES.items():
+        sl = slice(start, start + len(comps))
+        for stat, arr in stats.items():
+            arrays[f"{feat}.{stat}"] = arr[:, sl].reshape(h, w, len(comps)).astype(np.float32)
+        start += len(comps)
+    attrs = {"seed": int(seed), "renderer": renderer_name(max_depth), "max_depth": int(max_depth),
+             "time_strata": int(strata), "width": w, "height": h}
+    samples = None if records is None else records.reshape(h, w, spp, _NCH)
+    return buffers_from_arrays(arrays, spp, attrs, samples)
+
+
+def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp: int = DEFAULT_REF_PASS_SPP,
+                     set_time: SetTime | None = None, time_strata: int = 1, progress: bool = True) -> Reference:
+    """Render a high-spp colour reference of a loaded ``mi.Scene``.
+
+    ``spp`` samples per pixel are traced in passes of at most ``pass_spp`` with
+    distinct seeds (and, with ``set_time``, at jittered-stratified times: the
+    pass count is rounded up to a multiple of ``time_strata``), accumulated in
+    float64. Returns Reference with colour mean and per-pixel variance of the
+    mean (float32 HWC) and attributes ``seed``, ``renderer``, ``max_depth``.
+    """
+    spp = int(spp)
+    if spp < 1:
+        raise ValueError(f"reference spp must be >= 1, got {spp}")
+    if pass_spp < 1:
+        raise ValueError(f"pass_spp must be >= 1, got {pass_spp}")
+    _check_common(spp, time_strata, max_depth)
+    runner = _PassRunner(scene, max_depth, spp)
+    h, w, npix = runner.height, runner.width, runner.npix
+    strata = time_strata if set_time is not None else 1
+    passes = math.ceil(spp / pass_spp)
+    passes = min(spp, math.ceil(passes / strata) * strata)
+    times: list[float | None] = [None] * passes
+    if set_time is not None:
+        jitter = np.random.default_rng(pass_seed(seed, 9)).random(passes)
+        times = [((p % strata) + float(jitter[p])) / strata for p in range(passes)]
+    jobs = []
+    for p, n_p in enumerate(split_count(spp, passes)):
+        for c, (p0, p1, s0, s1) in enumerate(runner.chunks(n_p)):
+            jobs.append((p, c, p0, p1, s1 - s0))
+    acc = _Moments(npix, 3)
+    bar = _progress(progress, len(jobs), "reference")
+    try:
+        for p, c, p0, p1, n in jobs:
+            if set_time is not None:
+                set_time(float(times[p]))
+            x = _sanitize(runner.trace(p0, p1, n, pass_seed(seed, 2, p, c), False, None))
+            acc.add(p0, p1, x)
+            bar.update(1)
+    finally:
+        bar.close()
+    n = acc.counts[:, None].astype(np.float64)
+    var = acc.m2 / (n * np.maximum(n - 1, 1))
+    attrs = {"seed": int(seed), "renderer": renderer_name(max_depth), "max_depth": int(max_depth),
+             "time_strata": int(strata), "passes": int(passes)}
+    return Reference(acc.mean.reshape(h, w, 3).astype(np.float32), var.reshape(h, w, 3).astype(np.float32),
+                     spp, attrs)
+
+
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(enabled: bool, total: int, desc: str):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="pass", leave=False)
+
+
+__all__ = ["render_buffers", "render_reference", "renderer_name", "pass_seed", "split_count",
+           "MAX_SAMPLES_PER_PASS", "BufferError"]
