@@ -1,0 +1,212 @@
+"""NLM (Rousselle et al. 2012) and SURE (Li et al. 2012) baselines on tiny hand-made buffers."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lbf import channels as ch
+from lbf.baselines._common import box_filter, normalized_world, pbrt_gaussian_taps, resolve_params, separable_filter
+from lbf.baselines.nlm import NLMDenoiser, NLMParams, nlm_cross_filter
+from lbf.baselines.sure import SUREDenoiser, SUREParams
+from lbf.buffers import buffers_from_arrays
+from lbf.methods import create_method
+from lbf.stats import stats_from_samples
+
+
+def make_buffers(color: np.ndarray, rng: np.random.Generator | None = None, noise: float = 0.0, spp: int = 8,
+                 normal: np.ndarray | None = None, texture: np.ndarray | None = None):
+    """Buffers of a clean (H,W,3) colour plus additive per-sample N(0, noise^2); other features given or flat.
+
+    With noise 0 every statistic is exact: var 0 and half0 == half1 == mean (a converged input).
+    """
+    h, w, _ = color.shape
+    clean = {
+        ch.SCREEN: np.stack(np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5), -1),
+        ch.COLOR: color,
+        ch.WORLD: np.stack([np.tile(np.arange(w) / w, (h, 1)), np.tile(np.arange(h)[:, None] / h, (1, w)),
+                            np.ones((h, w))], -1),
+        ch.NORMAL: np.broadcast_to([0.0, 0.0, 1.0], (h, w, 3)) if normal is None else normal,
+        ch.TEXTURE1: np.full((h, w, 3), 0.5) if texture is None else texture,
+        ch.TEXTURE2: np.full((h, w, 3), 0.5),
+        ch.VISIBILITY: np.ones((h, w, 1)),
+    }
+    arrays = {}
+    for f, val in clean.items():
+        s = np.repeat(np.asarray(val, np.float64)[:, :, None, :], spp, axis=2)
+        if f == ch.COLOR and noise > 0:
+            s = s + noise * rng.standard_normal(s.shape)
+        for stat, arr in stats_from_samples(s.astype(np.float32)).items():
+            arrays[f"{f}.{stat}"] = arr
+    if noise == 0:  # exact: float32 rounding of the variance must not leave tiny positives
+        arrays[f"{ch.COLOR}.{ch.VAR}"] = np.zeros((h, w, 3), np.float32)
+    return buffers_from_arrays(arrays, spp)
+
+
+def _mse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.mean((a.astype(np.float64) - b) ** 2))
+
+
+# ---------------------------------------------------------------- shared helpers
+
+def test_box_filter_counts_only_in_image_pixels():
+    img = np.arange(12, dtype=np.float32).reshape(3, 4)
+    out = box_filter(img, 1)
+    assert out[0, 0] == pytest.approx((0 + 1 + 4 + 5) / 4)
+    assert out[1, 1] == pytest.approx(np.mean(img[0:3, 0:3]))
+    assert out[2, 3] == pytest.approx((6 + 7 + 10 + 11) / 4)
+    assert out.dtype == np.float32
+
+
+def test_pbrt_taps_and_separable_filter():
+    taps = pbrt_gaussian_taps(2, 0.5)
+    e2 = math.exp(-2.0)
+    np.testing.assert_allclose(taps, [0.0, math.exp(-0.5) - e2, 1 - e2, math.exp(-0.5) - e2, 0.0])
+    img = np.zeros((5, 5), np.float32)
+    img[2, 2] = 1.0
+    out = separable_filter(img, taps)
+    t = taps / taps.sum()
+    np.testing.assert_allclose(out[2, 1:4], t[2] * t[1:4], rtol=1e-6)
+    # at the corner only in-image taps count: a constant image stays constant
+    np.testing.assert_allclose(separable_filter(np.full((4, 4), 3.0, np.float32), taps), 3.0, rtol=1e-6)
+
+
+def test_resolve_params_and_registry():
+    p = resolve_params(NLMParams, None, {"window_radius": 5})
+    assert p.window_radius == 5 and p.patch_radius == 3
+    with pytest.raises(TypeError, match="unknown NLMParams"):
+        NLMDenoiser(windw_radius=3)
+    nlm = create_method("nlm", k=0.6)
+    assert isinstance(nlm, NLMDenoiser) and nlm.params.k == 0.6 and not nlm.needs_samples
+    sure = create_method("sure", spatial_sigmas=[1, 2])
+    assert isinstance(sure, SUREDenoiser) and sure.params.spatial_sigmas == (1.0, 2.0)
+    with pytest.raises(ValueError):
+        SUREParams(spatial_sigmas=())
+
+
+def test_normalized_world_spans_unit_diagonal(rng):
+    color = np.full((8, 8, 3), 0.5)
+    bufs = make_buffers(color)
+    wn, _ = normalized_world(bufs)
+    flat = wn.reshape(-1, 3)
+    assert np.linalg.norm(flat.max(0) - flat.min(0)) == pytest.approx(1.0, rel=1e-5)
+
+
+# ---------------------------------------------------------------- NLM
+
+def test_nlm_weights_hand_computed():
+    # 1x2 image, one channel, patch radius 0, window radius 1: the only off-centre weight
+    # of pixel 0 on buffer B is exp(-[(0.15^2 - 2*0.01) / (0.45^2 * 0.02)]).
+    a = np.array([[[0.2], [0.5]]], np.float32)
+    b = np.array([[[0.0], [0.15]]], np.float32)
+    v = np.full((1, 2, 1), 0.01, np.float32)
+    params = NLMParams(window_radius=1, patch_radius=0)
+    fa, fb = nlm_cross_filter(a, b, v, v, params)
+    wb = math.exp(-(0.15 ** 2 - 0.02) / (0.45 ** 2 * 0.02))  # 0.539, above the 0.05 cut
+    assert fa[0, 0, 0] == pytest.approx((0.2 + wb * 0.5) / (1 + wb), rel=1e-5)
+    assert fa[0, 1, 0] == pytest.approx((0.5 + wb * 0.2) / (1 + wb), rel=1e-5)
+    # A's pixels differ by 0.3: d2 = (0.09-0.02)/0.00405 = 17.3, weight below 0.05 -> 0: B unfiltered
+    np.testing.assert_allclose(fb[0, :, 0], [0.0, 0.15], atol=1e-7)
+
+
+def test_nlm_reduces_flat_noise(rng):
+    color = np.full((32, 32, 3), 0.5)
+    bufs = make_buffers(color, rng, noise=0.3, spp=8)
+    out = NLMDenoiser().denoise(bufs)
+    before, after = _mse(bufs.color, color), _mse(out, color)
+    assert out.dtype == np.float32 and out.shape == (32, 32, 3)
+    # a 21x21 window of equal patches averages ~400 pixels; observed ~150x
+    assert after * 30 < before, (before, after)
+
+
+def test_nlm_converged_texture_unchanged():
+    y, x = np.mgrid[0:32, 0:32]
+    color = np.stack([0.1 + 0.8 * ((x // 3 + y // 2) % 2), 0.02 * x, 0.5 + 0.3 * np.sin(y)], -1)
+    bufs = make_buffers(color)
+    out = NLMDenoiser().denoise(bufs)
+    np.testing.assert_allclose(out, color.astype(np.float32), atol=1e-6)
+
+
+def test_nlm_keeps_colour_edge(rng):
+    color = np.where((np.arange(32) < 16)[None, :, None], 0.1, 1.0) * np.ones((32, 32, 3))
+    bufs = make_buffers(color, rng, noise=0.1, spp=8)
+    out = NLMDenoiser().denoise(bufs)
+    assert np.abs(out[:, 15].mean() - 0.1) < 0.03 and np.abs(out[:, 16].mean() - 1.0) < 0.03
+
+
+# ---------------------------------------------------------------- SURE
+
+def test_sure_reduces_flat_noise(rng):
+    color = np.full((32, 32, 3), 0.5)
+    bufs = make_buffers(color, rng, noise=0.3, spp=8)
+    det = SUREDenoiser().denoise_with_details(bufs)
+    before, after = _mse(bufs.color, color), _mse(det.image, color)
+    # the sigma_s = 8 candidate should win almost everywhere; observed ~60x
+    assert after * 20 < before, (before, after)
+    assert det.selection.shape == (32, 32) and det.sure.shape == (4, 32, 32) and det.candidates.shape == (4, 32, 32, 3)
+
+
+def _edge_case(rng, feature_edge: bool):
+    h, w = 32, 32
+    left = (np.arange(w) < w // 2)[None, :, None]
+    color = np.where(left, 0.2, 0.8) * np.ones((h, w, 3))
+    normal = np.where(left, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]) * np.ones((h, w, 3)) if feature_edge else None
+    return color, make_buffers(color, rng, noise=0.3, spp=8, normal=normal)
+
+
+def test_sure_keeps_edge_present_in_feature_buffer(rng):
+    color, bufs = _edge_case(rng, feature_edge=True)
+    out = SUREDenoiser().denoise(bufs)
+    assert abs(out[:, 15].mean() - 0.2) < 0.03 and abs(out[:, 16].mean() - 0.8) < 0.03
+    assert _mse(out, color) * 8 < _mse(bufs.color, color)
+
+
+def test_sure_blurs_edge_without_feature(rng):
+    # control for the test above: the same colour edge with flat features is smeared
+    color, bufs = _edge_case(rng, feature_edge=False)
+    out = SUREDenoiser().denoise(bufs)
+    assert abs(out[:, 15].mean() - 0.2) > 0.1 or abs(out[:, 16].mean() - 0.8) > 0.1
+
+
+def test_sure_converged_piecewise_constant_unchanged():
+    # no candidate is the identity, so a converged input is preserved where the colour
+    # structure is explained by the features (no colour range term in SURE's filters)
+    y, x = np.mgrid[0:32, 0:32]
+    region = ((x // 8 + y // 8) % 2).astype(bool)[..., None]
+    color = np.where(region, [0.9, 0.4, 0.1], [0.1, 0.2, 0.7])
+    texture = np.where(region, [0.9, 0.9, 0.9], [0.1, 0.1, 0.1])
+    out = SUREDenoiser().denoise(make_buffers(color, texture=texture))
+    np.testing.assert_allclose(out, color.astype(np.float32), atol=1e-5)
+
+
+def test_sure_selects_small_filter_on_texture_large_on_flat(rng):
+    h, w = 32, 64
+    xs = np.arange(w)
+    stripes = np.where((xs // 2) % 2 == 0, 0.2, 0.8)
+    grey = np.where(xs < w // 2, stripes, 0.5)[None, :, None] * np.ones((h, w, 3))
+    bufs = make_buffers(grey, rng, noise=0.1, spp=8)
+    det = SUREDenoiser().denoise_with_details(bufs)
+    assert det.sigmas == (1.0, 2.0, 4.0, 8.0)
+    textured = det.selection[:, 2:24]
+    flat = det.selection[:, 44:]
+    assert np.mean(textured == 0) > 0.9, np.bincount(textured.ravel(), minlength=4)
+    assert np.mean(flat == 3) > 0.9, np.bincount(flat.ravel(), minlength=4)
+
+
+# ---------------------------------------------------------------- both
+
+@pytest.mark.parametrize("name", ["nlm", "sure"])
+def test_all_black_input_is_finite_zero(name):
+    bufs = make_buffers(np.zeros((16, 16, 3)))
+    out = create_method(name).denoise(bufs)
+    assert out.shape == (16, 16, 3) and out.dtype == np.float32
+    assert np.isfinite(out).all() and np.abs(out).max() == 0.0
+
+
+@pytest.mark.parametrize("name", ["nlm", "sure"])
+def test_synthetic_scene_improves(name, tiny_buffers):
+    bufs, ref = tiny_buffers
+    out = create_method(name).denoise(bufs)
+    # observed: NLM 2.3x, SURE 9x lower MSE than the 8-spp input
+    assert _mse(out, ref.mean) * 1.5 < _mse(bufs.color, ref.mean)
