@@ -1,0 +1,61 @@
+"""Parameters of the LBF cross-bilateral filter (shared by the torch and the numba implementation)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Final
+
+from lbf import channels as ch
+
+#: Filter variants: "bilateral" (per-pixel colour distance times the constant λ) and "nlm"
+#: (NL-means patch distance on colour times a 7th learned parameter).
+VARIANTS: Final[tuple[str, ...]] = ("bilateral", "nlm")
+
+#: A neighbour whose exponent is >= this gets weight 0 in both implementations. The centre pixel
+#: always has exponent 0 (weight 1), so skipping changes an output by at most
+#: (2r+1)² · exp(-30) ≈ 2.8e-10 (r=27) of the largest colour difference in the window: exact in float32.
+EXPONENT_CUTOFF: Final[float] = 30.0
+
+#: Added to the colour variance sum in the colour distance (avoids 0/0 on noise-free pixels).
+COLOR_VAR_EPS: Final[float] = 1e-10
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """The LBF filter: window radius, variant and the fixed constants of lbf.md."""
+
+    radius: int = field(default=27, metadata={"help": "window radius r: (2r+1)^2 neighbours (LBF: 27 = 55x55)"})
+    variant: str = field(default="bilateral", metadata={
+        "help": "colour term: 'bilateral' (per-pixel distance x lambda) or 'nlm' (NL-means patch distance x "
+                "a 7th learned theta)", "choices": VARIANTS})
+    color_coefficient: float = field(default=1.0 / 98.0, metadata={
+        "help": "lambda of the bilateral colour term, 1/(2*7^2) in LBF (unused by 'nlm')"})
+    nlm_patch_radius: int = field(default=3, metadata={"help": "patch radius of the 'nlm' colour distance (3 = 7x7)"})
+    feature_var_floor: float = field(default=1e-4, metadata={
+        "help": "feature distances divide by max(floor, centre pixel's prefiltered variance)"})
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.radius, int) or self.radius < 0:
+            raise ValueError(f"radius must be an integer >= 0, got {self.radius!r}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
+        if not isinstance(self.nlm_patch_radius, int) or self.nlm_patch_radius < 0:
+            raise ValueError(f"nlm_patch_radius must be an integer >= 0, got {self.nlm_patch_radius!r}")
+        if not self.feature_var_floor > 0:
+            raise ValueError(f"feature_var_floor must be > 0, got {self.feature_var_floor!r}")
+        if not self.color_coefficient >= 0:
+            raise ValueError(f"color_coefficient must be >= 0, got {self.color_coefficient!r}")
+
+    @property
+    def num_theta(self) -> int:
+        """Number of per-pixel parameters: 6 (channels.THETA_NAMES), 7 with the 'nlm' colour parameter."""
+        return len(ch.THETA_NAMES) + (1 if self.variant == "nlm" else 0)
+
+    @property
+    def theta_names(self) -> tuple[str, ...]:
+        """Names of the parameters in theta order."""
+        return ch.THETA_NAMES + ((ch.THETA_NLM_COLOR,) if self.variant == "nlm" else ())
+
+    @property
+    def window(self) -> int:
+        """Window side 2r+1."""
+        return 2 * self.radius + 1

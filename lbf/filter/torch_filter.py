@@ -1,0 +1,237 @@
+"""The LBF filter in torch: evaluated at chosen pixels, differentiable in the per-pixel parameters θ.
+
+For a centre pixel i with parameters θ_i (channels.THETA_NAMES order, plus THETA_NLM_COLOR for the
+"nlm" variant) the output is ĉ_i = Σ_j w_ij c̄_j / Σ_j w_ij over the (2r+1)² window (neighbours
+outside the image skipped), w_ij = exp(−e_ij),
+
+    e_ij = θ0·‖p_i−p_j‖² + Σ_k θk·D_k(i,j) + colour term,
+    D_k(i,j) = Σ_q∈k (f_iq − f_jq)² / max(floor, σ²_iq)            (centre variance only)
+    colour term = λ·Σ_c (c_ic − c_jc)² / (1e-10 + σ²_ic + σ²_jc)     ("bilateral")
+                = θ_nlm · d²_nlm(i,j)                                  ("nlm", see nlm_color_distance)
+
+and w_ij = 0 when e_ij >= config.EXPONENT_CUTOFF (same rule as lbf.filter.fast).
+
+Memory is bounded by chunking over window offsets: no tensor larger than ~CHUNK_ELEMENTS elements
+is built, whatever N and r. The backward pass is written out (custom autograd Function) and recomputes
+the weights chunk by chunk instead of storing them:
+    ∂ĉ_i/∂θk = −Σ_j (w_ij/W_i)·D_k(i,j)·(c̄_j − ĉ_i),  W_i = Σ_j w_ij.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lbf import channels as ch
+from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
+from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
+
+#: Upper bound on the elements of one chunk's largest temporary (neighbours × 13 feature channels).
+CHUNK_ELEMENTS = 1 << 23
+
+
+@dataclass(frozen=True)
+class ImageTensors:
+    """One image's filter inputs as flat (H·W, C) tensors (row-major pixel index y·W + x)."""
+
+    color: torch.Tensor        # (H*W, 3) noisy colour c̄
+    color_var: torch.Tensor    # (H*W, 3) its variance
+    features: torch.Tensor     # (H*W, 13) prefiltered features, SECONDARY_GROUPS order
+    feature_var: torch.Tensor  # (H*W, 13) their variances
+    height: int
+    width: int
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.color.dtype
+
+
+def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32) -> ImageTensors:
+    """Wrap ``inputs`` (float32 HWC arrays) as flat tensors of ``dtype`` for filter_pixels."""
+    h, w = inputs.height, inputs.width
+
+    def flat(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a.reshape(h * w, a.shape[-1]))).to(dtype)
+
+    return ImageTensors(flat(inputs.color), flat(inputs.color_var), flat(inputs.features),
+                        flat(inputs.feature_var), h, w)
+
+
+def _group_matrix(dtype: torch.dtype) -> torch.Tensor:
+    """(13, 5) 0/1 matrix summing feature channels into their SECONDARY_GROUPS."""
+    g = torch.zeros(FEATURE_CHANNELS, len(ch.SECONDARY_GROUPS), dtype=dtype)
+    for k, sl in enumerate(group_slices().values()):
+        g[sl, k] = 1
+    return g
+
+
+def window_offsets(radius: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(dy, dx) LongTensors of the (2r+1)² window offsets, row-major (dy outer)."""
+    r = torch.arange(-radius, radius + 1)
+    dy, dx = torch.meshgrid(r, r, indexing="ij")
+    return dy.reshape(-1), dx.reshape(-1)
+
+
+def _chunks(total: int, per_item: int, n: int) -> list[tuple[int, int]]:
+    step = max(1, CHUNK_ELEMENTS // max(1, per_item * n))
+    return [(k, min(total, k + step)) for k in range(0, total, step)]
+
+
+@torch.no_grad()
+def nlm_color_distance(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, config: FilterConfig) -> torch.Tensor:
+    """NL-means colour distance d²(i, j) of every pixel i=(ys, xs) to every window neighbour j.
+
+    d² = max(0, mean over channels c and patch offsets s of
+             [(u_{i+s} − u_{j+s})² − (V_{i+s} + min(V_{i+s}, V_{j+s}))] / (1e-10 + V_{i+s} + V_{j+s})),
+    u the colour, V its variance (Rousselle et al. 2012), patch (2·nlm_patch_radius+1)²; patch
+    pixels outside the image are clamped to the border. Returns (N, (2r+1)²) in window_offsets order,
+    values for neighbours outside the image are meaningless (the filter skips them). Independent of θ,
+    so a training loop that reuses a pixel set can compute it once and pass it to filter_pixels.
+    """
+    h, w = img.height, img.width
+    pr = config.nlm_patch_radius
+    sy, sx = window_offsets(pr)
+    dy, dx = window_offsets(config.radius)
+    ys, xs = ys.long(), xs.long()
+    n, p = ys.shape[0], sy.shape[0]
+    py = (ys[:, None] + sy[None, :])                        # (N, P) patch rows of i (unclamped)
+    px = (xs[:, None] + sx[None, :])
+    ci_idx = py.clamp(0, h - 1) * w + px.clamp(0, w - 1)
+    ui = img.color[ci_idx]                                  # (N, P, 3)
+    vi = img.color_var[ci_idx]
+    out = torch.empty(n, dy.shape[0], dtype=img.dtype)
+    for k0, k1 in _chunks(dy.shape[0], p * 3, n):
+        qy = (py[:, None, :] + dy[None, k0:k1, None]).clamp(0, h - 1)   # (N, M, P)
+        qx = (px[:, None, :] + dx[None, k0:k1, None]).clamp(0, w - 1)
+        idx = qy * w + qx
+        uj = img.color[idx]                                 # (N, M, P, 3)
+        vj = img.color_var[idx]
+        vsum = vi[:, None] + vj
+        term = ((ui[:, None] - uj) ** 2 - (vi[:, None] + torch.minimum(vi[:, None], vj))) / (COLOR_VAR_EPS + vsum)
+        out[:, k0:k1] = term.mean(dim=(2, 3)).clamp_min(0)
+    return out
+
+
+def _centre(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, config: FilterConfig) -> dict:
+    i = ys * img.width + xs
+    return {
+        "idx": i,
+        "f": img.features[i],
+        "a": 1.0 / img.feature_var[i].clamp_min(config.feature_var_floor),
+        "c": img.color[i],
+        "v": img.color_var[i],
+    }
+
+
+def _chunk_terms(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, cen: dict, dy: torch.Tensor,
+                 dx: torch.Tensor, nlm: torch.Tensor | None, config: FilterConfig, gmat: torch.Tensor):
+    """For offsets (dy, dx) of one chunk: D (N, M, K) multiplying θ, const (N, M) colour term not
+    multiplied by θ, valid (N, M) neighbour-inside mask and the neighbour colours (N, M, 3)."""
+    h, w = img.height, img.width
+    jy = ys[:, None] + dy[None, :]
+    jx = xs[:, None] + dx[None, :]
+    valid = (jy >= 0) & (jy < h) & (jx >= 0) & (jx < w)
+    j = (jy.clamp(0, h - 1) * w + jx.clamp(0, w - 1))
+    fj = img.features[j]                                          # (N, M, 13)
+    dfeat = ((cen["f"][:, None, :] - fj) ** 2 * cen["a"][:, None, :]) @ gmat  # (N, M, 5)
+    s2 = (dy * dy + dx * dx).to(img.dtype)[None, :, None].expand(ys.shape[0], -1, 1)
+    cols = [s2, dfeat]
+    cj = img.color[j]
+    if config.variant == "nlm":
+        cols.append(nlm[..., None])
+        const = None
+    else:
+        vj = img.color_var[j]
+        const = config.color_coefficient * (
+            (cen["c"][:, None, :] - cj) ** 2 / (COLOR_VAR_EPS + cen["v"][:, None, :] + vj)).sum(-1)
+    return torch.cat(cols, dim=-1), const, valid, cj
+
+
+def _weights(d: torch.Tensor, const: torch.Tensor | None, valid: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    e = torch.einsum("nmk,nk->nm", d, theta)
+    if const is not None:
+        e = e + const
+    keep = valid & (e < EXPONENT_CUTOFF)
+    return torch.where(keep, torch.exp(-e), torch.zeros((), dtype=e.dtype))
+
+
+def _offsets(config: FilterConfig):
+    dy, dx = window_offsets(config.radius)
+    return dy, dx
+
+
+class _FilterFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, theta, img, ys, xs, config, nlm):  # type: ignore[override]
+        dy, dx = _offsets(config)
+        gmat = _group_matrix(img.dtype)
+        cen = _centre(img, ys, xs, config)
+        n = ys.shape[0]
+        num = torch.zeros(n, 3, dtype=img.dtype)
+        den = torch.zeros(n, dtype=img.dtype)
+        for k0, k1 in _chunks(dy.shape[0], FEATURE_CHANNELS, n):
+            d, const, valid, cj = _chunk_terms(img, ys, xs, cen, dy[k0:k1], dx[k0:k1],
+                                               None if nlm is None else nlm[:, k0:k1], config, gmat)
+            wgt = _weights(d, const, valid, theta)
+            num += torch.einsum("nm,nmc->nc", wgt, cj)
+            den += wgt.sum(1)
+        out = num / den[:, None]
+        ctx.save_for_backward(theta, out, den, ys, xs, *(() if nlm is None else (nlm,)))
+        ctx.img, ctx.config = img, config
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):  # type: ignore[override]
+        theta, out, den, ys, xs, *rest = ctx.saved_tensors
+        nlm = rest[0] if rest else None
+        img, config = ctx.img, ctx.config
+        dy, dx = _offsets(config)
+        gmat = _group_matrix(img.dtype)
+        cen = _centre(img, ys, xs, config)
+        grad = torch.zeros_like(theta)
+        for k0, k1 in _chunks(dy.shape[0], FEATURE_CHANNELS, ys.shape[0]):
+            d, const, valid, cj = _chunk_terms(img, ys, xs, cen, dy[k0:k1], dx[k0:k1],
+                                               None if nlm is None else nlm[:, k0:k1], config, gmat)
+            wgt = _weights(d, const, valid, theta)
+            hh = ((cj - out[:, None, :]) * grad_out[:, None, :]).sum(-1)   # (N, M)
+            grad -= torch.einsum("nm,nmk->nk", wgt * hh, d)
+        grad /= den[:, None]
+        return grad, None, None, None, None, None
+
+
+def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: torch.Tensor,
+                  config: FilterConfig, *, color_dist: torch.Tensor | None = None) -> torch.Tensor:
+    """Filtered colour (N, 3) at pixels (ys[n], xs[n]) with per-pixel parameters theta (N, K).
+
+    ``ys``, ``xs``: LongTensor(N) pixel coordinates inside the image; ``theta`` of img's dtype, K =
+    config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR). Differentiable in theta only.
+    ``color_dist``: optional precomputed nlm_color_distance(img, ys, xs, config) for the "nlm" variant.
+    """
+    ys, xs = ys.long().reshape(-1), xs.long().reshape(-1)
+    n = ys.shape[0]
+    if theta.shape != (n, config.num_theta):
+        raise ValueError(f"theta has shape {tuple(theta.shape)}, expected ({n}, {config.num_theta}) "
+                         f"for the {config.variant!r} variant")
+    if theta.dtype != img.dtype:
+        raise ValueError(f"theta dtype {theta.dtype} differs from the image tensors' {img.dtype}")
+    if n and (int(ys.min()) < 0 or int(ys.max()) >= img.height or int(xs.min()) < 0 or int(xs.max()) >= img.width):
+        raise ValueError(f"pixel coordinates outside the {img.height}x{img.width} image")
+    nlm = None
+    if config.variant == "nlm":
+        nlm = color_dist if color_dist is not None else nlm_color_distance(img, ys, xs, config)
+        if nlm.shape != (n, config.window ** 2):
+            raise ValueError(f"color_dist has shape {tuple(nlm.shape)}, expected ({n}, {config.window ** 2})")
+        nlm = nlm.to(img.dtype)
+    return _FilterFunction.apply(theta, img, ys, xs, config, nlm)
+
+
+def filter_image(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
+                 dtype: torch.dtype = torch.float64) -> np.ndarray:
+    """Whole-image reference evaluation (for tests / small images): (H, W, 3) float32 from theta (H, W, K)."""
+    img = image_tensors(inputs, dtype)
+    ys, xs = torch.meshgrid(torch.arange(img.height), torch.arange(img.width), indexing="ij")
+    th = torch.from_numpy(np.ascontiguousarray(theta.reshape(-1, theta.shape[-1]))).to(dtype)
+    with torch.no_grad():
+        out = filter_pixels(img, ys.reshape(-1), xs.reshape(-1), th, config)
+    return out.reshape(img.height, img.width, 3).to(torch.float32).numpy()

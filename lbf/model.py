@@ -1,0 +1,103 @@
+"""LBFNet: the per-pixel MLP mapping 36 secondary features to the filter parameters θ."""
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from lbf import channels as ch
+
+#: Caps of the released LBF code: sigmoid input clamped to [-10, 80], softplus input to <= 10.
+SIGMOID_CLAMP = (-10.0, 80.0)
+SOFTPLUS_CAP = 10.0
+#: Added to the feature standard deviation when standardising, z = (v − μ)/(σ + STD_EPS).
+STD_EPS = 1e-6
+
+#: Initial output (θ at the training-mean input) per theta name: the typical learned values of lbf.md,
+#: so an untrained net already filters sensibly; world ≈ 0 there, kept slightly positive.
+INITIAL_THETA = {"spatial": 0.005, ch.WORLD: 0.001, ch.NORMAL: 0.01, ch.TEXTURE1: 0.09,
+                 ch.TEXTURE2: 0.8, ch.VISIBILITY: 1.3, ch.THETA_NLM_COLOR: 0.5}
+
+
+def _inverse_softplus(y: float) -> float:
+    return y + math.log(-math.expm1(-y))
+
+
+def _as_buffer(values: Any, n: int, default: float, name: str) -> torch.Tensor:
+    if values is None:
+        return torch.full((n,), default, dtype=torch.float32)
+    t = torch.as_tensor(np.asarray(values, dtype=np.float32)).reshape(-1)
+    if t.shape[0] != n:
+        raise ValueError(f"{name} has {t.shape[0]} values, expected {n}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} holds NaN/Inf")
+    return t.clone()
+
+
+class LBFNet(nn.Module):
+    """MLP 36 → hidden (sigmoid) → K (softplus), input standardisation inside.
+
+    forward(raw_secondary (N, n_inputs) float) -> theta (N, n_outputs), every value > 0, order
+    channels.THETA_NAMES (+ THETA_NLM_COLOR for n_outputs = 7). ``feature_mean``/``feature_std``
+    (n_inputs,) are stored as buffers (saved with the state dict); defaults 0 and 1.
+    """
+
+    def __init__(self, n_inputs: int = 36, hidden: Sequence[int] = (10,), n_outputs: int = 6,
+                 feature_mean: Any = None, feature_std: Any = None) -> None:
+        super().__init__()
+        hidden = tuple(int(h) for h in hidden)
+        if n_inputs < 1 or n_outputs < 1 or any(h < 1 for h in hidden):
+            raise ValueError(f"layer sizes must be >= 1: n_inputs={n_inputs}, hidden={hidden}, n_outputs={n_outputs}")
+        self.init_kwargs: dict[str, Any] = {"n_inputs": int(n_inputs), "hidden": list(hidden),
+                                            "n_outputs": int(n_outputs)}
+        self.register_buffer("feature_mean", _as_buffer(feature_mean, n_inputs, 0.0, "feature_mean"))
+        std = _as_buffer(feature_std, n_inputs, 1.0, "feature_std")
+        if (std < 0).any():
+            raise ValueError("feature_std has negative values")
+        self.register_buffer("feature_std", std)
+        sizes = (int(n_inputs),) + hidden
+        self.hidden_layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.output = nn.Linear(sizes[-1], int(n_outputs))
+        self._init_output()
+
+    def _init_output(self) -> None:
+        names = ch.THETA_NAMES + (ch.THETA_NLM_COLOR,)
+        with torch.no_grad():
+            # Small output weights: θ starts near INITIAL_THETA and the hidden layer steers it from there.
+            self.output.weight.mul_(0.1)
+            for k in range(self.output.out_features):
+                target = INITIAL_THETA[names[k]] if k < len(names) else 0.1
+                self.output.bias[k] = _inverse_softplus(target)
+
+    def standardise(self, raw: torch.Tensor) -> torch.Tensor:
+        """z = (v − μ)/(σ + 1e-6), (N, n_inputs)."""
+        return (raw - self.feature_mean) / (self.feature_std + STD_EPS)
+
+    def forward(self, raw_secondary: torch.Tensor) -> torch.Tensor:
+        x = self.standardise(raw_secondary.to(self.feature_mean.dtype))
+        for layer in self.hidden_layers:
+            x = torch.sigmoid(layer(x).clamp(*SIGMOID_CLAMP))
+        return nn.functional.softplus(self.output(x).clamp(max=SOFTPLUS_CAP))
+
+    def set_standardisation(self, mean: Any, std: Any) -> None:
+        """Replace the stored standardisation (e.g. with training-set statistics)."""
+        n = self.init_kwargs["n_inputs"]
+        self.feature_mean.copy_(_as_buffer(mean, n, 0.0, "feature_mean"))
+        self.feature_std.copy_(_as_buffer(std, n, 1.0, "feature_std"))
+
+    def to_checkpoint(self) -> dict[str, Any]:
+        """{'class', 'init_kwargs', 'state_dict'}: everything from_checkpoint needs (torch.save-able)."""
+        return {"class": "LBFNet", "init_kwargs": dict(self.init_kwargs),
+                "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()}}
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: dict[str, Any]) -> "LBFNet":
+        """Rebuild a net from to_checkpoint()'s dict (weights and standardisation included)."""
+        if checkpoint.get("class") != "LBFNet" or "init_kwargs" not in checkpoint or "state_dict" not in checkpoint:
+            raise ValueError("not an LBFNet checkpoint (needs class='LBFNet', init_kwargs, state_dict)")
+        net = cls(**checkpoint["init_kwargs"])
+        net.load_state_dict(checkpoint["state_dict"])
+        return net

@@ -1,0 +1,212 @@
+"""The LBF filter: hand-computed outputs, torch vs numba agreement, gradients, invariants."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from lbf.filter.config import FilterConfig
+from lbf.filter_inputs import FilterInputs
+
+torch = pytest.importorskip("torch")
+
+from lbf.filter import torch_filter as tf  # noqa: E402
+
+
+def random_inputs(rng: np.random.Generator, h: int, w: int, noise: float = 0.3) -> FilterInputs:
+    """Random but plausible inputs: smooth-ish colour with noise, a feature edge, positive variances."""
+    f32 = np.float32
+    base = rng.random((h, w, 3)).astype(f32)
+    color = (base + noise * rng.standard_normal((h, w, 3))).clip(0).astype(f32)
+    color_var = (0.01 + 0.05 * rng.random((h, w, 3))).astype(f32)
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    smooth = np.stack([np.sin(3 * yy + k) * np.cos(2 * xx - k) for k in range(13)], -1)
+    features = (smooth + 0.02 * rng.standard_normal((h, w, 13))).astype(f32)
+    features[:, : w // 2, 12] = 0.0  # a visibility edge
+    feature_var = (0.0005 + 0.002 * rng.random((h, w, 13))).astype(f32)
+    feature_var[rng.random((h, w, 13)) < 0.1] = 0.0  # some below the 1e-4 floor
+    secondary = rng.random((h, w, 36)).astype(f32)
+    return FilterInputs(color, color_var, features, feature_var, secondary, 8)
+
+
+def constant_features(h: int, w: int, color: np.ndarray) -> FilterInputs:
+    f32 = np.float32
+    return FilterInputs(color.astype(f32), np.full((h, w, 3), 0.5, f32), np.zeros((h, w, 13), f32),
+                        np.full((h, w, 13), 0.5, f32), np.zeros((h, w, 36), f32), 8)
+
+
+def torch_at(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig, dtype=torch.float64) -> np.ndarray:
+    return tf.filter_image(inputs, theta, config, dtype=dtype)
+
+
+# ---------------------------------------------------------------- hand-computed
+
+def test_hand_computed_3x3_spatial_features_colour():
+    """3×3 image, r=1, centre and corner pixels; every weight written out by hand."""
+    color = np.arange(27, dtype=np.float32).reshape(3, 3, 3) / 10.0
+    inp = constant_features(3, 3, color)
+    # pixel (1, 2) differs in world.X by 1: with σ² = 0.5 at the centre the distance is 1/0.5 = 2
+    feats = inp.features.copy()
+    feats[1, 2, 0] = 1.0
+    inp = replace(inp, features=feats)
+    theta = np.zeros((3, 3, 6), np.float32)
+    theta[..., 0] = 1.0   # spatial: edge neighbours e=1, corners e=2
+    theta[..., 1] = 0.5   # world: pixel (1,2) gets + 0.5 * 2 = 1
+    cfg = FilterConfig(radius=1, color_coefficient=0.0)
+    out = torch_at(inp, theta, cfg)
+    e1, e2 = math.exp(-1), math.exp(-2)
+    # centre (1,1): edges (0,1),(1,0),(2,1) weight e^-1, (1,2) weight e^-2, corners e^-2
+    w = {(1, 1): 1.0, (0, 1): e1, (1, 0): e1, (2, 1): e1, (1, 2): e2,
+         (0, 0): e2, (0, 2): e2, (2, 0): e2, (2, 2): e2}
+    expect = sum(wt * color[p] for p, wt in w.items()) / sum(w.values())
+    np.testing.assert_allclose(out[1, 1], expect, rtol=1e-6)
+    # corner (0,0): only (0,0), (0,1), (1,0), (1,1) exist
+    expect00 = (color[0, 0] + e1 * color[0, 1] + e1 * color[1, 0] + e2 * color[1, 1]) / (1 + 2 * e1 + e2)
+    np.testing.assert_allclose(out[0, 0], expect00, rtol=1e-6)
+    # pixel (1,2) as centre: its own σ² is 0.5 too, so every neighbour differs by 1/0.5 = 2 → +1
+    w12 = {(1, 2): 1.0, (0, 2): math.exp(-1 - 1), (2, 2): math.exp(-1 - 1), (1, 1): math.exp(-1 - 1),
+           (0, 1): math.exp(-2 - 1), (2, 1): math.exp(-2 - 1)}
+    expect12 = sum(wt * color[p] for p, wt in w12.items()) / sum(w12.values())
+    np.testing.assert_allclose(out[1, 2], expect12, rtol=1e-6)
+
+
+def test_hand_computed_colour_term_and_variance_floor():
+    """Colour distance Σ(Δc)²/(1e-10+σ²_i+σ²_j) times λ; feature variance floored at 1e-4."""
+    color = np.zeros((3, 3, 3), np.float32)
+    color[0, 1] = [1.0, 0.0, 0.0]      # Δ² = 1 in R; σ² 0.5 + 0.5 → distance 1
+    inp = constant_features(3, 3, color)
+    fv = inp.feature_var.copy()
+    fv[1, 1, 3] = 0.0                  # centre normal.X variance 0 → floored to 1e-4
+    feats = inp.features.copy()
+    feats[1, 0, 3] = 0.01              # Δ² = 1e-4 → distance 1e-4 / 1e-4 = 1
+    inp = replace(inp, features=feats, feature_var=fv)
+    theta = np.zeros((3, 3, 6), np.float32)
+    theta[..., 2] = 3.0                # normal: pixel (1,0) gets exponent 3
+    cfg = FilterConfig(radius=1, color_coefficient=2.0)   # pixel (0,1) gets exponent 2
+    out = torch_at(inp, theta, cfg)
+    wsum = 7 + math.exp(-2) + math.exp(-3)
+    np.testing.assert_allclose(out[1, 1], [math.exp(-2) / wsum, 0, 0], rtol=1e-6, atol=1e-12)
+
+
+# ---------------------------------------------------------------- invariants
+
+@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+def test_constant_image_stays_constant(rng, variant):
+    inp = random_inputs(rng, 9, 11)
+    inp = replace(inp, color=np.full_like(inp.color, 0.7))
+    cfg = FilterConfig(radius=3, variant=variant, nlm_patch_radius=1)
+    theta = rng.random((9, 11, cfg.num_theta)).astype(np.float32)
+    out = torch_at(inp, theta, cfg)
+    np.testing.assert_allclose(out, 0.7, rtol=1e-6)
+
+
+def test_zero_theta_zero_lambda_is_box_mean(rng):
+    inp = random_inputs(rng, 8, 10)
+    cfg = FilterConfig(radius=2, color_coefficient=0.0)
+    out = torch_at(inp, np.zeros((8, 10, 6), np.float32), cfg)
+    c = inp.color.astype(np.float64)
+    expect = np.zeros_like(c)
+    for y in range(8):
+        for x in range(10):
+            expect[y, x] = c[max(0, y - 2):y + 3, max(0, x - 2):x + 3].reshape(-1, 3).mean(0)
+    np.testing.assert_allclose(out, expect, rtol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+def test_output_depends_only_on_own_theta(rng, variant):
+    inp = random_inputs(rng, 7, 7)
+    cfg = FilterConfig(radius=2, variant=variant, nlm_patch_radius=1)
+    img = tf.image_tensors(inp, torch.float64)
+    theta = 0.3 * torch.rand(49, cfg.num_theta, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    ys, xs = torch.arange(49) // 7, torch.arange(49) % 7
+    base = tf.filter_pixels(img, ys, xs, theta, cfg)
+    changed = theta.clone()
+    changed[24] *= 5.0                 # pixel (3, 3)
+    out = tf.filter_pixels(img, ys, xs, changed, cfg)
+    diff = (out - base).abs().sum(1)
+    assert diff[24] > 1e-6
+    assert torch.all(diff[torch.arange(49) != 24] == 0)
+    # a subset of pixels gives the same outputs as the full evaluation
+    sub = torch.tensor([0, 24, 48, 5])
+    np.testing.assert_allclose(tf.filter_pixels(img, ys[sub], xs[sub], theta[sub], cfg).numpy(),
+                               base[sub].numpy(), rtol=1e-12)
+
+
+def test_nlm_distance_hand_computed():
+    """Patch radius 0: d² = max(0, mean_c [(Δu)² − (V_i + min(V_i,V_j))]/(V_i+V_j))."""
+    color = np.zeros((1, 2, 3), np.float32)
+    color[0, 1] = [2.0, 0.0, 1.0]
+    inp = constant_features(1, 2, color)
+    cv = np.full((1, 2, 3), 0.5, np.float32)
+    cv[0, 1] = [1.5, 0.5, 0.5]
+    inp = replace(inp, color_var=cv)
+    cfg = FilterConfig(radius=1, variant="nlm", nlm_patch_radius=0)
+    img = tf.image_tensors(inp, torch.float64)
+    d = tf.nlm_color_distance(img, torch.tensor([0]), torch.tensor([0]), cfg)[0]
+    # offset (0, +1) is index 5 in the 3×3 row-major window
+    r = (4 - (0.5 + 0.5)) / 2.0
+    g = (0 - 1.0) / 1.0
+    b = (1 - 1.0) / 1.0
+    assert d[5].item() == pytest.approx(max(0.0, (r + g + b) / 3), rel=1e-9)
+    assert d[4].item() == 0.0          # self distance: mean of −1 clamped at 0
+
+
+# ---------------------------------------------------------------- gradients
+
+@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+def test_gradcheck(rng, variant):
+    inp = random_inputs(rng, 6, 7)
+    cfg = FilterConfig(radius=2, variant=variant, nlm_patch_radius=1, color_coefficient=0.05)
+    img = tf.image_tensors(inp, torch.float64)
+    ys = torch.tensor([0, 2, 3, 5, 1])
+    xs = torch.tensor([0, 3, 6, 2, 4])
+    theta = (0.05 + torch.rand(5, cfg.num_theta, dtype=torch.float64,
+                               generator=torch.Generator().manual_seed(1))).requires_grad_()
+    assert torch.autograd.gradcheck(lambda t: tf.filter_pixels(img, ys, xs, t, cfg), (theta,), eps=1e-6, atol=1e-7)
+
+
+def test_gradient_matches_autograd_of_direct_formula(rng):
+    """Custom backward equals autograd through a plain dense implementation (float64, r=2)."""
+    inp = random_inputs(rng, 5, 5)
+    cfg = FilterConfig(radius=2)
+    img = tf.image_tensors(inp, torch.float64)
+    theta = (0.1 + torch.rand(25, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(2)))
+    ys, xs = torch.arange(25) // 5, torch.arange(25) % 5
+    t1 = theta.clone().requires_grad_()
+    loss1 = (tf.filter_pixels(img, ys, xs, t1, cfg) ** 2).sum()
+    loss1.backward()
+    # dense: every pixel pair of the 5×5 image is within r=2 in both axes
+    t2 = theta.clone().requires_grad_()
+    c, v = img.color, img.color_var
+    f, a = img.features, 1.0 / img.feature_var.clamp_min(1e-4)
+    pos = torch.stack([ys, xs], 1).double()
+    s2 = ((pos[:, None] - pos[None]) ** 2).sum(-1)
+    groups = [slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 13)]
+    e = t2[:, :1] * s2
+    for k, g in enumerate(groups):
+        e = e + t2[:, k + 1:k + 2] * ((f[:, None, g] - f[None, :, g]) ** 2 * a[:, None, g]).sum(-1)
+    e = e + cfg.color_coefficient * ((c[:, None] - c[None]) ** 2 / (1e-10 + v[:, None] + v[None])).sum(-1)
+    w = torch.exp(-e)
+    out2 = (w @ c) / w.sum(1, keepdim=True)
+    (out2 ** 2).sum().backward()
+    np.testing.assert_allclose(t1.grad.numpy(), t2.grad.numpy(), rtol=1e-9, atol=1e-12)
+
+
+def test_bad_theta_shape_raises(rng):
+    inp = random_inputs(rng, 4, 4)
+    img = tf.image_tensors(inp, torch.float32)
+    with pytest.raises(ValueError, match="theta has shape"):
+        tf.filter_pixels(img, torch.tensor([0]), torch.tensor([0]), torch.zeros(1, 7), FilterConfig())
+    with pytest.raises(ValueError, match="outside"):
+        tf.filter_pixels(img, torch.tensor([4]), torch.tensor([0]), torch.zeros(1, 6), FilterConfig())
+
+
+def test_config_validation():
+    assert FilterConfig().num_theta == 6
+    assert FilterConfig(variant="nlm").num_theta == 7
+    with pytest.raises(ValueError):
+        FilterConfig(variant="box")
+    with pytest.raises(ValueError):
+        FilterConfig(radius=-1)

@@ -1,0 +1,76 @@
+"""LBFNet: shapes, standardisation, caps, checkpoint round trip."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from lbf.model import INITIAL_THETA, LBFNet  # noqa: E402
+
+
+def test_shapes_and_positive_outputs():
+    torch.manual_seed(0)
+    net = LBFNet()
+    out = net(torch.randn(17, 36) * 100)
+    assert out.shape == (17, 6)
+    assert torch.all(out > 0)
+    net7 = LBFNet(hidden=(8, 5), n_outputs=7)
+    assert net7(torch.randn(3, 36)).shape == (3, 7)
+
+
+def test_initial_output_near_typical_theta():
+    torch.manual_seed(0)
+    net = LBFNet()
+    theta = net(torch.zeros(4, 36))
+    expect = torch.tensor([INITIAL_THETA[k] for k in ("spatial", "world", "normal", "texture1", "texture2",
+                                                      "visibility")])
+    # output weights are scaled by 0.1 so the hidden layer moves θ by at most ~30% at init
+    assert torch.all((theta / expect - 1).abs() < 0.5)
+
+
+def test_standardisation_by_hand():
+    """With a single linear path the standardised input can be read back exactly."""
+    mean = np.arange(36, dtype=np.float32)
+    std = np.full(36, 2.0, np.float32)
+    net = LBFNet(feature_mean=mean, feature_std=std)
+    x = torch.from_numpy(mean + 4.0).reshape(1, 36)
+    z = net.standardise(x)
+    np.testing.assert_allclose(z.numpy(), 4.0 / (2.0 + 1e-6), rtol=1e-6)
+
+
+def test_caps():
+    net = LBFNet(n_inputs=1, hidden=(1,), n_outputs=1)
+    with torch.no_grad():
+        net.hidden_layers[0].weight.fill_(1.0)
+        net.hidden_layers[0].bias.fill_(0.0)
+        net.output.weight.fill_(100.0)
+        net.output.bias.fill_(0.0)
+    # hidden sigmoid(≈1)·100 = 100 > 10: softplus input capped at 10
+    out = net(torch.tensor([[1000.0]]))
+    assert out.item() == pytest.approx(math.log1p(math.exp(10.0)), rel=1e-6)
+    # sigmoid input clamped at -10 for a very negative input: softplus(100·sigmoid(−10))
+    out = net(torch.tensor([[-1e6]]))
+    s = 1 / (1 + math.exp(10.0))
+    assert out.item() == pytest.approx(math.log1p(math.exp(100 * s)), rel=1e-5)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(1)
+    net = LBFNet(hidden=(6, 4), n_outputs=7, feature_mean=np.ones(36), feature_std=np.full(36, 3.0))
+    path = tmp_path / "net.pt"
+    torch.save(net.to_checkpoint(), path)
+    back = LBFNet.from_checkpoint(torch.load(path))
+    x = torch.randn(5, 36)
+    assert back.init_kwargs == {"n_inputs": 36, "hidden": [6, 4], "n_outputs": 7}
+    assert torch.equal(back(x), net(x))
+    assert torch.equal(back.feature_std, net.feature_std)
+    with pytest.raises(ValueError):
+        LBFNet.from_checkpoint({"state_dict": {}})
+
+
+def test_bad_standardisation_rejected():
+    with pytest.raises(ValueError):
+        LBFNet(feature_mean=np.zeros(5))
