@@ -1,0 +1,222 @@
+"""lbf evaluate on a tiny synthetic dataset: CSV schema and values, resume, failures, equal-time, report."""
+from __future__ import annotations
+
+import csv
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lbf import methods as methods_mod
+from lbf.dataset import Manifest, SceneEntry, save_manifest
+from lbf.evaluate.cli import main as evaluate_main
+from lbf.evaluate.config import EQUAL_TIME, EvaluateConfig
+from lbf.evaluate.results import COLUMNS, RELMSE_COLUMN, read_results
+from lbf.evaluate.runner import EvaluateError, equal_time_level, output_path, run_evaluation
+from lbf.exr import read_buffers, read_reference, read_rgb, write_buffers, write_reference
+from lbf.metrics import crop_border, psnr, relmse, ssim
+from lbf.synthetic import synthetic_buffers
+
+SPPS = (4, 8)
+# Render seconds per sample recorded in the manifest: 0.01 s/spp (so spp4 took 0.04 s).
+SEC_PER_SPP = 0.01
+
+
+def make_dataset(root: Path, n_scenes: int = 2, size: int = 32, spps=SPPS) -> Manifest:
+    """A dataset of synthetic scenes: spp levels ``spps`` and a reference each, manifest with timings."""
+    entries = []
+    for i in range(n_scenes):
+        sid = f"{i:04d}_synth"
+        entry = SceneEntry(id=sid, family="synth", seed=10 + i, spp=list(spps), ref_spp=1 << 20,
+                           timings={f"spp{s}": SEC_PER_SPP * s for s in spps}, root=root)
+        for s in spps:
+            bufs, ref = synthetic_buffers(size, size, s, seed=100 * i + s)
+            write_buffers(entry.buffer_path(s), bufs)
+        write_reference(entry.reference_path, ref)
+        entries.append(entry)
+    manifest = Manifest(root, entries, config={"note": "test"}, versions={"renderer": "synthetic"})
+    save_manifest(manifest)
+    return manifest
+
+
+class Boom:
+    """A method that always raises (registered under the name 'boom' by the fixture)."""
+
+    name = "boom"
+    needs_samples = False
+
+    def denoise(self, buffers):
+        raise RuntimeError("kaboom from the test")
+
+
+class Slow:
+    """Returns the input after a known delay: gives the equal-time row a known budget."""
+
+    name = "slow"
+    needs_samples = False
+
+    def denoise(self, buffers):
+        time.sleep(0.05)
+        return buffers.color.copy()
+
+
+@pytest.fixture
+def registry(monkeypatch):
+    monkeypatch.setitem(methods_mod.METHODS, "boom", f"{__name__}:Boom")
+    monkeypatch.setitem(methods_mod.METHODS, "slow", f"{__name__}:Slow")
+    monkeypatch.setitem(methods_mod.METHODS, "missing", "lbf.no_such_module_xyz:Nope")
+    return methods_mod.METHODS
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    return make_dataset(tmp_path / "data")
+
+
+def _cfg(dataset, out, methods, **kw):
+    return EvaluateConfig(data=str(dataset.root), out=str(out), methods=tuple(methods), spp=SPPS, border=4,
+                          progress=False, **kw)
+
+
+def test_csv_schema_and_noisy_values(dataset, tmp_path, registry):
+    out = tmp_path / "report"
+    ev = run_evaluation(_cfg(dataset, out, ["noisy", "oidn", "boom", "missing"], equal_time_peer="oidn"))
+    with open(out / "results.csv", newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        lines = list(reader)
+    assert tuple(header) == COLUMNS
+    assert RELMSE_COLUMN == "relmse_eps0.01" and RELMSE_COLUMN in header
+    # 2 scenes x 2 spp x (4 methods + equal_time)
+    assert len(lines) == 2 * 2 * 5 == len(ev.rows)
+    rows = {r.key: r for r in read_results(out / "results.csv")}
+    for scene in dataset.scenes:
+        ref = read_reference(scene.reference_path).mean
+        for spp in SPPS:
+            noisy = read_buffers(scene.buffer_path(spp)).color
+            r = rows[(scene.id, spp, "noisy")]
+            assert r.status == "ok" and r.family == "synth" and r.input_spp == spp
+            a, b = crop_border(noisy, 4), crop_border(ref, 4)
+            assert a.shape == (24, 24, 3)
+            assert r.relmse == pytest.approx(relmse(a, b), rel=1e-12)
+            assert r.psnr == pytest.approx(psnr(a, b), rel=1e-12)
+            assert r.ssim == pytest.approx(ssim(a, b), rel=1e-12)
+            assert r.render_time_s == pytest.approx(SEC_PER_SPP * spp)
+            # the cached output is the input itself
+            np.testing.assert_array_equal(read_rgb(output_path(out, scene.id, spp, "noisy")), noisy)
+            o = rows[(scene.id, spp, "oidn")]
+            assert o.status == "ok", o.error
+            assert o.time_s > 0 and o.relmse < r.relmse  # OIDN removes noise from this toy scene
+            boom = rows[(scene.id, spp, "boom")]
+            assert boom.status == "failed" and "kaboom from the test" in boom.error
+            assert math.isnan(boom.relmse)
+            miss = rows[(scene.id, spp, "missing")]
+            assert miss.status == "failed" and "ModuleNotFoundError" in miss.error
+    assert (out / "config.json").exists()
+
+
+def test_resume_keeps_rows_and_times(dataset, tmp_path, registry, monkeypatch):
+    out = tmp_path / "report"
+    cfg = _cfg(dataset, out, ["noisy", "oidn"], equal_time=False)
+    first = run_evaluation(cfg)
+    assert first.ran == 8 and first.kept == 0
+    before = {r.key: r for r in first.rows}
+
+    calls = []
+    original = methods_mod.create_method
+    monkeypatch.setattr("lbf.evaluate.runner.create_method",
+                        lambda name, **kw: calls.append(name) or original(name, **kw))
+    second = run_evaluation(cfg)
+    assert second.ran == 0 and second.kept == 8 and calls == []  # nothing recomputed, no method built
+    for r in second.rows:
+        assert r.time_s == before[r.key].time_s and r.relmse == before[r.key].relmse
+
+    # A lost CSV row is recomputed from the cached output, without running the method again.
+    rows = [r for r in read_results(out / "results.csv") if r.key != (dataset.scenes[0].id, 4, "oidn")]
+    from lbf.evaluate.results import write_results
+
+    write_results(out / "results.csv", rows)
+    calls.clear()
+    third = run_evaluation(cfg)
+    assert third.ran == 1
+    again = {r.key: r for r in third.rows}[(dataset.scenes[0].id, 4, "oidn")]
+    assert again.relmse == pytest.approx(before[again.key].relmse, rel=1e-6)
+    assert again.time_s == pytest.approx(before[again.key].time_s, rel=1e-6)  # EXR header keeps float32
+    assert "cache" in again.note
+
+    # Adding a method later computes only its rows.
+    fourth = run_evaluation(_cfg(dataset, out, ["noisy", "oidn", "slow"], equal_time=False))
+    assert fourth.ran == 4 and fourth.kept == 8
+
+
+def test_changed_border_refuses_folder(dataset, tmp_path):
+    out = tmp_path / "report"
+    run_evaluation(_cfg(dataset, out, ["noisy"], equal_time=False))
+    with pytest.raises(EvaluateError, match="border"):
+        run_evaluation(EvaluateConfig(data=str(dataset.root), out=str(out), methods=("noisy",), spp=SPPS,
+                                      border=2, progress=False, equal_time=False))
+
+
+def test_equal_time_level_hand_computed(dataset):
+    scene = dataset.scenes[0]  # levels 4, 8; 0.01 s per spp
+    level, budget, note = equal_time_level(scene, 4, 0.03)
+    assert budget == pytest.approx(7.0) and level == 4
+    level, budget, _ = equal_time_level(scene, 4, 0.04)
+    assert budget == pytest.approx(8.0) and level == 8
+    level, budget, note = equal_time_level(scene, 8, 1.0)
+    assert budget == pytest.approx(108.0) and level == 8 and "exceeds" in note
+    with pytest.raises(ValueError, match="timing"):
+        equal_time_level(SceneEntry("x", "f", 0, spp=[4], timings={}), 4, 1.0)
+
+
+def test_equal_time_row(dataset, tmp_path, registry):
+    out = tmp_path / "report"
+    ev = run_evaluation(_cfg(dataset, out, ["noisy", "slow"], equal_time_peer="slow"))
+    rows = {r.key: r for r in ev.rows}
+    for scene in dataset.scenes:
+        slow4 = rows[(scene.id, 4, "slow")]
+        assert slow4.time_s >= 0.05
+        et = rows[(scene.id, 4, EQUAL_TIME)]
+        # >= 0.05 s of filtering buys >= 5 more samples at 0.01 s each: 4 + 5 >= 8 -> level 8
+        assert et.status == "ok" and et.input_spp == 8, et.note
+        assert et.relmse == pytest.approx(rows[(scene.id, 8, "noisy")].relmse, rel=1e-12)
+        assert et.render_time_s == pytest.approx(0.08)
+        et8 = rows[(scene.id, 8, EQUAL_TIME)]
+        assert et8.input_spp == 8 and "exceeds" in et8.note
+    # No peer rows: the equal-time row says why instead of inventing a number.
+    ev2 = run_evaluation(_cfg(dataset, tmp_path / "r2", ["noisy"], equal_time_peer="lbf"))
+    et = [r for r in ev2.rows if r.method == EQUAL_TIME]
+    assert et and all(r.status == "skipped" and "lbf" in r.note for r in et)
+
+
+def test_cli_writes_report_and_figures(dataset, tmp_path, registry, capsys):
+    out = tmp_path / "report"
+    rc = evaluate_main(["--data", str(dataset.root), "--out", str(out), "--methods", "noisy", "oidn", "boom",
+                        "--spp", "4", "8", "--border", "4", "--no-progress", "--equal-time-peer", "oidn"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "failed rows for: boom" in printed
+    page = (out / "report.html").read_text()
+    for fig in ("error_vs_spp.png", "quality_vs_time.png"):
+        data = (out / "figures" / fig).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "http://" not in page and "https://" not in page  # self-contained
+    assert page.count('class="viewer"') == 4  # 2 scenes x 2 spp
+    # per viewer: reference, noisy, oidn, equal_time images + 3 heat maps
+    assert page.count('class="src"') == 4 * 7
+    assert "kaboom from the test" in page and "ε = 0.01" in page
+
+
+def test_cli_bad_input_exits_2(tmp_path, capsys):
+    assert evaluate_main(["--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "manifest.json" in err and "Traceback" not in err
+    assert evaluate_main(["--data", str(tmp_path), "--out", str(tmp_path / "r"), "--methods", "nosuch"]) == 2
+    assert evaluate_main(["--data", str(tmp_path), "--out", str(tmp_path / "r"), "--spp", "3"]) == 2
+
+
+def test_unknown_scene_is_an_error(dataset, tmp_path):
+    with pytest.raises(EvaluateError, match="no scene"):
+        run_evaluation(_cfg(dataset, tmp_path / "r", ["noisy"], scenes=("nope",)))
