@@ -1,0 +1,172 @@
+"""The exported LBF network under onnxruntime: secondary features (H, W, 36) -> filter parameters (H, W, K).
+
+Never imports torch. The .onnx file written by ``lbf export`` carries its own
+description in ``metadata_props`` (keys below); a model whose feature list,
+theta names or count disagree with this code is refused with ModelError.
+
+Graph contract: input ``features`` float32 (1, 36, H, W), raw (not standardised)
+secondary features in channels.SECONDARY_FEATURE_NAMES order; output ``theta``
+float32 (1, K, H, W), K = FilterConfig.num_theta, channels.THETA_NAMES order
+(+ channels.THETA_NLM_COLOR for the nlm variant). H and W are dynamic.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lbf import channels as ch
+
+#: Format tag of the graph + metadata layout below; bump on an incompatible change.
+FORMAT = "lbf-theta-mlp/1"
+INPUT_NAME = "features"
+OUTPUT_NAME = "theta"
+
+# metadata_props keys (all values are strings; lists and dicts as JSON).
+KEY_FORMAT = "lbf.format"
+KEY_FEATURES = "lbf.feature_names"            # JSON list, network-input order
+KEY_THETA = "lbf.theta_names"                 # JSON list, network-output order
+KEY_FILTER = "lbf.filter_config"              # JSON dict of lbf.filter.config.FilterConfig
+KEY_TRAIN_DIGEST = "lbf.train_config_sha256"  # sha256 of the training config, canonical JSON
+KEY_VERSION = "lbf.version"                   # project version that exported the model
+KEY_OPSET = "lbf.opset"
+KEY_ARCH = "lbf.architecture"                 # JSON of LBFNet.init_kwargs without the statistics
+REQUIRED_KEYS = (KEY_FORMAT, KEY_FEATURES, KEY_THETA, KEY_FILTER, KEY_TRAIN_DIGEST, KEY_VERSION, KEY_OPSET)
+
+
+class ModelError(ValueError):
+    """An ONNX model is missing, unreadable or does not match this code (one-line message)."""
+
+
+def canonical_json(obj: Any) -> str:
+    """The JSON text that digests are taken of: sorted keys, no whitespace."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def expected_theta_names(variant: str) -> tuple[str, ...]:
+    """Theta names a filter variant needs, in order."""
+    return ch.THETA_NAMES + ((ch.THETA_NLM_COLOR,) if variant == "nlm" else ())
+
+
+def first_difference(got: tuple[str, ...], want: tuple[str, ...]) -> str:
+    """Human-readable description of where two name lists first differ."""
+    if len(got) != len(want):
+        head = f"{len(got)} names, this code has {len(want)}"
+    else:
+        head = f"{len(got)} names"
+    for i, (a, b) in enumerate(zip(got, want)):
+        if a != b:
+            return f"{head}; first difference at index {i}: {a!r} vs {b!r}"
+    return head
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What an exported model says about itself (validated against this code)."""
+
+    path: str
+    feature_names: tuple[str, ...]
+    theta_names: tuple[str, ...]
+    filter_config: Any  # lbf.filter.config.FilterConfig
+    train_config_sha256: str
+    version: str
+    opset: int
+    metadata: dict[str, str]
+
+
+def parse_metadata(meta: dict[str, str], where: str) -> ModelInfo:
+    """Validate an exported model's metadata_props; raise ModelError naming the problem."""
+    from lbf.config import config_from_dict
+    from lbf.filter.config import FilterConfig
+
+    missing = [k for k in REQUIRED_KEYS if k not in meta]
+    if missing:
+        raise ModelError(f"{where}: not an lbf model (metadata lacks {', '.join(missing)}); export one with `lbf export`")
+    if meta[KEY_FORMAT] != FORMAT:
+        raise ModelError(f"{where}: model format {meta[KEY_FORMAT]!r}, this code reads {FORMAT!r}")
+    try:
+        features = tuple(json.loads(meta[KEY_FEATURES]))
+        theta = tuple(json.loads(meta[KEY_THETA]))
+        fdict = json.loads(meta[KEY_FILTER])
+        opset = int(meta[KEY_OPSET])
+    except (ValueError, TypeError) as exc:
+        raise ModelError(f"{where}: malformed lbf metadata ({exc})") from None
+    if features != ch.SECONDARY_FEATURE_NAMES:
+        raise ModelError(f"{where}: model was trained on a different secondary-feature list "
+                         f"({first_difference(features, ch.SECONDARY_FEATURE_NAMES)})")
+    try:
+        config = config_from_dict(FilterConfig, fdict)
+    except (ValueError, TypeError) as exc:
+        raise ModelError(f"{where}: filter config in the model does not match this code ({exc})") from None
+    want = expected_theta_names(config.variant)
+    if len(theta) != config.num_theta or theta != want:
+        raise ModelError(f"{where}: model predicts {len(theta)} filter parameters {list(theta)}, "
+                         f"the {config.variant!r} filter needs {config.num_theta} {list(want)}")
+    return ModelInfo(where, features, theta, config, meta[KEY_TRAIN_DIGEST], meta[KEY_VERSION], opset, dict(meta))
+
+
+class ThetaModel:
+    """An exported LBF network run by onnxruntime on the CPU.
+
+    ``threads``: onnxruntime intra-op threads (None: its default, all cores).
+    """
+
+    def __init__(self, path: str | os.PathLike, threads: int | None = None) -> None:
+        path = Path(path)
+        if not path.is_file():
+            raise ModelError(f"{path}: no such model file")
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+        opts.log_severity_level = 3  # keep onnxruntime's warnings off the user's terminal
+        try:
+            self._session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own types for unreadable/invalid files
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelError(f"{path}: not a readable ONNX model ({msg})") from None
+        meta = dict(self._session.get_modelmeta().custom_metadata_map)
+        self.info = parse_metadata(meta, str(path))
+        inputs, outputs = self._session.get_inputs(), self._session.get_outputs()
+        if [i.name for i in inputs] != [INPUT_NAME] or [o.name for o in outputs] != [OUTPUT_NAME]:
+            raise ModelError(f"{path}: graph has inputs {[i.name for i in inputs]} and outputs "
+                             f"{[o.name for o in outputs]}, expected ['{INPUT_NAME}'] and ['{OUTPUT_NAME}']")
+        n_in = inputs[0].shape[1] if len(inputs[0].shape) == 4 else None
+        n_out = outputs[0].shape[1] if len(outputs[0].shape) == 4 else None
+        if n_in != len(ch.SECONDARY_FEATURE_NAMES):
+            raise ModelError(f"{path}: graph input has shape {inputs[0].shape}, expected (1, 36, H, W)")
+        if isinstance(n_out, int) and n_out != len(self.info.theta_names):
+            raise ModelError(f"{path}: graph outputs {n_out} parameters, metadata names {len(self.info.theta_names)}")
+        self.path = path
+
+    @property
+    def filter_config(self) -> Any:
+        """The lbf.filter.config.FilterConfig the network was trained with."""
+        return self.info.filter_config
+
+    @property
+    def num_theta(self) -> int:
+        return len(self.info.theta_names)
+
+    def predict(self, secondary: np.ndarray, max_pixels: int = 1 << 20) -> np.ndarray:
+        """(H, W, 36) float32 raw secondary features -> (H, W, K) float32 theta (>= 0).
+
+        Runs in row bands of at most ``max_pixels`` pixels (the MLP is per pixel,
+        so banding is exact) to bound onnxruntime's working memory.
+        """
+        if secondary.ndim != 3 or secondary.shape[2] != len(ch.SECONDARY_FEATURE_NAMES):
+            raise ValueError(f"secondary features have shape {secondary.shape}, expected (H, W, 36)")
+        h, w = secondary.shape[:2]
+        out = np.empty((h, w, self.num_theta), np.float32)
+        rows = max(1, max_pixels // max(w, 1))
+        for y0 in range(0, h, rows):
+            band = secondary[y0:y0 + rows]
+            x = np.ascontiguousarray(band.transpose(2, 0, 1)[None], dtype=np.float32)
+            (theta,) = self._session.run([OUTPUT_NAME], {INPUT_NAME: x})
+            out[y0:y0 + band.shape[0]] = theta[0].transpose(1, 2, 0)
+        return out
