@@ -194,11 +194,14 @@ def comparison(ev: Evaluation, scene_id: str, spp: int, methods: list[str], inde
         buttons.append(f'<button type="button" class="pick" data-name="{_e(name)}">{_e(key + label)}</button>')
         imgs.append(f'<img class="src" data-name="{_e(name)}" data-kind="image" alt="{_e(name)}" '
                     f'data-caption="{_e(caption)}" src="{_b64(figures.image_png(img))}">')
+    hh, ww = ref.shape[:2]
+    box = (f'<div class="zoombox" style="left:{100 * zx / ww:.3f}%;top:{100 * zy / hh:.3f}%;'
+           f'width:{100 * zw / ww:.3f}%;height:{100 * zh / hh:.3f}%"></div>')
     return (f'<section class="viewer" id="viewer-{index}" tabindex="0" data-zoom="{zx},{zy},{zw},{zh}">'
             f'<h3>{_e(scene_id)} ({_e(scene.family)}) @ {spp} spp</h3>'
             f'<div class="buttons">{"".join(buttons)}'
             f'<button type="button" class="errtoggle">e. error map</button></div>'
-            f'<div class="stage"><div class="main">{"".join(imgs)}</div>'
+            f'<div class="stage"><div class="main">{"".join(imgs)}{box}</div>'
             f'<canvas class="zoom" width="256" height="256"></canvas></div>'
             f'<p class="caption"></p>'
             f'<p class="scale">Heat map: per-pixel relMSE, log scale {vmin:.0e} (black) to {vmax:.2g} (yellow); '
@@ -219,7 +222,9 @@ td.best{background:#d9f2d9;font-weight:bold} td.na{color:#aaa}
 .buttons button.active{background:#357;color:#fff}
 .buttons button.errtoggle.on{background:#a33;color:#fff}
 .stage{display:flex;gap:12px;align-items:flex-start}
+.main{position:relative;width:384px}
 .main img{display:none;width:384px;image-rendering:pixelated}
+.zoombox{position:absolute;border:1px solid #0f0;box-sizing:border-box;pointer-events:none}
 .main img.shown{display:block}
 canvas.zoom{width:256px;height:256px;border:1px solid #999;image-rendering:pixelated}
 .failures code{color:#a00} .caption{font-weight:bold} .scale{font-size:12px;color:#555}
