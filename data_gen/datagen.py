@@ -1,0 +1,426 @@
+"""``lbf datagen``: render a randomised procedural dataset (noisy buffers at several spp + references).
+
+Scene i gets family ``families[i % len(families)]`` and a seed derived from
+``--seed`` and i, so a dataset is reproducible and its scenes do not depend on
+``--workers``. Layout: see lbf/dataset.py. Per scene, the reference is
+rendered first, then the noisy levels in ascending spp; a scene appears in the
+manifest once its reference exists and lists only the levels that exist.
+
+Resumable: every file is written atomically and the manifest is rewritten
+(atomically) after each item. A rerun validates each expected file with the
+lbf.exr readers, skips the good ones, re-renders missing or corrupt ones, and
+refuses to touch a folder made with a different configuration.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import queue as queue_mod
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from data_gen.scenes import FAMILIES, make_scene
+from lbf import __version__
+from lbf.buffers import BufferError, validate_spp
+from lbf.config import add_config_arguments, config_from_args, config_to_dict
+from lbf.dataset import SCENES_DIR, DatasetError, Manifest, SceneEntry, load_manifest, save_manifest
+
+#: Config fields that may differ between a run and its resumption (they do not change the data).
+RESUMABLE_FIELDS = ("out", "workers", "progress")
+
+REFERENCE_ITEM = "reference"
+
+
+def _h(text: str, **extra: Any) -> dict[str, Any]:
+    return {"help": text, **extra}
+
+
+@dataclass(frozen=True)
+class DatagenConfig:
+    """Everything that defines a procedural dataset; saved in the manifest as ``config``."""
+
+    out: str = field(default="data/train", metadata=_h("output dataset folder (rerun to resume)"))
+    scenes: int = field(default=32, metadata=_h("number of scenes"))
+    spp: tuple[int, ...] = field(default=(4, 8, 16, 32, 64),
+                                 metadata=_h("noisy spp levels to render per scene (even integers >= 2)"))
+    ref_spp: int = field(default=1024, metadata=_h("samples per pixel of the reference"))
+    res: tuple[int, ...] = field(default=(128, 128), metadata=_h("image width and height in pixels"))
+    seed: int = field(default=0, metadata=_h("dataset seed; scene i's seed is derived from it and i"))
+    workers: int = field(default=1, metadata=_h("parallel render processes (each uses cores/workers threads)"))
+    families: tuple[str, ...] = field(default=FAMILIES,
+                                      metadata=_h("scene families, assigned round-robin", choices=FAMILIES))
+    samples_spp: tuple[int, ...] = field(default=(8,), metadata=_h(
+        "spp levels that also record per-sample data for RPF (a subset of --spp; 0 for none)"))
+    max_depth: int = field(default=8, metadata=_h("maximum path depth"))
+    progress: bool = field(default=True, metadata=_h("show a progress bar over items"))
+
+    def validate(self) -> None:
+        """Raise ValueError with a one-line message for any bad field."""
+        if self.scenes < 1:
+            raise ValueError(f"--scenes must be >= 1, got {self.scenes}")
+        if not self.spp:
+            raise ValueError("--spp needs at least one level")
+        for s in self.spp:
+            try:
+                validate_spp(s, "--spp")
+            except BufferError as exc:
+                raise ValueError(str(exc)) from None
+        if len(set(self.spp)) != len(self.spp):
+            raise ValueError(f"--spp has repeated levels: {' '.join(map(str, self.spp))}")
+        if self.ref_spp < 2:
+            raise ValueError(f"--ref-spp must be >= 2, got {self.ref_spp}")
+        if len(self.res) != 2 or min(self.res) < 1:
+            raise ValueError(f"--res takes a width and a height >= 1, got {' '.join(map(str, self.res))}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if not self.families:
+            raise ValueError("--families needs at least one family")
+        unknown = [f for f in self.families if f not in FAMILIES]
+        if unknown:
+            raise ValueError(f"unknown families {', '.join(unknown)}; known: {', '.join(FAMILIES)}")
+        extra = [s for s in self.samples_spp if s != 0 and s not in self.spp]
+        if extra:
+            raise ValueError(f"--samples-spp {' '.join(map(str, extra))} not among --spp {' '.join(map(str, self.spp))}")
+        if self.max_depth < 1:
+            raise ValueError(f"--max-depth must be >= 1, got {self.max_depth}")
+
+    @property
+    def width(self) -> int:
+        return int(self.res[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.res[1])
+
+    @property
+    def record_spp(self) -> tuple[int, ...]:
+        return tuple(s for s in self.samples_spp if s != 0)
+
+    def content(self) -> dict[str, Any]:
+        """The fields that define the data (everything but RESUMABLE_FIELDS), JSON-able."""
+        d = config_to_dict(self)
+        return {k: v for k, v in d.items() if k not in RESUMABLE_FIELDS}
+
+
+class DatagenError(RuntimeError):
+    """A dataset folder cannot be (re)generated: config mismatch, foreign folder, render failure."""
+
+
+# ----------------------------------------------------------------- seeds and plan
+
+def _derive(*keys: int) -> int:
+    """A 31-bit seed from integer keys (SeedSequence: well mixed, platform independent)."""
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def scene_seed(dataset_seed: int, index: int) -> int:
+    return _derive(dataset_seed, index)
+
+
+def item_seed(seed: int, item: str | int) -> int:
+    """Render seed of one item: the reference and each spp level draw independent samples."""
+    return _derive(seed, 1, 0 if item == REFERENCE_ITEM else int(item))
+
+
+def scene_plan(cfg: DatagenConfig, index: int) -> tuple[str, str, int]:
+    """(scene id, family, scene seed) of scene ``index``."""
+    family = cfg.families[index % len(cfg.families)]
+    return f"{index:04d}_{family}", family, scene_seed(cfg.seed, index)
+
+
+def item_key(item: str | int) -> str:
+    """Manifest timing key of an item: 'reference' or 'spp8'."""
+    return REFERENCE_ITEM if item == REFERENCE_ITEM else f"spp{int(item)}"
+
+
+# ----------------------------------------------------------------- validation of existing files
+
+def item_is_valid(cfg: DatagenConfig, folder: Path, item: str | int) -> bool:
+    """True if the item's file(s) exist, read back through lbf.exr, and match the config."""
+    from lbf import exr
+    from lbf.dataset import REFERENCE_NAME, buffer_filename
+
+    try:
+        if item == REFERENCE_ITEM:
+            ref = exr.read_reference(folder / REFERENCE_NAME)
+            return ref.spp == cfg.ref_spp and ref.mean.shape[:2] == (cfg.height, cfg.width)
+        spp = int(item)
+        buf = exr.read_buffers(folder / buffer_filename(spp), load_samples=spp in cfg.record_spp)
+        return buf.spp == spp and (buf.height, buf.width) == (cfg.height, cfg.width)
+    except (BufferError, OSError, ValueError):
+        return False
+
+
+# ----------------------------------------------------------------- rendering one scene (worker side)
+
+def _versions() -> dict[str, Any]:
+    from data_gen.mitsuba_setup import init_mitsuba
+
+    variant = init_mitsuba()
+    import drjit as dr
+    import mitsuba as mi
+
+    return {"mitsuba": mi.__version__, "drjit": dr.__version__, "variant": variant, "lbf": __version__,
+            "renderer": "data_gen.renderer"}
+
+
+def render_scene_items(cfg_dict: dict[str, Any], index: int, items: list[str | int],
+                       report: Callable[[dict[str, Any]], None]) -> None:
+    """Render ``items`` of scene ``index`` into the dataset folder; call ``report`` after each file.
+
+    ``report`` receives {"index", "item", "seconds", "params", "time_strata"}.
+    """
+    from data_gen.mitsuba_setup import init_mitsuba
+
+    init_mitsuba()
+    import mitsuba as mi
+
+    from data_gen import renderer
+    from lbf import exr
+    from lbf.dataset import REFERENCE_NAME, buffer_filename
+
+    cfg = _config_from_dict(cfg_dict)
+    scene_id, family, seed = scene_plan(cfg, index)
+    spec = make_scene(family, seed, cfg.width, cfg.height)
+    scene = mi.load_dict(spec.scene_dict)
+    set_time = spec.make_set_time(scene)
+    folder = Path(cfg.out) / SCENES_DIR / scene_id
+    folder.mkdir(parents=True, exist_ok=True)
+    attrs = {"scene_id": scene_id, "family": family, "scene_seed": seed}
+    for item in items:
+        rseed = item_seed(seed, item)
+        t0 = time.perf_counter()
+        if item == REFERENCE_ITEM:
+            ref = renderer.render_reference(scene, cfg.ref_spp, rseed, max_depth=cfg.max_depth, set_time=set_time,
+                                            time_strata=spec.time_strata, progress=False)
+            seconds = time.perf_counter() - t0
+            ref = dataclasses.replace(ref, attributes={**ref.attributes, **attrs, "seed": rseed})
+            exr.write_reference(folder / REFERENCE_NAME, ref)
+        else:
+            spp = int(item)
+            buf = renderer.render_buffers(scene, spp, rseed, max_depth=cfg.max_depth,
+                                          record_samples=spp in cfg.record_spp, set_time=set_time,
+                                          time_strata=spec.time_strata, progress=False)
+            seconds = time.perf_counter() - t0
+            buf = dataclasses.replace(buf, attributes={**buf.attributes, **attrs, "seed": rseed})
+            exr.write_buffers(folder / buffer_filename(spp), buf)
+        report({"index": index, "item": item, "seconds": round(seconds, 3), "seed": rseed,
+                "params": spec.params, "time_strata": spec.time_strata})
+
+
+_worker_queue: Any = None
+
+
+def _worker_init(q: Any, threads: int) -> None:
+    global _worker_queue
+    _worker_queue = q
+    from data_gen.mitsuba_setup import init_mitsuba
+
+    init_mitsuba()
+    import drjit as dr
+
+    dr.set_thread_count(threads)
+
+
+def _worker_job(cfg_dict: dict[str, Any], index: int, items: list[str | int]) -> int:
+    render_scene_items(cfg_dict, index, items, _worker_queue.put)
+    return index
+
+
+def _config_from_dict(d: dict[str, Any]) -> DatagenConfig:
+    from lbf.config import config_from_dict
+
+    return config_from_dict(DatagenConfig, d)
+
+
+# ----------------------------------------------------------------- the run (main side)
+
+@dataclass
+class DatagenSummary:
+    """What a run did: items rendered now, items found valid and skipped, total seconds."""
+
+    rendered: int
+    skipped: int
+    seconds: float
+    manifest: Manifest
+
+
+def _open_dataset(cfg: DatagenConfig) -> Manifest:
+    root = Path(cfg.out)
+    if (root / "manifest.json").exists():
+        try:
+            manifest = load_manifest(root)
+        except DatasetError as exc:
+            raise DatagenError(str(exc)) from None
+        old = dict(manifest.config)
+        for k in RESUMABLE_FIELDS:
+            old.pop(k, None)
+        new = cfg.content()
+        if old != new:
+            diffs = [f"{k}: {old.get(k)!r} there, {new.get(k)!r} now" for k in sorted(set(old) | set(new))
+                     if old.get(k) != new.get(k)]
+            raise DatagenError(f"{root} was generated with a different config ({'; '.join(diffs)}); "
+                               "rerun with the same options or choose another --out")
+        return manifest
+    if (root / SCENES_DIR).exists() and any((root / SCENES_DIR).iterdir()):
+        raise DatagenError(f"{root}: has a {SCENES_DIR}/ folder but no manifest.json; not a dataset made by "
+                           "'lbf datagen', refusing to write into it")
+    return Manifest(root, [], {}, {})
+
+
+def generate(cfg: DatagenConfig, on_item: Callable[[dict[str, Any]], None] | None = None) -> DatagenSummary:
+    """Render (or resume) the dataset of ``cfg``. ``on_item`` is called after each item is recorded.
+
+    Raises ValueError for a bad config, DatagenError for a folder that cannot be used.
+    """
+    cfg.validate()
+    t_start = time.perf_counter()
+    manifest = _open_dataset(cfg)
+    root = Path(cfg.out)
+    manifest.config = config_to_dict(cfg)
+    manifest.versions = _versions()
+    manifest.extra = {"complete": False, "planned_scenes": cfg.scenes, "generator": "lbf datagen"}
+    old_entries = {e.id: e for e in manifest.scenes}
+
+    entries: dict[int, SceneEntry] = {}
+    kept_levels: dict[int, list[int]] = {}
+    kept_timings: dict[int, dict[str, float]] = {}
+    todo: list[tuple[int, list[str | int]]] = []
+    skipped = 0
+    for i in range(cfg.scenes):
+        sid, family, seed = scene_plan(cfg, i)
+        folder = root / SCENES_DIR / sid
+        old = old_entries.get(sid)
+        items: list[str | int] = [REFERENCE_ITEM, *sorted(cfg.spp)]
+        valid = {it for it in items if item_is_valid(cfg, folder, it)}
+        pending = [it for it in items if it not in valid]
+        skipped += len(valid)
+        kept_levels[i] = sorted(int(s) for s in valid if s != REFERENCE_ITEM)
+        kept_timings[i] = {k: v for k, v in (old.timings if old else {}).items()
+                           if k in {item_key(it) for it in valid}}
+        if REFERENCE_ITEM in valid:
+            entry = SceneEntry(id=sid, family=family, seed=seed, params=dict(old.params) if old else {},
+                               spp=list(kept_levels[i]), ref_spp=cfg.ref_spp, timings=dict(kept_timings[i]),
+                               root=root)
+            if not entry.params:
+                spec = make_scene(family, seed, cfg.width, cfg.height)
+                entry.params = {**spec.params, "time_strata": spec.time_strata}
+            entries[i] = entry
+        if pending:
+            todo.append((i, pending))
+
+    def write_manifest() -> None:
+        manifest.scenes = [entries[i] for i in sorted(entries)]
+        manifest.extra["complete"] = len(manifest.scenes) == cfg.scenes and all(
+            sorted(e.spp) == sorted(cfg.spp) for e in manifest.scenes)
+        save_manifest(manifest)
+
+    write_manifest()
+    n_todo = sum(len(items) for _, items in todo)
+    rendered = 0
+
+    def record(msg: dict[str, Any]) -> None:
+        nonlocal rendered
+        i, item = msg["index"], msg["item"]
+        sid, family, seed = scene_plan(cfg, i)
+        if item == REFERENCE_ITEM:
+            entries[i] = SceneEntry(id=sid, family=family, seed=seed,
+                                    params={**msg["params"], "time_strata": msg["time_strata"]},
+                                    spp=list(kept_levels[i]), ref_spp=cfg.ref_spp, timings=dict(kept_timings[i]),
+                                    root=root)
+        entry = entries[i]
+        entry.timings[item_key(item)] = float(msg["seconds"])
+        entry.params.setdefault("item_seeds", {})[item_key(item)] = int(msg["seed"])
+        if item != REFERENCE_ITEM and int(item) not in entry.spp:
+            entry.spp = sorted([*entry.spp, int(item)])
+        write_manifest()
+        rendered += 1
+        bar.update(1)
+        if on_item is not None:
+            on_item(msg)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=n_todo + skipped, initial=skipped, unit="item", desc=f"datagen {root.name}",
+               disable=not cfg.progress, dynamic_ncols=True)
+    try:
+        if cfg.workers == 1 or len(todo) <= 1:
+            cfg_dict = config_to_dict(cfg)
+            for i, items in todo:
+                render_scene_items(cfg_dict, i, items, record)
+        else:
+            _run_pool(cfg, todo, n_todo, record)
+    finally:
+        bar.close()
+    write_manifest()
+    return DatagenSummary(rendered, skipped, time.perf_counter() - t_start, manifest)
+
+
+def _run_pool(cfg: DatagenConfig, todo: list[tuple[int, list[str | int]]], n_todo: int,
+              record: Callable[[dict[str, Any]], None]) -> None:
+    import multiprocessing as mp
+
+    # spawn, not fork: drjit/LLVM threads do not survive a fork
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    workers = min(cfg.workers, len(todo))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    cfg_dict = config_to_dict(cfg)
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(q, threads)) as pool:
+        jobs = [pool.apply_async(_worker_job, (cfg_dict, i, items)) for i, items in todo]
+        done = 0
+        while done < n_todo:
+            try:
+                msg = q.get(timeout=0.5)
+            except queue_mod.Empty:
+                for job in jobs:
+                    if job.ready() and not job.successful():
+                        job.get()  # re-raises the worker's exception
+                continue
+            record(msg)
+            done += 1
+        for job in jobs:
+            job.get()
+
+
+# ----------------------------------------------------------------- entry point
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lbf datagen",
+        description="Render a randomised procedural dataset: for each scene, noisy feature buffers at every --spp "
+                    "level and a --ref-spp reference, in the lbf dataset layout (manifest.json + scenes/<id>/). "
+                    "Rerun the same command to resume: finished files are validated and skipped, corrupt ones "
+                    "re-rendered; a different config for the same --out is refused. "
+                    f"Families: {', '.join(FAMILIES)} (see docs/datagen.md).")
+    add_config_arguments(p, DatagenConfig)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(DatagenConfig, args)
+        cfg.validate()
+    except (TypeError, ValueError) as exc:
+        print(f"lbf datagen: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        summary = generate(cfg)
+    except DatagenError as exc:
+        print(f"lbf datagen: error: {exc}", file=sys.stderr)
+        return 2
+    n = len(summary.manifest.scenes)
+    print(f"lbf datagen: {cfg.out}: {summary.rendered} items rendered, {summary.skipped} already present, "
+          f"{n}/{cfg.scenes} scenes, {summary.seconds:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
