@@ -76,13 +76,10 @@ class _Moments:
         self.mean = np.zeros((npix, nch), np.float64)
         self.m2 = np.zeros((npix, nch), np.float64)
 
-    def add(self, p0: int, p1: int, x: np.ndarray) -> None:
-        """Merge samples ``x`` (C, p1-p0, n) of pixels [p0, p1)."""
-        n_b = x.shape[2]
-        mean_b = x.mean(axis=2, dtype=np.float64)
-        # Centre on the pass mean before squaring: no cancellation for features with large offsets.
-        m2_b = np.square(x - mean_b[..., None].astype(x.dtype), dtype=np.float64).sum(axis=2)
-        mean_b, m2_b = mean_b.T, m2_b.T
+    def add(self, p0: int, p1: int, n_b: int, mean_b: np.ndarray, m2_b: np.ndarray) -> None:
+        """Merge a pass of n_b samples per pixel of pixels [p0, p1): its (P, C) means and centred M2."""
+        mean_b = np.asarray(mean_b, np.float64)
+        m2_b = np.asarray(m2_b, np.float64)
         n_a = self.counts[p0:p1, None].astype(np.float64)
         n = n_a + n_b
         delta = mean_b - self.mean[p0:p1]
@@ -146,11 +143,13 @@ class _PassRunner:
         step_p = rows * self.width
         return [(p, min(self.npix, p + step_p), s, s + 1) for s in range(n) for p in range(0, self.npix, step_p)]
 
-    def trace(self, p0: int, p1: int, n: int, seed: int, record_features: bool,
-              time_value: float | None) -> np.ndarray:
-        """Per-sample values (C, p1-p0, n) float32 for pixels [p0, p1) with n samples each.
+    def trace(self, p0: int, p1: int, n: int, seed: int, record_features: bool, time_value: float | None,
+              keep_samples: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Trace n samples for each pixel of [p0, p1): (mean, m2, samples).
 
-        C = len(SAMPLE_CHANNELS) when ``record_features``, else 3 (colour only).
+        ``mean`` and ``m2`` (centred sum of squares) are (p1-p0, C) float32 per-pixel moments of
+        the pass, C = len(SAMPLE_CHANNELS) when ``record_features``, else 3 (colour only);
+        ``samples`` is the (p1-p0, n, C) float32 per-sample data when ``keep_samples``, else None.
         ``time_value`` fills the time channel (None: the ray's own time).
         """
         mi = self.mi
@@ -162,10 +161,8 @@ class _PassRunner:
         sampler.set_samples_per_wavefront(n)
         sampler.seed(seed, count)
 
-        idx = dr.arange(mi.UInt32, count)
-        if n > 1:
-            idx = idx // n
-        idx += p0
+        # Opaque (not literal) pass constants: one compiled kernel serves every pass and chunk.
+        idx = dr.arange(mi.UInt32, count) // dr.opaque(mi.UInt32, n) + dr.opaque(mi.UInt32, p0)
         py = idx // self.width
         px = idx - py * self.width
         pos = mi.Vector2f(mi.Float(px + self.offset[0]), mi.Float(py + self.offset[1]))
@@ -180,22 +177,36 @@ class _PassRunner:
             time += sampler.next_1d() * self.sensor.shutter_open_time()
         wavelength_sample = mi.Float(0.0)  # RGB variants only (checked in __init__)
         ray, ray_weight = self.sensor.sample_ray_differential(time, wavelength_sample, adjusted, aperture)
-        ray.scale_differential(self.diff_scale)
+        ray.scale_differential(dr.opaque(mi.Float, self.diff_scale))
 
         f = self.integrator.trace(self.scene, sampler, ray, True, record_features)
         color = ray_weight * f.color
         if not record_features:
             out = [color.x, color.y, color.z]
         else:
-            t = time if time_value is None else mi.Float(float(time_value))
+            t = time if time_value is None else dr.opaque(mi.Float, float(time_value), count)
             out = [sample_pos.x, sample_pos.y, color.x, color.y, color.z,
                    f.world.x, f.world.y, f.world.z, f.normal.x, f.normal.y, f.normal.z,
                    f.texture1.x, f.texture1.y, f.texture1.z, f.texture2.x, f.texture2.y, f.texture2.z,
                    f.visibility, aperture.x, aperture.y, t, f.light.x, f.light.y]
             out = [o if dr.width(o) == count else dr.full(mi.Float, o[0], count) for o in out]
+        # A rare NaN/Inf sample (degenerate geometry) becomes 0 rather than poisoning its pixel.
+        out = [dr.select(dr.isfinite(o), o, 0.0) for o in out]
         dr.eval(*out)
-        arr = np.stack([np.asarray(o, dtype=np.float32) for o in out])
-        return arr.reshape(len(out), p1 - p0, n)
+        # Per-pixel moments inside Dr.Jit (multi-threaded): mean, then the sum of squared
+        # deviations from it (centring avoids float32 cancellation for large-offset features).
+        block = dr.arange(mi.UInt32, count) // n if n > 1 else dr.arange(mi.UInt32, count)
+        means = [dr.block_sum(o, n, mode="symbolic") / n for o in out]
+        dr.eval(*means)
+        m2 = [dr.block_sum(dr.square(o - dr.gather(mi.Float, m, block)), n, mode="symbolic")
+              for o, m in zip(out, means)]
+        dr.eval(*m2)
+        mean_np = np.stack([np.asarray(m, dtype=np.float32) for m in means], axis=1)
+        m2_np = np.stack([np.asarray(m, dtype=np.float32) for m in m2], axis=1)
+        samples = None
+        if keep_samples:
+            samples = np.stack([np.asarray(o, dtype=np.float32) for o in out], axis=1).reshape(p1 - p0, n, len(out))
+        return mean_np, m2_np, samples
 
 
 def _strata_plan(n: int, strata: int, rng_seed: int, key: int) -> list[tuple[int, float | None]]:
@@ -211,11 +222,6 @@ def _check_common(spp: int, time_strata: int, max_depth: int) -> None:
         raise ValueError(f"time_strata must be >= 1, got {time_strata}")
     if max_depth < 1 and max_depth != -1:
         raise ValueError(f"max_depth must be >= 1 (or -1 for unbounded), got {max_depth}")
-
-
-def _sanitize(x: np.ndarray) -> np.ndarray:
-    # A rare NaN/Inf sample (degenerate geometry) would make the whole file invalid.
-    return np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0) if not np.isfinite(x).all() else x
 
 
 def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_samples: bool = False,
@@ -250,11 +256,11 @@ def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_sam
         for half, k, c, t_k, p0, p1, n, slot in jobs:
             if set_time is not None:
                 set_time(float(t_k))
-            x = _sanitize(runner.trace(p0, p1, n, pass_seed(seed, 1, half, k, c), True,
-                                       t_k if set_time is not None else None))
-            acc[half].add(p0, p1, x)
+            mean_b, m2_b, x = runner.trace(p0, p1, n, pass_seed(seed, 1, half, k, c), True,
+                                           t_k if set_time is not None else None, records is not None)
+            acc[half].add(p0, p1, n, mean_b, m2_b)
             if records is not None:
-                records[p0:p1, slot:slot + n] = x.transpose(1, 2, 0)
+                records[p0:p1, slot:slot + n] = x
             bar.update(1)
     finally:
         bar.close()
@@ -310,8 +316,8 @@ def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp
         for p, c, p0, p1, n in jobs:
             if set_time is not None:
                 set_time(float(times[p]))
-            x = _sanitize(runner.trace(p0, p1, n, pass_seed(seed, 2, p, c), False, None))
-            acc.add(p0, p1, x)
+            mean_b, m2_b, _ = runner.trace(p0, p1, n, pass_seed(seed, 2, p, c), False, None)
+            acc.add(p0, p1, n, mean_b, m2_b)
             bar.update(1)
     finally:
         bar.close()
