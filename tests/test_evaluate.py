@@ -220,3 +220,31 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
 def test_unknown_scene_is_an_error(dataset, tmp_path):
     with pytest.raises(EvaluateError, match="no scene"):
         run_evaluation(_cfg(dataset, tmp_path / "r", ["noisy"], scenes=("nope",)))
+
+
+class Counting:
+    """Records the shape of every input it is given; returns NaN on 8-spp inputs (a bad output)."""
+
+    name = "counting"
+    needs_samples = False
+    calls: list = []
+
+    def denoise(self, buffers):
+        Counting.calls.append((buffers.height, buffers.width, buffers.spp))
+        out = buffers.color.copy()
+        if buffers.spp == 8:
+            out[0, 0, 0] = np.nan
+        return out
+
+
+@pytest.mark.parametrize("warmup", [True, False])
+def test_warmup_and_bad_output(tmp_path, monkeypatch, warmup):
+    monkeypatch.setitem(methods_mod.METHODS, "counting", f"{__name__}:Counting")
+    Counting.calls = []
+    ds = make_dataset(tmp_path / "data", n_scenes=1, size=64)
+    ev = run_evaluation(_cfg(ds, tmp_path / "r", ["counting"], equal_time=False, warmup=warmup))
+    timed = [(64, 64, 4), (64, 64, 8)]
+    assert Counting.calls == ([(48, 48, 4)] if warmup else []) + timed  # warm-up on a 48x48 crop, untimed
+    rows = {r.spp: r for r in ev.rows}
+    assert rows[4].status == "ok"
+    assert rows[8].status == "failed" and "NaN" in rows[8].error

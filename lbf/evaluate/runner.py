@@ -281,20 +281,32 @@ def _progress(total: int, enabled: bool):
 
 
 def _warm_up(methods: dict[str, Denoiser | str], pending: list[tuple[SceneEntry, int, str]],
-             say: Callable[[str], None]) -> None:
-    """Run each method once on a small crop so JIT compilation and model loading stay out of the times."""
+             say: Callable[[str], None], attempts: int = 3) -> None:
+    """Run each method once on a small crop so JIT compilation and model loading stay out of the times.
+
+    A crop that fails (e.g. no per-sample records at that spp) is retried on the
+    method's next pending input, up to ``attempts`` inputs.
+    """
     for name, method in methods.items():
         if isinstance(method, str):
             continue
-        scene, spp = next((s, p) for s, p, m in pending if m == name)
-        try:
-            bufs = read_buffers(scene.buffer_path(spp), load_samples=method.needs_samples)
-            n = WARMUP_SIZE
-            method.denoise(bufs.crop(0, min(n, bufs.height), 0, min(n, bufs.width)))
-        except KeyboardInterrupt:
-            raise
-        except Exception as exc:  # noqa: BLE001 - the timed run will record the error
-            say(f"method {name}: warm-up failed ({_error_text(exc)})")
+        inputs = list(dict.fromkeys((s.id, p) for s, p, m in pending if m == name))[:attempts]
+        scenes = {s.id: s for s, _, _ in pending}
+        errors = []
+        for scene_id, spp in inputs:
+            try:
+                bufs = read_buffers(scenes[scene_id].buffer_path(spp), load_samples=method.needs_samples)
+                n = WARMUP_SIZE
+                method.denoise(bufs.crop(0, min(n, bufs.height), 0, min(n, bufs.width)))
+                break
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:  # noqa: BLE001 - the timed run will record the error
+                errors.append(f"{scene_id} @ {spp} spp: {_error_text(exc)}")
+        else:
+            if errors:
+                say(f"method {name}: warm-up failed, its first timed row may include compilation "
+                    f"({'; '.join(errors)})")
 
 
 def _method_row(si: _SceneInputs, spp: int, name: str, method: Denoiser | str, cfg: EvaluateConfig,
