@@ -248,3 +248,24 @@ def test_warmup_and_bad_output(tmp_path, monkeypatch, warmup):
     rows = {r.spp: r for r in ev.rows}
     assert rows[4].status == "ok"
     assert rows[8].status == "failed" and "NaN" in rows[8].error
+
+
+def test_summary_marks_best_only_among_complete_means():
+    from types import SimpleNamespace
+
+    from lbf.evaluate.report import summary_tables
+    from lbf.evaluate.results import ResultRow
+
+    rows = [ResultRow("s1", "f", 4, "a", "ok", relmse=0.2, psnr=30.0, ssim=0.9, time_s=1.0),
+            ResultRow("s2", "f", 4, "a", "ok", relmse=0.4, psnr=20.0, ssim=0.7, time_s=1.0),
+            ResultRow("s1", "f", 4, "b", "ok", relmse=0.1, psnr=35.0, ssim=0.95, time_s=1.0),
+            ResultRow("s2", "f", 4, "b", "failed", error="x")]
+    page = summary_tables(SimpleNamespace(rows=rows), ["a", "b"])
+    summary = page.split("per scene")[0]
+    first = summary.split("</table>")[0]  # relMSE means: a = 0.3 (ranked), b = 0.1 over 1 of 2 rows (not ranked)
+    assert '<td class="best">0.3 ★</td>' in first
+    assert '<td class="">0.1 (1/2)</td>' in first
+    per_scene = page.split("<h2 id='per-scene'>")[1].split("</table>")[0]
+    assert '<td class="best">0.1 ★</td>' in per_scene  # s1: b wins
+    assert '<td class="best">0.4 ★</td>' in per_scene  # s2: a wins, b failed
+    assert '<td class="">failed</td>' in per_scene

@@ -133,6 +133,9 @@ def plot_quality_vs_time(rows: list[ResultRow], methods: list[str], path: Path) 
             ax.plot([p[0] for p in xy], [p[1] for p in xy], marker="o", label=m)
     ax.set_xscale("log")
     ax.set_yscale("log")
+    from matplotlib.ticker import NullFormatter
+
+    ax.xaxis.set_minor_formatter(NullFormatter())  # minor log labels overlap on short ranges
     ax.set_xlabel("render time of the input + method time [s] (mean over scenes)")
     ax.set_ylabel(f"mean relMSE (eps={RELMSE_EPSILON:g})")
     ax.set_title("Quality against time (one point per spp level)")

@@ -64,14 +64,17 @@ METRICS = (("relmse", f"relMSE (ε = {RELMSE_EPSILON:g})", min),
            ("time_s", "method wall time [s]", None))
 
 
-def _table(title: str, row_labels: list[str], methods: list[str], cells: dict[tuple[str, str], tuple[float, str]],
-           best_of) -> str:
-    """An HTML table; cells[(row, method)] = (value, text); best value per row marked when best_of is given."""
+def _table(title: str, row_labels: list[str], methods: list[str],
+           cells: dict[tuple[str, str], tuple[float, str, bool]], best_of) -> str:
+    """An HTML table; cells[(row, method)] = (value, text, ranked).
+
+    The best ranked value of each row is marked when ``best_of`` (min or max) is given.
+    """
     out = [f'<table class="results"><caption>{_e(title)}</caption><thead><tr><th></th>']
     out += [f"<th>{_e(m)}</th>" for m in methods]
     out.append("</tr></thead><tbody>")
     for label in row_labels:
-        vals = [cells[(label, m)][0] for m in methods if (label, m) in cells]
+        vals = [cells[(label, m)][0] for m in methods if (label, m) in cells and cells[(label, m)][2]]
         vals = [v for v in vals if v is not None and not math.isnan(v)]
         best = best_of(vals) if (best_of and vals) else None
         out.append(f"<tr><th>{_e(label)}</th>")
@@ -79,8 +82,8 @@ def _table(title: str, row_labels: list[str], methods: list[str], cells: dict[tu
             if (label, m) not in cells:
                 out.append('<td class="na">–</td>')
                 continue
-            v, text = cells[(label, m)]
-            mark = best is not None and v == best
+            v, text, ranked = cells[(label, m)]
+            mark = ranked and best is not None and v == best
             out.append(f'<td class="{"best" if mark else ""}">{_e(text)}{" ★" if mark else ""}</td>')
         out.append("</tr>")
     out.append("</tbody></table>")
@@ -94,7 +97,7 @@ def summary_tables(ev: Evaluation, methods: list[str]) -> str:
     spps = sorted({r.spp for r in rows})
     parts = []
     for metric, title, best_of in METRICS:
-        cells: dict[tuple[str, str], tuple[float, str]] = {}
+        cells: dict[tuple[str, str], tuple[float, str, bool]] = {}
         labels = [f"{s} spp" for s in spps] + ["all spp"]
         for m in methods:
             for label, sel in [(f"{s} spp", [r for r in rows if r.spp == s]) for s in spps] + [("all spp", rows)]:
@@ -104,9 +107,10 @@ def summary_tables(ev: Evaluation, methods: list[str]) -> str:
                     continue
                 total = len({(r.scene, r.spp) for r in sel})
                 text = _fmt(float(np.mean(vals)), metric)
-                if len(vals) < total:
-                    text += f" ({len(vals)}/{total})"  # mean over fewer rows: not comparable
-                cells[(label, m)] = (float(np.mean(vals)), text)
+                partial = len(vals) < total
+                if partial:
+                    text += f" ({len(vals)}/{total})"  # mean over fewer rows: not comparable, not ranked
+                cells[(label, m)] = (float(np.mean(vals)), text, not partial)
         parts.append(_table(f"{title}: mean over {n_scenes} scenes", labels, methods, cells, best_of))
     per_scene = []
     for metric, title, best_of in METRICS:
@@ -122,9 +126,9 @@ def summary_tables(ev: Evaluation, methods: list[str]) -> str:
                 for m, r in got.items():
                     if r.ok:
                         v = getattr(r, metric)
-                        cells[(label, m)] = (v, _fmt(v, metric))
+                        cells[(label, m)] = (v, _fmt(v, metric), True)
                     else:
-                        cells[(label, m)] = (math.nan, r.status)
+                        cells[(label, m)] = (math.nan, r.status, False)
         per_scene.append(_table(f"{title} per scene", labels, methods, cells, best_of))
     return ("<h2 id='summary'>Summary</h2>" + "".join(parts)
             + "<h2 id='per-scene'>Per scene</h2>" + per_scene[0]
@@ -344,7 +348,7 @@ def build_report(ev: Evaluation) -> Path:
             f"<li><b>equal_time</b>: the noisy input at the largest spp level of the dataset that the"
             f" {_e(cfg.equal_time_peer)} time would buy at the manifest's render cost per sample"
             f" (not re-rendered; the spp used is in each row).</li>"
-            f"<li>★ marks the best value of each row; “(n/N)” marks a mean over fewer rows than the others.</li></ul>")
+            f"<li>★ marks the best value of each row; “(n/N)” marks a mean over fewer rows than the others (not ranked).</li></ul>")
     figs = "".join(f'<figure><img class="plot" alt="{_e(n)}" src="{_b64(d)}"><figcaption>figures/{_e(n)}'
                    f'</figcaption></figure>' for n, d in plots)
     body = (head + summary_tables(ev, methods) + _equal_time_notes(ev)
