@@ -276,7 +276,7 @@ def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_sam
             arrays[f"{feat}.{stat}"] = arr[:, sl].reshape(h, w, len(comps)).astype(np.float32)
         start += len(comps)
     attrs = {"seed": int(seed), "renderer": renderer_name(max_depth), "max_depth": int(max_depth),
-             "time_strata": int(strata), "width": w, "height": h}
+             "time_strata": int(strata)}
     samples = None if records is None else records.reshape(h, w, spp, _NCH)
     return buffers_from_arrays(arrays, spp, attrs, samples)
 

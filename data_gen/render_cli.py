@@ -1,0 +1,266 @@
+"""``lbf render``: render a user's Mitsuba 3 XML scene into the lbf buffer format.
+
+The scene's XML is rewritten before loading (the file itself is never touched):
+the first sensor's film becomes an ``hdrfilm`` with a ``box`` reconstruction
+filter at the scene's resolution (or ``--res W H``), its sampler becomes
+``independent``, and the scene integrator is replaced by ``lbf_features``
+keeping the integrator's ``max_depth`` (8 when it names none; ``--max-depth``
+overrides). Relative paths (meshes, textures) resolve against the scene's folder.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+from lbf.config import add_config_arguments, config_from_args
+
+DEFAULT_MAX_DEPTH = 8
+# Film properties that keep their meaning on an hdrfilm; everything else is dropped.
+_FILM_KEEP = {"width", "height", "crop_offset_x", "crop_offset_y", "crop_width", "crop_height"}
+_FILM_CROP = {"crop_offset_x", "crop_offset_y", "crop_width", "crop_height"}
+
+
+class RenderInputError(ValueError):
+    """Bad user input (file, XML, options): reported as one line, exit code 2."""
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Options of ``lbf render`` (every field is a command-line flag)."""
+
+    spp: int = field(default=8, metadata={"help": "samples per pixel of the noisy buffers (even, >= 2)"})
+    out: Optional[str] = field(default=None, metadata={"help": "output buffer file, e.g. scene_spp8.exr (required)"})
+    ref_spp: Optional[int] = field(default=None, metadata={
+        "help": "also render a reference with this many samples per pixel (needs --ref-out)"})
+    ref_out: Optional[str] = field(default=None, metadata={"help": "reference output file (needs --ref-spp)"})
+    ref_pass_spp: int = field(default=64, metadata={"help": "samples per pixel per reference pass"})
+    res: Optional[tuple[int, ...]] = field(default=None, metadata={
+        "help": "override the resolution: --res W H (default: the scene film's)"})
+    seed: int = field(default=0, metadata={"help": "random seed (the reference uses seed + 1)"})
+    samples: bool = field(default=False, metadata={
+        "help": "also write per-sample records (RPF input) to <out>.samples.npz"})
+    max_depth: Optional[int] = field(default=None, metadata={
+        "help": "maximum path depth (default: the scene integrator's max_depth, else 8; -1 = unbounded)"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar for the reference"})
+
+
+def validate_config(cfg: RenderConfig) -> RenderConfig:
+    """Raise RenderInputError on inconsistent options; return cfg."""
+    from lbf.buffers import BufferError, validate_spp
+
+    try:
+        validate_spp(cfg.spp, "--spp")
+    except BufferError as exc:
+        raise RenderInputError(str(exc)) from None
+    if not cfg.out:
+        raise RenderInputError("--out FILE.exr is required")
+    if (cfg.ref_spp is None) != (cfg.ref_out is None):
+        raise RenderInputError("--ref-spp and --ref-out go together")
+    if cfg.ref_spp is not None and cfg.ref_spp < 1:
+        raise RenderInputError(f"--ref-spp must be >= 1, got {cfg.ref_spp}")
+    if cfg.ref_pass_spp < 1:
+        raise RenderInputError(f"--ref-pass-spp must be >= 1, got {cfg.ref_pass_spp}")
+    if cfg.res is not None and (len(cfg.res) != 2 or min(cfg.res) < 1):
+        raise RenderInputError(f"--res takes two positive integers W H, got {' '.join(map(str, cfg.res))}")
+    if cfg.max_depth is not None and cfg.max_depth < 1 and cfg.max_depth != -1:
+        raise RenderInputError(f"--max-depth must be >= 1 or -1, got {cfg.max_depth}")
+    if cfg.seed < 0:
+        raise RenderInputError(f"--seed must be >= 0, got {cfg.seed}")
+    return cfg
+
+
+# ------------------------------------------------------------------ XML rewriting
+
+def _defaults(root: ET.Element) -> dict[str, str]:
+    return {d.get("name", ""): d.get("value", "") for d in root.findall("default")}
+
+
+def _resolve(value: str, defaults: dict[str, str], what: str) -> str:
+    def sub(m: re.Match) -> str:
+        if m.group(1) not in defaults:
+            raise RenderInputError(f"{what} refers to ${m.group(1)}, which has no <default>")
+        return defaults[m.group(1)]
+
+    return re.sub(r"\$(\w+)", sub, value)
+
+
+def scene_max_depth(root: ET.Element) -> int | None:
+    """max_depth named by the scene's (possibly nested) integrator, or None."""
+    integ = root.find("integrator")
+    if integ is None:
+        return None
+    for el in integ.iter("integer"):
+        if el.get("name") == "max_depth":
+            value = _resolve(el.get("value", ""), _defaults(root), "integrator max_depth")
+            try:
+                return int(value)
+            except ValueError:
+                raise RenderInputError(f"integrator max_depth {value!r} is not an integer") from None
+    return None
+
+
+def rewrite_scene(text: str, *, res: tuple[int, int] | None, max_depth: int, spp: int,
+                  where: str = "scene") -> str:
+    """The scene XML with box-filtered hdrfilm, independent sampler and lbf_features integrator."""
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise RenderInputError(f"{where}: XML error: {exc}") from None
+    if root.tag != "scene":
+        raise RenderInputError(f"{where}: root element is <{root.tag}>, expected <scene>")
+    sensor = root.find("sensor")
+    if sensor is None:
+        if root.find("include") is not None:
+            raise RenderInputError(f"{where}: no <sensor> in the file itself (sensors from <include> "
+                                   "cannot be rewritten); move the sensor into the scene file")
+        raise RenderInputError(f"{where}: the scene has no sensor")
+
+    film = sensor.find("film")
+    kept = []
+    if film is not None:
+        kept = [c for c in film if c.get("name") in _FILM_KEEP and not (res and c.get("name") in _FILM_CROP)]
+        sensor.remove(film)
+    new_film = ET.SubElement(sensor, "film", {"type": "hdrfilm"})
+    for c in kept:
+        if res and c.get("name") in ("width", "height"):
+            continue
+        new_film.append(c)
+    if res:
+        ET.SubElement(new_film, "integer", {"name": "width", "value": str(int(res[0]))})
+        ET.SubElement(new_film, "integer", {"name": "height", "value": str(int(res[1]))})
+    ET.SubElement(new_film, "rfilter", {"type": "box"})
+
+    for old in sensor.findall("sampler"):
+        sensor.remove(old)
+    sampler = ET.SubElement(sensor, "sampler", {"type": "independent"})
+    ET.SubElement(sampler, "integer", {"name": "sample_count", "value": str(int(spp))})
+
+    for old in root.findall("integrator"):
+        root.remove(old)
+    from data_gen.integrator import INTEGRATOR_NAME  # needs a Mitsuba variant set
+
+    integ = ET.Element("integrator", {"type": INTEGRATOR_NAME})
+    ET.SubElement(integ, "integer", {"name": "max_depth", "value": str(int(max_depth))})
+    root.insert(0, integ)
+    return ET.tostring(root, encoding="unicode")
+
+
+def _one_line(exc: Exception) -> str:
+    msg = re.sub(r"\[[\w.]+:\d+\]\s*", "", str(exc))  # drop Mitsuba's [file.cpp:123] tags
+    msg = msg.replace("At string (line", "at (line")  # we load the rewritten text, not the file
+    return " ".join(msg.split())
+
+
+def load_scene(path: Path, cfg: RenderConfig):
+    """(mi.Scene, max_depth) of the user's scene rewritten per cfg; RenderInputError on bad input."""
+    import mitsuba as mi
+
+    if not path.exists():
+        raise RenderInputError(f"{path}: no such file")
+    if not path.is_file():
+        raise RenderInputError(f"{path}: not a regular file")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RenderInputError(f"{path}: cannot read ({exc})") from None
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise RenderInputError(f"{path}: XML error: {exc}") from None
+    max_depth = cfg.max_depth
+    if max_depth is None:
+        max_depth = scene_max_depth(root)
+        if max_depth is None:
+            max_depth = DEFAULT_MAX_DEPTH
+        elif max_depth < 1 and max_depth != -1:
+            raise RenderInputError(f"{path}: scene integrator max_depth {max_depth} (need >= 1 or -1)")
+    xml = rewrite_scene(text, res=tuple(cfg.res) if cfg.res else None, max_depth=max_depth, spp=cfg.spp,
+                        where=str(path))
+    mi.file_resolver().prepend(str(path.resolve().parent))
+    try:
+        scene = mi.load_string(xml)
+    except Exception as exc:  # Mitsuba raises RuntimeError for XML/plugin errors
+        raise RenderInputError(f"{path}: {_one_line(exc)}") from None
+    if not scene.sensors():
+        raise RenderInputError(f"{path}: the scene has no sensor")
+    return scene, max_depth
+
+
+def render(scene_path: str | Path, cfg: RenderConfig) -> dict[str, object]:
+    """Render per cfg and write the files; returns a summary dict. Raises RenderInputError on bad input."""
+    from data_gen.mitsuba_setup import init_mitsuba
+    from lbf import exr
+
+    validate_config(cfg)
+    path = Path(scene_path)
+    if not path.exists():
+        raise RenderInputError(f"{path}: no such file")
+    init_mitsuba()
+    import data_gen.integrator  # noqa: F401  (registers lbf_features before the scene loads)
+    from data_gen.renderer import render_buffers, render_reference
+
+    scene, max_depth = load_scene(path, cfg)
+    attrs = {"scene_id": path.stem, "scene_file": str(path.resolve())}
+    t0 = time.perf_counter()
+    bufs = render_buffers(scene, cfg.spp, cfg.seed, max_depth=max_depth, record_samples=cfg.samples)
+    bufs.attributes.update(attrs)
+    t_noisy = time.perf_counter() - t0
+    try:
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        exr.write_buffers(cfg.out, bufs)
+    except OSError as exc:
+        raise RenderInputError(f"{cfg.out}: cannot write ({exc.strerror or exc})") from None
+    summary: dict[str, object] = {"out": cfg.out, "width": bufs.width, "height": bufs.height, "spp": cfg.spp,
+                                  "max_depth": max_depth, "seconds": t_noisy}
+    if cfg.ref_spp is not None:
+        t0 = time.perf_counter()
+        ref = render_reference(scene, cfg.ref_spp, cfg.seed + 1, max_depth=max_depth,
+                               pass_spp=cfg.ref_pass_spp, progress=cfg.progress)
+        ref.attributes.update(attrs)
+        try:
+            Path(cfg.ref_out).parent.mkdir(parents=True, exist_ok=True)
+            exr.write_reference(cfg.ref_out, ref)
+        except OSError as exc:
+            raise RenderInputError(f"{cfg.ref_out}: cannot write ({exc.strerror or exc})") from None
+        summary.update(ref_out=cfg.ref_out, ref_spp=cfg.ref_spp, ref_seconds=time.perf_counter() - t0)
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="lbf render",
+        description="Render a Mitsuba 3 XML scene with the lbf_features path tracer into lbf noisy buffers "
+                    "(all features: mean, variance of the mean, two half buffers; see docs/format.md), "
+                    "optionally with a high-spp reference and per-sample records for RPF. The film is "
+                    "forced to a box-filtered hdrfilm so pixel noise stays independent.",
+        epilog="example: lbf render scene.xml --spp 8 --out scene_spp8.exr --ref-spp 4096 --ref-out ref.exr")
+    ap.add_argument("scene", help="Mitsuba 3 scene file (.xml)")
+    add_config_arguments(ap, RenderConfig)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        cfg = config_from_args(RenderConfig, args)
+        summary = render(args.scene, cfg)
+    except RenderInputError as exc:
+        print(f"lbf render: {exc}", file=sys.stderr)
+        return 2
+    msg = (f"wrote {summary['out']} ({summary['width']}x{summary['height']}, {summary['spp']} spp, "
+           f"max_depth {summary['max_depth']}, {summary['seconds']:.1f} s)")
+    if "ref_out" in summary:
+        msg += f" and {summary['ref_out']} ({summary['ref_spp']} spp, {summary['ref_seconds']:.1f} s)"
+    print(msg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
