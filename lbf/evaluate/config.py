@@ -19,7 +19,7 @@ class EvaluateConfig:
         "help": "spp levels to evaluate (levels a scene lacks are skipped with a warning)"})
     border: int = field(default=8, metadata={"help": "pixels cropped on every side before every metric"})
     scenes: Optional[tuple[str, ...]] = field(default=None, metadata={
-        "help": "scene ids to evaluate (default: every scene of the manifest)"})
+        "help": "scene ids to evaluate (None: every scene of the manifest)"})
     model: Optional[str] = field(default=None, metadata={
         "help": "ONNX model for the 'lbf' method (passed to it as the 'model' option)"})
     equal_time: bool = field(default=True, metadata={
@@ -31,7 +31,7 @@ class EvaluateConfig:
     retry_failed: bool = field(default=True, metadata={
         "help": "on a rerun, run rows that failed before again (finished rows are always kept)"})
     compare_spp: Optional[tuple[int, ...]] = field(default=None, metadata={
-        "help": "spp levels shown in the image comparisons of report.html (default: all evaluated)"})
+        "help": "spp levels shown in the image comparisons of report.html (None: all evaluated)"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar on stderr"})
 
     def __post_init__(self) -> None:
