@@ -69,7 +69,7 @@ def equal_time_level(scene: SceneEntry, spp: int, peer_time: float) -> tuple[int
     budget = spp + peer_time / per_spp
     levels = sorted(s for s in scene.spp if s <= budget + 1e-9)
     level = levels[-1] if levels else spp
-    note = (f"budget {budget:.1f} spp = {spp} spp + {peer_time:.3g} s / {per_spp * 1e3:.3g} ms per spp "
+    note = (f"budget {budget:.2f} spp = {spp} spp + {peer_time:.3g} s / {per_spp * 1e3:.3g} ms per spp "
             f"(manifest render time); used dataset level {level} spp (closest <= budget, not re-rendered)")
     if level < budget and level == max(scene.spp):
         note += "; budget exceeds the highest level in the dataset"
