@@ -123,8 +123,15 @@ def _check_report_folder(out: Path, cfg: EvaluateConfig) -> None:
     except (OSError, json.JSONDecodeError) as exc:
         raise EvaluateError(f"{path}: unreadable ({exc})") from None
     new = config_to_dict(cfg)
+
+    def same(k: str) -> bool:
+        a, b = old.get(k), new[k]
+        if k in ("data", "model") and a and b:  # paths: the same folder spelled differently is the same
+            return Path(a).resolve() == Path(b).resolve()
+        return a == b
+
     for k in RESULT_DEFINING_FIELDS:
-        if k in old and old[k] != new[k]:
+        if k in old and not same(k):
             raise EvaluateError(f"{out}: existing rows were made with {k}={old[k]!r}, not {new[k]!r}; "
                                 f"use a fresh --out folder")
 
