@@ -39,11 +39,6 @@ from train.data import TrainingImage, cache_dir_for, fit_standardisation, load_i
 
 METRIC_FIELDS = ("epoch", "train_loss", "val_relmse", "val_psnr", "val_ssim", "epoch_seconds", "pixels_per_second")
 
-#: Typical learned θ (lbf.md) used to initialise the output biases, so training starts from a sensible filter.
-INITIAL_THETA = {"spatial": 0.005, ch.WORLD: 0.001, ch.NORMAL: 0.01, ch.TEXTURE1: 0.09, ch.TEXTURE2: 0.6,
-                 ch.VISIBILITY: 1.2, ch.THETA_NLM_COLOR: 0.5}
-
-
 class RunConfigMismatch(ValueError):
     """A rerun's config differs from the one saved in the run folder."""
 
@@ -65,15 +60,6 @@ def check_resumable(saved: TrainConfig, new: TrainConfig) -> None:
         parts = ", ".join(f"{k}: saved {a[k]!r}, given {b[k]!r}" for k in diff)
         raise RunConfigMismatch(f"{new.out}: run folder holds a different config ({parts}); "
                                 f"use a new --out or the saved settings")
-
-
-def _init_output_bias(net: LBFNet, theta_names: list[str]) -> None:
-    """Start softplus outputs at INITIAL_THETA with small output weights."""
-    last = [m for m in net.modules() if isinstance(m, torch.nn.Linear)][-1]
-    with torch.no_grad():
-        target = torch.tensor([INITIAL_THETA[n] for n in theta_names], dtype=last.bias.dtype)
-        last.bias.copy_(target + torch.log(-torch.expm1(-target)))  # softplus^-1
-        last.weight.mul_(0.1)
 
 
 def relmse_loss(pred: torch.Tensor, ref: torch.Tensor, eps: float) -> torch.Tensor:
@@ -198,7 +184,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict[str, Any
         val_images = [val_images[i] for i in sorted(pick)]
 
     fcfg = filter_config_of(cfg)
-    theta_names = list(ch.THETA_NAMES) + ([ch.THETA_NLM_COLOR] if fcfg.num_theta == 7 else [])
+    theta_names = list(fcfg.theta_names)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     start_epoch, best, rows = 0, math.inf, []
@@ -216,7 +202,6 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict[str, Any
         mean, std = fit_standardisation(train_images, seed=cfg.seed)
         net = LBFNet(n_inputs=len(ch.SECONDARY_FEATURE_NAMES), hidden=tuple(cfg.hidden), n_outputs=fcfg.num_theta,
                      feature_mean=mean, feature_std=std)
-        _init_output_bias(net, theta_names)
         opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
 
     from lbf.filter.torch_filter import filter_pixels
@@ -243,7 +228,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict[str, Any
                 total = total + relmse_loss(pred, bank.reference[idx][flat], cfg.loss_epsilon) / cfg.images_per_batch
             total.backward()
             opt.step()
-            losses.append(float(total))
+            losses.append(float(total.detach()))
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}",
                             px_s=f"{len(losses) * per_image * cfg.images_per_batch / (time.perf_counter() - t0):.0f}")
         bar.close()
