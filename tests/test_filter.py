@@ -210,3 +210,58 @@ def test_config_validation():
         FilterConfig(variant="box")
     with pytest.raises(ValueError):
         FilterConfig(radius=-1)
+
+
+# ---------------------------------------------------------------- numba implementation
+
+fast = pytest.importorskip("lbf.filter.fast")
+
+
+def test_fast_exp_accuracy():
+    e = np.linspace(-5.0, 30.0, 20001).astype(np.float32)
+    approx = fast.exp_neg_array(e).astype(np.float64)
+    exact = np.exp(-e.astype(np.float64))
+    assert np.max(np.abs(approx / exact - 1)) < 3e-6
+
+
+@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+@pytest.mark.parametrize("tile", [(8, 16), (64, 64)])
+def test_fast_matches_torch(rng, variant, tile):
+    inp = random_inputs(rng, 19, 23)
+    cfg = FilterConfig(radius=4, variant=variant, nlm_patch_radius=2, color_coefficient=0.2)
+    theta = (0.05 * rng.random((19, 23, cfg.num_theta))).astype(np.float32)
+    theta[:3, :3, 0] = 5.0            # strong spatial term: exercises the cutoff and the offset skip
+    got = fast.apply_filter(inp, theta, cfg, tile=tile)
+    want = torch_at(inp, theta, cfg)
+    assert got.dtype == np.float32 and got.shape == (19, 23, 3)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+    # the filter actually filters: far from the input
+    assert np.abs(got - inp.color).mean() > 0.05
+
+
+def test_fast_box_mean_and_constant(rng):
+    inp = random_inputs(rng, 6, 9)
+    cfg = FilterConfig(radius=1, color_coefficient=0.0)
+    out = fast.apply_filter(inp, np.zeros((6, 9, 6), np.float32), cfg)
+    c = inp.color.astype(np.float64)
+    np.testing.assert_allclose(out[2, 4], c[1:4, 3:6].reshape(-1, 3).mean(0), rtol=1e-5)
+    np.testing.assert_allclose(out[0, 0], c[0:2, 0:2].reshape(-1, 3).mean(0), rtol=1e-5)
+    const = replace(inp, color=np.full_like(inp.color, 2.5))
+    out = fast.apply_filter(const, rng.random((6, 9, 7)).astype(np.float32), FilterConfig(radius=2, variant="nlm"))
+    np.testing.assert_allclose(out, 2.5, rtol=1e-5)
+
+
+def test_fast_rejects_bad_theta(rng):
+    inp = random_inputs(rng, 4, 4)
+    with pytest.raises(ValueError, match="theta has shape"):
+        fast.apply_filter(inp, np.zeros((4, 4, 6), np.float32), FilterConfig(variant="nlm"))
+    bad = np.zeros((4, 4, 6), np.float32)
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        fast.apply_filter(inp, bad, FilterConfig())
+
+
+def test_pairs_count():
+    # 3x3 image, r=1: per axis 2+3+2 = 7 neighbours → 49 pairs
+    assert fast.pairs(3, 3, 1) == 49
+    assert fast.pairs(1280, 720, 27) < 1280 * 720 * 55 * 55
