@@ -169,6 +169,11 @@ def test_equal_time_level_hand_computed(dataset):
     assert budget == pytest.approx(108.0) and level == 8 and "exceeds" in note
     with pytest.raises(ValueError, match="timing"):
         equal_time_level(SceneEntry("x", "f", 0, spp=[4], timings={}), 4, 1.0)
+    # Fixed per-render overhead: 4 spp took 0.4 s (0.1 s/spp), 8 spp 0.16 s (0.02 s/spp): the cheaper
+    # ratio bounds the marginal cost, so 0.08 s buys 4 more samples -> level 8.
+    noisy_timings = SceneEntry("y", "f", 0, spp=[4, 8], timings={"spp4": 0.4, "spp8": 0.16})
+    level, budget, note = equal_time_level(noisy_timings, 4, 0.08)
+    assert budget == pytest.approx(8.0) and level == 8 and "8-spp buffer" in note
 
 
 def test_equal_time_row(dataset, tmp_path, registry):

@@ -55,22 +55,33 @@ def render_time(scene: SceneEntry, spp: int) -> float:
         return math.nan
 
 
+def render_cost_per_spp(scene: SceneEntry) -> tuple[float, int]:
+    """(seconds per sample per image, level it came from): the smallest T(s)/s over the scene's levels.
+
+    Manifest timings include a fixed per-render cost (kernel compilation, set-up),
+    so T(s)/s = a/s + b overestimates the marginal cost b of a sample; the
+    smallest ratio over the levels is the tightest such bound. ValueError when
+    no level has a positive timing.
+    """
+    ratios = [(render_time(scene, s) / s, s) for s in scene.spp if render_time(scene, s) > 0]
+    if not ratios:
+        raise ValueError(f"manifest has no render timings 'spp<N>' for scene {scene.id}")
+    return min(ratios)
+
+
 def equal_time_level(scene: SceneEntry, spp: int, peer_time: float) -> tuple[int, float, str]:
     """The spp level the noisy input would reach if ``peer_time`` seconds went to rendering instead.
 
-    Render cost per sample comes from the manifest timing of the ``spp`` buffer.
-    Returns (largest level of the dataset <= budget, budget in spp, explanation).
-    Raises ValueError when the manifest has no usable timing.
+    budget = spp + peer_time / cost, cost from render_cost_per_spp. Returns
+    (largest level of the dataset <= budget, budget in spp, explanation).
     """
-    t = render_time(scene, spp)
-    if not (t > 0):
-        raise ValueError(f"manifest has no render timing 'spp{spp}' for scene {scene.id}")
-    per_spp = t / spp
+    per_spp, from_level = render_cost_per_spp(scene)
     budget = spp + peer_time / per_spp
     levels = sorted(s for s in scene.spp if s <= budget + 1e-9)
     level = levels[-1] if levels else spp
     note = (f"budget {budget:.2f} spp = {spp} spp + {peer_time:.3g} s / {per_spp * 1e3:.3g} ms per spp "
-            f"(manifest render time); used dataset level {level} spp (closest <= budget, not re-rendered)")
+            f"(manifest render time of the {from_level}-spp buffer / {from_level}); used dataset level "
+            f"{level} spp (closest <= budget, not re-rendered)")
     if level < budget and level == max(scene.spp):
         note += "; budget exceeds the highest level in the dataset"
     return level, budget, note
