@@ -110,6 +110,55 @@ def test_nlm_weights_hand_computed():
     np.testing.assert_allclose(fb[0, :, 0], [0.0, 0.15], atol=1e-7)
 
 
+def _nlm_brute_force(u: np.ndarray, v: np.ndarray, vals: np.ndarray, r: int, pr: int, k: float,
+                     thresh: float) -> np.ndarray:
+    """Direct NL-means: weights from (u, v), averaging ``vals``; patches over in-image pairs only."""
+    h, w, _ = u.shape
+    out = np.zeros_like(vals, dtype=np.float64)
+    for py in range(h):
+        for px in range(w):
+            acc, wsum = np.zeros(vals.shape[2]), 0.0
+            for qy in range(max(0, py - r), min(h, py + r + 1)):
+                for qx in range(max(0, px - r), min(w, px + r + 1)):
+                    if (qy, qx) == (py, px):
+                        wt = 1.0
+                    else:
+                        ds = []
+                        for sy in range(-pr, pr + 1):
+                            for sx in range(-pr, pr + 1):
+                                a, b = (py + sy, px + sx), (qy + sy, qx + sx)
+                                if not (0 <= a[0] < h and 0 <= a[1] < w and 0 <= b[0] < h and 0 <= b[1] < w):
+                                    continue
+                                vp, vq = v[a], v[b]
+                                ds.append(np.mean(((u[a] - u[b]) ** 2 - (vp + np.minimum(vp, vq)))
+                                                  / (1e-10 + k * k * (vp + vq))))
+                        wt = math.exp(-max(0.0, float(np.mean(ds))))
+                        wt = 0.0 if wt < thresh else wt
+                    acc += wt * vals[qy, qx]
+                    wsum += wt
+            out[py, px] = acc / wsum
+    return out
+
+
+def test_nlm_matches_brute_force_across_bands(rng, monkeypatch):
+    import lbf.baselines.nlm as nlm_mod
+
+    monkeypatch.setattr(nlm_mod, "_BAND_ROWS", 5)  # several bands with halos on 12 rows
+    h, w = 12, 14
+    ramp = np.linspace(0.2, 0.8, w)[None, :, None]
+    a = (ramp + 0.1 * rng.standard_normal((h, w, 3))).astype(np.float32)
+    b = (ramp + 0.1 * rng.standard_normal((h, w, 3))).astype(np.float32)
+    va = (0.01 * (0.5 + rng.random((h, w, 3)))).astype(np.float32)
+    vb = (0.01 * (0.5 + rng.random((h, w, 3)))).astype(np.float32)
+    params = NLMParams(window_radius=4, patch_radius=2, k=0.45)
+    fa, fb = nlm_cross_filter(a, b, va, vb, params)
+    ea = _nlm_brute_force(b.astype(np.float64), vb.astype(np.float64), a.astype(np.float64), 4, 2, 0.45, 0.05)
+    eb = _nlm_brute_force(a.astype(np.float64), va.astype(np.float64), b.astype(np.float64), 4, 2, 0.45, 0.05)
+    np.testing.assert_allclose(fa, ea, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(fb, eb, rtol=1e-5, atol=1e-6)
+    assert np.abs(fa - a).max() > 0.01  # real filtering happened, not the identity
+
+
 def test_nlm_reduces_flat_noise(rng):
     color = np.full((32, 32, 3), 0.5)
     bufs = make_buffers(color, rng, noise=0.3, spp=8)
@@ -123,6 +172,7 @@ def test_nlm_reduces_flat_noise(rng):
 def test_nlm_converged_texture_unchanged():
     y, x = np.mgrid[0:32, 0:32]
     color = np.stack([0.1 + 0.8 * ((x // 3 + y // 2) % 2), 0.02 * x, 0.5 + 0.3 * np.sin(y)], -1)
+    color[5:9, 5:9] = 5e4  # HDR highlight: huge distances must not corrupt nearby patch sums
     bufs = make_buffers(color)
     out = NLMDenoiser().denoise(bufs)
     np.testing.assert_allclose(out, color.astype(np.float32), atol=1e-6)

@@ -12,6 +12,10 @@ from lbf.baselines._common import as_output, box_filter, resolve_params
 from lbf.buffers import PixelBuffers
 
 
+#: Rows per parallel work item of the NL-means kernel (working set ~ band * width).
+_BAND_ROWS = 16
+
+
 @dataclass(frozen=True)
 class NLMParams:
     """Published defaults of Rousselle et al. 2012 (values from baselines.md)."""
@@ -34,107 +38,122 @@ class NLMParams:
 
 
 @nb.njit(parallel=True, cache=True)
-def _pixel_distances(ua: np.ndarray, va: np.ndarray, ub: np.ndarray, vb: np.ndarray, dy: int, dx: int,
-                     k2: float, pr: int, ha: np.ndarray, hb: np.ndarray, hv: np.ndarray) -> None:
-    """Per-pixel distances to the pixel at offset (dy, dx) for both buffers, box-summed along x.
+def _nlm_cross_bands(a: np.ndarray, b: np.ndarray, va: np.ndarray, vb: np.ndarray, r: int, pr: int, k2: float,
+                     thresh: float, cap: float, band: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cross NL-means over row bands (parallel); returns (A with B's weights, B with A's weights).
 
-    ``ha``/``hb`` receive the row sums (radius ``pr``) of the channel-averaged pixel
-    distances computed on buffer A / B; ``hv`` the row sums of the validity mask
-    (1 where the offset pixel lies inside the image).
+    Per band and window offset (dy, dx): channel-averaged pixel distances on the band
+    plus a ``pr`` halo (clamped at ``cap``), box sums along x (running) then along y
+    (direct), weights, accumulation. Working memory per band is O(band * W).
     """
-    h, w, c = ua.shape
-    for y in nb.prange(h):
+    h, w, c = a.shape
+    nbands = (h + band - 1) // band
+    out_a = np.empty((h, w, c))
+    out_b = np.empty((h, w, c))
+    for bi in nb.prange(nbands):
+        y0 = bi * band
+        y1 = min(h, y0 + band)
+        e0 = max(0, y0 - pr)
+        e1 = min(h, y1 + pr)
+        n = e1 - e0
+        ha = np.zeros((n, w))
+        hb = np.zeros((n, w))
+        hv = np.zeros((n, w))
         da = np.zeros(w)
         db = np.zeros(w)
         dv = np.zeros(w)
-        qy = y + dy
-        if 0 <= qy < h:
+        acc_a = np.zeros((y1 - y0, w, c))
+        acc_b = np.zeros((y1 - y0, w, c))
+        ws_a = np.zeros((y1 - y0, w))
+        ws_b = np.zeros((y1 - y0, w))
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                centre = dy == 0 and dx == 0
+                if not centre:
+                    for yy in range(e0, e1):
+                        da[:] = 0.0
+                        db[:] = 0.0
+                        dv[:] = 0.0
+                        qy = yy + dy
+                        if 0 <= qy < h:
+                            for x in range(max(0, -dx), min(w, w - dx)):
+                                qx = x + dx
+                                sa = 0.0
+                                sb = 0.0
+                                for cc in range(c):
+                                    vp = va[yy, x, cc]
+                                    vq = va[qy, qx, cc]
+                                    diff = a[yy, x, cc] - a[qy, qx, cc]
+                                    sa += (diff * diff - (vp + min(vp, vq))) / (1e-10 + k2 * (vp + vq))
+                                    vp = vb[yy, x, cc]
+                                    vq = vb[qy, qx, cc]
+                                    diff = b[yy, x, cc] - b[qy, qx, cc]
+                                    sb += (diff * diff - (vp + min(vp, vq))) / (1e-10 + k2 * (vp + vq))
+                                da[x] = min(sa / c, cap)
+                                db[x] = min(sb / c, cap)
+                                dv[x] = 1.0
+                        # running box sums along x; the cap keeps them free of cancellation
+                        sa = 0.0
+                        sb = 0.0
+                        sv = 0.0
+                        for x in range(min(pr, w - 1) + 1):
+                            sa += da[x]
+                            sb += db[x]
+                            sv += dv[x]
+                        row = yy - e0
+                        for x in range(w):
+                            ha[row, x] = sa
+                            hb[row, x] = sb
+                            hv[row, x] = sv
+                            if x + pr + 1 < w:
+                                sa += da[x + pr + 1]
+                                sb += db[x + pr + 1]
+                                sv += dv[x + pr + 1]
+                            if x - pr >= 0:
+                                sa -= da[x - pr]
+                                sb -= db[x - pr]
+                                sv -= dv[x - pr]
+                for y in range(y0, y1):
+                    qy = y + dy
+                    if qy < 0 or qy >= h:
+                        continue
+                    r0 = max(0, y - pr) - e0
+                    r1 = min(h - 1, y + pr) - e0
+                    for x in range(max(0, -dx), min(w, w - dx)):
+                        qx = x + dx
+                        if centre:
+                            wa = 1.0
+                            wb = 1.0
+                        else:
+                            sa = 0.0
+                            sb = 0.0
+                            sv = 0.0
+                            for rr in range(r0, r1 + 1):
+                                sa += ha[rr, x]
+                                sb += hb[rr, x]
+                                sv += hv[rr, x]
+                            # sv >= 1: the patch centre itself is a valid pair
+                            wa = np.exp(-max(0.0, sa / sv))
+                            wb = np.exp(-max(0.0, sb / sv))
+                            if wa < thresh:
+                                wa = 0.0
+                            if wb < thresh:
+                                wb = 0.0
+                        if wb > 0.0:
+                            for cc in range(c):
+                                acc_a[y - y0, x, cc] += wb * a[qy, qx, cc]
+                            ws_b[y - y0, x] += wb
+                        if wa > 0.0:
+                            for cc in range(c):
+                                acc_b[y - y0, x, cc] += wa * b[qy, qx, cc]
+                            ws_a[y - y0, x] += wa
+        for y in range(y0, y1):
             for x in range(w):
-                qx = x + dx
-                if qx < 0 or qx >= w:
-                    continue
-                sa = 0.0
-                sb = 0.0
+                # the centre weight is 1, so both sums are >= 1
                 for cc in range(c):
-                    vp = va[y, x, cc]
-                    vq = va[qy, qx, cc]
-                    diff = ua[y, x, cc] - ua[qy, qx, cc]
-                    sa += (diff * diff - (vp + min(vp, vq))) / (1e-10 + k2 * (vp + vq))
-                    vp = vb[y, x, cc]
-                    vq = vb[qy, qx, cc]
-                    diff = ub[y, x, cc] - ub[qy, qx, cc]
-                    sb += (diff * diff - (vp + min(vp, vq))) / (1e-10 + k2 * (vp + vq))
-                da[x] = sa / c
-                db[x] = sb / c
-                dv[x] = 1.0
-        # running box sums along x (in-image positions only)
-        acc_a = 0.0
-        acc_b = 0.0
-        acc_v = 0.0
-        for x in range(min(pr, w - 1) + 1):
-            acc_a += da[x]
-            acc_b += db[x]
-            acc_v += dv[x]
-        for x in range(w):
-            ha[y, x] = acc_a
-            hb[y, x] = acc_b
-            hv[y, x] = acc_v
-            if x + pr + 1 < w:
-                acc_a += da[x + pr + 1]
-                acc_b += db[x + pr + 1]
-                acc_v += dv[x + pr + 1]
-            if x - pr >= 0:
-                acc_a -= da[x - pr]
-                acc_b -= db[x - pr]
-                acc_v -= dv[x - pr]
-
-
-@nb.njit(parallel=True, cache=True)
-def _accumulate(a: np.ndarray, b: np.ndarray, dy: int, dx: int, pr: int, thresh: float,
-                ha: np.ndarray, hb: np.ndarray, hv: np.ndarray,
-                out_a: np.ndarray, out_b: np.ndarray, wsum_a: np.ndarray, wsum_b: np.ndarray) -> None:
-    """Finish the patch sums along y, turn distances into weights and accumulate the cross filter.
-
-    Buffer A is filtered with weights computed on B (``hb``) and B with weights from A.
-    """
-    h, w, c = a.shape
-    centre = dy == 0 and dx == 0
-    for y in nb.prange(h):
-        qy = y + dy
-        if qy < 0 or qy >= h:
-            continue
-        y0 = max(0, y - pr)
-        y1 = min(h - 1, y + pr)
-        for x in range(w):
-            qx = x + dx
-            if qx < 0 or qx >= w:
-                continue
-            if centre:
-                wa = 1.0
-                wb = 1.0
-            else:
-                sa = 0.0
-                sb = 0.0
-                sv = 0.0
-                for yy in range(y0, y1 + 1):
-                    sa += ha[yy, x]
-                    sb += hb[yy, x]
-                    sv += hv[yy, x]
-                # sv >= 1 here: the centre of the patch is a valid pair
-                wa = np.exp(-max(0.0, sa / sv))
-                wb = np.exp(-max(0.0, sb / sv))
-                if wa < thresh:
-                    wa = 0.0
-                if wb < thresh:
-                    wb = 0.0
-            if wb > 0.0:
-                for cc in range(c):
-                    out_a[y, x, cc] += wb * a[qy, qx, cc]
-                wsum_b[y, x] += wb
-            if wa > 0.0:
-                for cc in range(c):
-                    out_b[y, x, cc] += wa * b[qy, qx, cc]
-                wsum_a[y, x] += wa
+                    out_a[y, x, cc] = acc_a[y - y0, x, cc] / ws_b[y - y0, x]
+                    out_b[y, x, cc] = acc_b[y - y0, x, cc] / ws_a[y - y0, x]
+    return out_a, out_b
 
 
 def dual_buffer_variance(a: np.ndarray, b: np.ndarray, half_var: np.ndarray, smoothing_radius: int) -> np.ndarray:
@@ -153,23 +172,20 @@ def nlm_cross_filter(a: np.ndarray, b: np.ndarray, var_a: np.ndarray, var_b: np.
     """Cross-filter half buffers: (A filtered with B's weights, B filtered with A's weights).
 
     All inputs (H, W, C) float32, variances of each half buffer's pixel mean (>= 0).
-    Memory is O(H W C): the window is visited one offset at a time.
+    Memory is O(H W C): each row band visits the window one offset at a time.
     """
     if not (a.shape == b.shape == var_a.shape == var_b.shape) or a.ndim != 3:
         raise ValueError(f"NLM inputs must share one (H, W, C) shape, got {a.shape}, {b.shape}, {var_a.shape}, {var_b.shape}")
     a64, b64 = (np.ascontiguousarray(x, dtype=np.float64) for x in (a, b))
     va64, vb64 = (np.ascontiguousarray(np.maximum(x, 0.0), dtype=np.float64) for x in (var_a, var_b))
-    h, w, c = a.shape
-    ha, hb, hv = np.zeros((h, w)), np.zeros((h, w)), np.zeros((h, w))
-    out_a, out_b = np.zeros((h, w, c)), np.zeros((h, w, c))
-    wsum_a, wsum_b = np.zeros((h, w)), np.zeros((h, w))
-    r, pr, k2 = params.window_radius, params.patch_radius, params.k * params.k
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            _pixel_distances(a64, va64, b64, vb64, dy, dx, k2, pr, ha, hb, hv)
-            _accumulate(a64, b64, dy, dx, pr, params.weight_threshold, ha, hb, hv, out_a, out_b, wsum_a, wsum_b)
-    # the centre weight is 1, so both sums are >= 1
-    return ((out_a / wsum_b[..., None]).astype(np.float32), (out_b / wsum_a[..., None]).astype(np.float32))
+    pr = params.patch_radius
+    # Capping a pixel distance at 60 * patch size leaves every weight unchanged: a patch
+    # holding such a pixel has mean distance >= 55 (a pixel term is >= -1/k^2), i.e. weight
+    # < e^-55, cut by the threshold. It keeps the running sums free of cancellation.
+    cap = 60.0 * (2 * pr + 1) ** 2 * max(1.0, (0.45 / params.k) ** 2)
+    fa, fb = _nlm_cross_bands(a64, b64, va64, vb64, params.window_radius, pr, params.k * params.k,
+                              params.weight_threshold, cap, _BAND_ROWS)
+    return fa.astype(np.float32), fb.astype(np.float32)
 
 
 class NLMDenoiser:
