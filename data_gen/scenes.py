@@ -536,15 +536,16 @@ def _family_glass(rng, w, h):
     objs = []
     for p in pts:
         kind = "dielectric" if rng.random() < 0.7 else "roughdielectric"
-        objs.append(_object(rng, p, *_material(rng, kind), shape=str(rng.choice(["sphere", "sphere", "cube"]))))
+        objs.append(_object(rng, p, *_material(rng, kind), shape=str(rng.choice(["sphere", "sphere", "sphere", "cube"]))))
     for p in _place(rng, int(rng.integers(0, 3)), 2.0, 1.2, pts):
         objs.append(_object(rng, p, *_material(rng)))
     params["objects"] = _add_objects(scene, objs)
-    # small, bright light: sharp caustics (and the fireflies that come with them)
+    # a smallish light: visible caustics; not too small, or a 1024-spp reference stays speckled
     pos = np.array([rng.uniform(-2.5, 2.5), rng.uniform(3, 5), rng.uniform(-2, 2)])
-    scene["light"], params["light"] = _sphere_light(rng, pos, float(rng.uniform(0.1, 0.35)), [0, 0, 0],
+    scene["light"], params["light"] = _sphere_light(rng, pos, float(rng.uniform(0.3, 0.7)), [0, 0, 0],
                                                     power=rng.uniform(0.8, 1.5))
-    _fill_light(rng, scene, params, 0.5, (0.03, 0.15))
+    # always a fill: what is seen through the glass is then mostly the (easy) environment
+    _fill_light(rng, scene, params, 1.0, (0.1, 0.4))
     scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.5, 0], (5, 8), (20, 55))
     return scene, params
 
