@@ -160,3 +160,15 @@ def test_export_cli(tmp_path, capsys):
     assert export_cli.main([str(tmp_path / "bad.pt"), "--out", str(tmp_path / "y.onnx")]) == 2
     assert "not a readable torch checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "y.onnx").exists()
+
+
+def test_prediction_does_not_depend_on_the_crop(tmp_path, rng):
+    """Crops starting at multiples of COLUMN_ALIGN give bit-identical theta (what exact tiling relies on)."""
+    ckpt, _ = make_checkpoint(9)
+    export_checkpoint(ckpt, tmp_path / "m.onnx")
+    model = om.ThetaModel(tmp_path / "m.onnx")
+    raw = rng.standard_normal((90, 200, 36)).astype(np.float32)
+    full = model.predict(raw)
+    a = om.COLUMN_ALIGN
+    for y0, y1, x0, x1 in ((0, 90, 0, 200), (7, 61, a, 173), (30, 31, 2 * a, 2 * a + 9), (1, 90, 0, 77)):
+        np.testing.assert_array_equal(model.predict(raw[y0:y1, x0:x1], max_pixels=5000), full[y0:y1, x0:x1])

@@ -35,6 +35,11 @@ KEY_TRAIN_DIGEST = "lbf.train_config_sha256"  # sha256 of the training config, c
 KEY_VERSION = "lbf.version"                   # project version that exported the model
 KEY_OPSET = "lbf.opset"
 KEY_ARCH = "lbf.architecture"                 # JSON of LBFNet.init_kwargs without the statistics
+#: predict() pads rows to a multiple of this many pixels. onnxruntime's vector kernels can round a pixel
+#: differently (1 ulp) depending on its position in the flattened batch; with padded rows a pixel's position
+#: modulo 64 is its column modulo 64, so tiles whose origins are multiples of 64 reproduce the untiled theta
+#: bit for bit.
+COLUMN_ALIGN = 64
 REQUIRED_KEYS = (KEY_FORMAT, KEY_FEATURES, KEY_THETA, KEY_FILTER, KEY_TRAIN_DIGEST, KEY_VERSION, KEY_OPSET)
 
 
@@ -156,17 +161,20 @@ class ThetaModel:
     def predict(self, secondary: np.ndarray, max_pixels: int = 1 << 20) -> np.ndarray:
         """(H, W, 36) float32 raw secondary features -> (H, W, K) float32 theta (>= 0).
 
-        Runs in row bands of at most ``max_pixels`` pixels (the MLP is per pixel,
-        so banding is exact) to bound onnxruntime's working memory.
+        Runs in row bands of about ``max_pixels`` pixels (the MLP is per pixel, so
+        banding is exact) to bound onnxruntime's working memory; rows are padded
+        to a multiple of COLUMN_ALIGN (see there).
         """
         if secondary.ndim != 3 or secondary.shape[2] != len(ch.SECONDARY_FEATURE_NAMES):
             raise ValueError(f"secondary features have shape {secondary.shape}, expected (H, W, 36)")
         h, w = secondary.shape[:2]
+        wp = -(-w // COLUMN_ALIGN) * COLUMN_ALIGN
         out = np.empty((h, w, self.num_theta), np.float32)
-        rows = max(1, max_pixels // max(w, 1))
+        rows = max(1, max_pixels // wp)
         for y0 in range(0, h, rows):
             band = secondary[y0:y0 + rows]
-            x = np.ascontiguousarray(band.transpose(2, 0, 1)[None], dtype=np.float32)
+            x = np.zeros((1, band.shape[2], band.shape[0], wp), np.float32)
+            x[0, :, :, :w] = band.transpose(2, 0, 1)
             (theta,) = self._session.run([OUTPUT_NAME], {INPUT_NAME: x})
-            out[y0:y0 + band.shape[0]] = theta[0].transpose(1, 2, 0)
+            out[y0:y0 + band.shape[0]] = theta[0, :, :, :w].transpose(1, 2, 0)
         return out

@@ -1,0 +1,149 @@
+"""``lbf denoise``: denoise one buffer file with LBF (onnxruntime, no torch) or any registered method."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lbf import exr
+from lbf.buffers import BufferError
+from lbf.inference.onnx_model import ModelError
+from lbf.methods import METHODS, method_class
+
+PROG = "lbf denoise"
+#: Methods that are tiled and take --tile.
+TILED_METHODS = ("lbf", "cbf")
+
+DESCRIPTION = """\
+Denoise a noisy lbf buffer file (an EXR with per-pixel feature statistics, as written
+by `lbf render` / `lbf datagen`) and write the result as an RGB float32 EXR.
+
+--method lbf (default) runs the learned filter: secondary features -> network
+(onnxruntime, CPU) -> cross-bilateral filter -> spike removal. The network is
+--model, or the model shipped with the package. Large images are processed in
+tiles (--tile) with a halo, so the result equals the untiled one and memory stays
+bounded. Other methods: cbf (the same filter with fixed parameters), the classical
+baselines nlm, sure, lwr, rpf (rpf needs the .samples.npz sidecar), oidn (Intel
+Open Image Denoise) and noisy (the input colour unchanged).
+
+Exit codes: 0 done, 2 bad input (missing/invalid file, missing channels, NaN/Inf
+without --sanitize, model that does not match, output in the way); nothing is
+written on error and the output appears atomically.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", metavar="IN.exr", help="noisy buffer file")
+    p.add_argument("-o", "--output", metavar="OUT.exr", required=True, help="denoised RGB EXR to write")
+    p.add_argument("--method", default="lbf", choices=list(METHODS), help="denoiser (default: lbf)")
+    p.add_argument("--model", metavar="MODEL.onnx", default=None,
+                   help="exported LBF network (default: the shipped lbf/models/default.onnx); --method lbf only")
+    p.add_argument("--tile", type=int, default=512, metavar="N",
+                   help="tile size in pixels for lbf/cbf, 0 = untiled (default: 512; a halo is added around each)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="onnxruntime threads for the network (default: all cores)")
+    p.add_argument("--sanitize", action="store_true",
+                   help="replace NaN by 0 and +/-Inf by the channel's largest/smallest finite value "
+                        "(default: refuse inputs holding them)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary on stderr")
+    return p
+
+
+class UsageError(ValueError):
+    """Bad command-line input: reported in one line, exit code 2."""
+
+
+def _check_paths(inp: Path, out: Path, force: bool) -> None:
+    if not inp.exists():
+        raise UsageError(f"{inp}: no such file")
+    if out.suffix.lower() != ".exr":
+        raise UsageError(f"{out}: output must be an .exr file")
+    if out.exists() or out.is_symlink():
+        try:
+            same = out.samefile(inp)
+        except OSError:
+            same = False
+        if same:
+            raise UsageError(f"{out}: output is the input file; choose another output path")
+        if out.is_dir():
+            raise UsageError(f"{out}: output is a directory")
+        if not force:
+            raise UsageError(f"{out}: exists; pass --force to overwrite it")
+    elif out.resolve() == inp.resolve():
+        raise UsageError(f"{out}: output is the input file; choose another output path")
+
+
+def _method_options(name: str, args: argparse.Namespace) -> dict:
+    if args.model is not None and name != "lbf":
+        raise UsageError(f"--model applies to --method lbf only, not {name!r}")
+    if args.tile < 0:
+        raise UsageError(f"--tile {args.tile}: must be >= 0")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads {args.threads}: must be >= 1")
+    opts: dict = {}
+    if name in TILED_METHODS:
+        opts.update(tile=args.tile, progress=not args.quiet)
+    if name == "lbf":
+        opts.update(model=args.model, threads=args.threads)
+    return opts
+
+
+def _nonfinite_summary(counts: dict[str, int]) -> str:
+    total = sum(counts.values())
+    shown = ", ".join(f"{k} ({v})" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])[:6])
+    more = f" and {len(counts) - 6} more" if len(counts) > 6 else ""
+    return f"{total} NaN/Inf values in {len(counts)} channel(s): {shown}{more}"
+
+
+def run(args: argparse.Namespace) -> str:
+    """Do the work; returns the summary line. Raises UsageError/BufferError/ModelError on bad input."""
+    inp, out = Path(args.input), Path(args.output)
+    _check_paths(inp, out, args.force)
+    cls = method_class(args.method)
+    options = _method_options(args.method, args)
+    t0 = time.perf_counter()
+    method = cls(**options)  # load and validate the model before reading a large input
+    buffers, counts = exr.read_buffers_sanitized(inp, load_samples=bool(cls.needs_samples))
+    if counts and not args.sanitize:
+        raise UsageError(f"{inp}: {_nonfinite_summary(counts)}; pass --sanitize to replace them")
+    notes = [f"sanitized {_nonfinite_summary(counts)}"] if counts else []
+    t1 = time.perf_counter()
+    image = method.denoise(buffers)
+    t2 = time.perf_counter()
+    bad = int(image.size - np.count_nonzero(np.isfinite(image)))
+    if bad:
+        raise RuntimeError(f"method {args.method} produced {bad} NaN/Inf output values; nothing written")
+    attrs = {"lbf_method": args.method, "source": inp.name, "spp": buffers.spp}
+    if args.method == "lbf":
+        attrs["lbf_model"] = Path(method.model.path).name
+        attrs["lbf_model_train_sha256"] = method.model.info.train_config_sha256
+    exr.write_rgb(out, image, attrs)
+    t3 = time.perf_counter()
+    return "; ".join([f"{inp} ({buffers.width}x{buffers.height}, {buffers.spp} spp) -> {out} with {args.method}: "
+                      f"read {t1 - t0:.2f} s, denoise {t2 - t1:.2f} s, write {t3 - t2:.2f} s"] + notes)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        summary = run(args)
+    except (UsageError, BufferError, ModelError, OSError) as exc:
+        print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    if not args.quiet:
+        print(summary, file=sys.stderr)
+    return 0
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    return text.splitlines()[0]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""The LBF denoiser for inference (no torch) and its fixed-parameter ablation.
+
+Pipeline per tile: lbf.features.prepare_inputs -> theta -> lbf.filter.fast.apply_filter
+-> lbf.features.spikes.remove_output_spikes. ``lbf`` gets theta per pixel from
+the exported network (onnxruntime); ``cbf`` uses one hand-set theta for every
+pixel: the same features, window and filter, without learning.
+
+Large images are processed in tiles with a halo wide enough that the stitched
+result equals the untiled one (lbf.inference.tiling).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lbf import channels as ch
+from lbf.buffers import PixelBuffers
+from lbf.inference.onnx_model import COLUMN_ALIGN, ModelError, ThetaModel
+from lbf.inference.tiling import run_tiled
+
+#: Where the trained default model is installed (package data).
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default.onnx"
+#: Padded tile origins are multiples of this: onnxruntime's theta is then bit-identical to the untiled
+#: one (see onnx_model.COLUMN_ALIGN); preprocessing and filter are exact at any offset.
+TILE_ALIGN = COLUMN_ALIGN
+#: Output spike removal looks at the 8 neighbours of each filtered pixel.
+SPIKE_HALO = 1
+
+
+def default_model_path() -> Path:
+    """The shipped model; ModelError when it is not installed."""
+    if not DEFAULT_MODEL.is_file():
+        raise ModelError(f"no default model installed at {DEFAULT_MODEL}; pass a model file "
+                         "(lbf denoise --model model.onnx; make one with `lbf export RUN --out model.onnx`)")
+    return DEFAULT_MODEL
+
+
+def pipeline_halo(config: Any) -> int:
+    """Pixels of context one output pixel depends on: preprocessing + filter window (+ NLM patch) + spike removal."""
+    from lbf.features import PREPROCESS_HALO
+
+    extra = config.nlm_patch_radius if config.variant == "nlm" else 0
+    return int(PREPROCESS_HALO) + int(config.radius) + int(extra) + SPIKE_HALO
+
+
+class _FilterDenoiser:
+    """Shared tiled pipeline; subclasses provide ``config`` and ``theta_for(inputs)``."""
+
+    needs_samples = False
+    config: Any
+    tile: int
+    progress: bool
+
+    def theta_for(self, inputs: Any) -> np.ndarray:  # (H, W, K) float32
+        raise NotImplementedError
+
+    @property
+    def halo(self) -> int:
+        return pipeline_halo(self.config)
+
+    def denoise_untiled(self, buffers: PixelBuffers) -> np.ndarray:
+        """The whole pipeline on ``buffers`` at once: (H, W, 3) float32."""
+        from lbf.features import prepare_inputs
+        from lbf.features.spikes import remove_output_spikes
+        from lbf.filter.fast import apply_filter
+
+        inputs = prepare_inputs(buffers)
+        theta = self.theta_for(inputs)
+        filtered = apply_filter(inputs, theta, self.config)
+        return np.asarray(remove_output_spikes(filtered), np.float32)
+
+    def denoise(self, buffers: PixelBuffers) -> np.ndarray:
+        """(H, W, 3) float32 denoised colour, tiled when the image exceeds ``tile``."""
+        return run_tiled(buffers, self.denoise_untiled, self.tile, self.halo, align=TILE_ALIGN,
+                         progress=self.progress, desc=self.name)
+
+
+@dataclass(frozen=True)
+class LBFParams:
+    """Options of the learned filter: model file (None: the shipped default) and tile size (0: untiled)."""
+
+    model: str | None = None
+    tile: int = 512
+    threads: int | None = None
+
+
+class LBFDenoiser(_FilterDenoiser):
+    """Learned bilateral filter: theta per pixel from the exported network."""
+
+    name = "lbf"
+
+    def __init__(self, *, model: str | os.PathLike | None = None, tile: int = 512, progress: bool = False,
+                 threads: int | None = None) -> None:
+        self.params = LBFParams(None if model is None else str(model), int(tile), threads)
+        if self.params.tile < 0:
+            raise ValueError(f"tile {tile} is negative")
+        path = default_model_path() if model is None else Path(model)
+        self.model = ThetaModel(path, threads=threads)
+        self.config = self.model.filter_config
+        self.tile, self.progress = self.params.tile, bool(progress)
+
+    def theta_for(self, inputs: Any) -> np.ndarray:
+        return self.model.predict(inputs.secondary)
+
+
+@dataclass(frozen=True)
+class CBFParams:
+    """Fixed filter parameters of the ablation: lbf.md's typical learned values, one for every pixel.
+
+    ``spatial`` multiplies the squared pixel distance (1/(2 sigma_s^2); 0.005 ~ sigma_s 10 px);
+    the others multiply each feature group's variance-normalised squared distance.
+    """
+
+    spatial: float = 0.005
+    world: float = 0.0
+    normal: float = 0.01
+    texture1: float = 0.09
+    texture2: float = 0.8
+    visibility: float = 1.3
+    radius: int = 27
+    tile: int = 512
+
+    def __post_init__(self) -> None:
+        for name in ch.THETA_NAMES:
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"cbf: {name}={getattr(self, name)} must be >= 0")
+        if self.radius < 1 or self.tile < 0:
+            raise ValueError(f"cbf: radius {self.radius} must be >= 1 and tile {self.tile} >= 0")
+
+    @property
+    def theta(self) -> np.ndarray:
+        """(6,) float32 in channels.THETA_NAMES order."""
+        return np.array([getattr(self, n) for n in ch.THETA_NAMES], np.float32)
+
+
+assert tuple(f.name for f in fields(CBFParams))[:len(ch.THETA_NAMES)] == ch.THETA_NAMES
+
+
+class FixedThetaDenoiser(_FilterDenoiser):
+    """Cross-bilateral filter with LBF's features and window and a fixed theta (the no-learning ablation)."""
+
+    name = "cbf"
+
+    def __init__(self, *, progress: bool = False, **options: Any) -> None:
+        self.params = replace(CBFParams(), **options)  # TypeError names an unknown option
+        from lbf.filter.config import FilterConfig
+
+        self.config = FilterConfig(radius=self.params.radius, variant="bilateral")
+        self.tile, self.progress = self.params.tile, bool(progress)
+
+    def theta_for(self, inputs: Any) -> np.ndarray:
+        return np.ascontiguousarray(np.broadcast_to(self.params.theta, (inputs.height, inputs.width,
+                                                                         len(ch.THETA_NAMES))))
+
+    def describe(self) -> dict[str, Any]:
+        return asdict(self.params)
