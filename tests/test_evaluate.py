@@ -274,3 +274,30 @@ def test_summary_marks_best_only_among_complete_means():
     assert '<td class="best">0.1 ★</td>' in per_scene  # s1: b wins
     assert '<td class="best">0.4 ★</td>' in per_scene  # s2: a wins, b failed
     assert '<td class="">failed</td>' in per_scene
+
+
+class NeedsSamples:
+    """Needs per-sample records (like RPF); returns the mean of its samples' colour."""
+
+    name = "needs_samples"
+    needs_samples = True
+
+    def denoise(self, buffers):
+        from lbf import channels as ch
+
+        return buffers.samples.feature(ch.COLOR).mean(axis=2).astype(np.float32)
+
+
+def test_sample_methods_skipped_without_records(tmp_path, monkeypatch):
+    monkeypatch.setitem(methods_mod.METHODS, "needs_samples", f"{__name__}:NeedsSamples")
+    root = tmp_path / "data"
+    ds = make_dataset(root, n_scenes=1)
+    scene = ds.scenes[0]
+    bufs, _ = synthetic_buffers(32, 32, 4, seed=5, with_samples=True)
+    write_buffers(scene.buffer_path(4), bufs)  # records at 4 spp only
+    ev = run_evaluation(_cfg(ds, tmp_path / "r", ["noisy", "needs_samples"], equal_time=False))
+    rows = {(r.spp, r.method): r for r in ev.rows}
+    assert rows[(4, "needs_samples")].status == "ok"
+    # the samples' mean is the pixel mean: same score as the noisy input
+    assert rows[(4, "needs_samples")].relmse == pytest.approx(rows[(4, "noisy")].relmse, rel=1e-5)
+    assert rows[(8, "needs_samples")].status == "skipped" and "per-sample" in rows[(8, "needs_samples")].note

@@ -4,7 +4,8 @@ Columns (see docs/evaluation.md):
 
 - ``scene``, ``family``, ``spp``, ``method``: what was evaluated (spp = the row's spp level);
 - ``status``: ``ok``, ``failed`` (import error, exception or bad output: see ``error``) or
-  ``skipped`` (equal-time row without a usable peer time or render timing: see ``note``);
+  ``skipped`` (the dataset lacks what the row needs: per-sample records for RPF at that spp, or a
+  peer time / render timing for the equal-time row; see ``note``);
 - ``relmse_eps0.01``: mean of (x - r)^2 / (r^2 + 0.01) over pixels and channels, linear HDR;
 - ``psnr_tonemapped_db``, ``ssim_tonemapped``: on tonemapped images (lbf.metrics.TONEMAP_NAME);
 - ``time_s``: wall time of the method's ``denoise`` call alone (0 for the equal-time row);

@@ -22,7 +22,7 @@ from lbf.config import config_to_dict, save_config
 from lbf.dataset import Manifest, SceneEntry, load_manifest
 from lbf.evaluate.config import EQUAL_TIME, RESULT_DEFINING_FIELDS, EvaluateConfig
 from lbf.evaluate.results import FAILED, OK, RESULTS_NAME, SKIPPED, ResultRow, read_results, write_results
-from lbf.exr import read_buffers, read_header, read_reference, read_rgb, write_rgb
+from lbf.exr import read_buffers, read_header, read_reference, read_rgb, samples_path, write_rgb
 from lbf.methods import Denoiser, create_method
 from lbf.metrics import crop_border, psnr, relmse, ssim
 
@@ -160,7 +160,7 @@ def _select_scenes(manifest: Manifest, cfg: EvaluateConfig) -> list[SceneEntry]:
 
 
 class _SceneInputs:
-    """Lazily read and cache one (scene, spp)'s buffers (with and without samples) and the reference."""
+    """Lazily read and cache one scene's reference and its buffers per (spp, with samples)."""
 
     def __init__(self, scene: SceneEntry) -> None:
         self.scene = scene
@@ -188,10 +188,6 @@ class _SceneInputs:
         if isinstance(got, BufferError):
             raise got
         return got
-
-    def drop(self, spp: int) -> None:
-        for k in [k for k in self._bufs if k[0] == spp]:
-            del self._bufs[k]
 
 
 def run_evaluation(cfg: EvaluateConfig, log: Callable[[str], None] | None = None) -> Evaluation:
@@ -348,6 +344,11 @@ def _method_row(si: _SceneInputs, spp: int, name: str, method: Denoiser | str, c
             except (BufferError, ValueError):
                 image = None
         if image is None:
+            if method.needs_samples and not samples_path(scene.buffer_path(spp)).exists():
+                # the dataset lacks the input at this level: not the method's failure
+                row.status = SKIPPED
+                row.note = f"no per-sample records at {spp} spp in the dataset ({name} needs them)"
+                return row
             bufs = si.buffers(spp, bool(method.needs_samples))
             if bufs.color.shape != ref.mean.shape:
                 raise BufferError(f"{scene.buffer_path(spp)}: image {bufs.color.shape} differs from the "
