@@ -9,9 +9,9 @@ Rows (samples per second, higher is better; ratio = row / path):
 - ``render_reference``: colour-only passes of our integrator with float64
   mean/variance accumulation.
 
-Every row is warmed up once (kernel compilation), then timed ``--repeats``
-times after ``np.array`` of the result (Dr.Jit is asynchronous); the median is
-reported. Run with ``nice``: ``nice .venv/bin/python -m bench.bench_integrator``.
+Every row is warmed up once (kernel compilation), then all rows are timed
+round-robin ``--repeats`` times, each after ``np.array`` of its result (Dr.Jit
+is asynchronous); the median is reported. Run with ``nice``: ``nice .venv/bin/python -m bench.bench_integrator``.
 """
 from __future__ import annotations
 
@@ -21,14 +21,17 @@ import sys
 import time
 
 
-def _time(fn, repeats: int) -> float:
-    fn()  # warm-up: compiles the kernel (or loads it from the disk cache)
-    times = []
+def _time_interleaved(fns: list, repeats: int) -> list[float]:
+    """Median seconds per function; repeats run round-robin so machine load hits every row alike."""
+    for fn in fns:
+        fn()  # warm-up: compiles the kernel (or loads it from the disk cache)
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            times[i].append(time.perf_counter() - t0)
+    return [statistics.median(t) for t in times]
 
 
 def _scene(name: str, size: int):
@@ -67,7 +70,8 @@ def run(scene_name: str, size: int, spp: int, max_depth: int, repeats: int) -> l
             ("render_buffers", lambda: render_buffers(scene, spp, 1, max_depth=max_depth)),
             ("render_reference", lambda: render_reference(scene, spp, 1, max_depth=max_depth, pass_spp=spp,
                                                           progress=False))]
-    return [(name, n / _time(fn, repeats)) for name, fn in rows]
+    secs = _time_interleaved([fn for _, fn in rows], repeats)
+    return [(name, n / t) for (name, _), t in zip(rows, secs)]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -39,7 +39,7 @@ class RenderConfig:
     ref_spp: Optional[int] = field(default=None, metadata={
         "help": "also render a reference with this many samples per pixel (needs --ref-out)"})
     ref_out: Optional[str] = field(default=None, metadata={"help": "reference output file (needs --ref-spp)"})
-    ref_pass_spp: int = field(default=64, metadata={"help": "samples per pixel per reference pass"})
+    ref_pass_spp: int = field(default=128, metadata={"help": "samples per pixel per reference pass"})
     res: Optional[tuple[int, ...]] = field(default=None, metadata={
         "help": "override the resolution: --res W H (default: the scene film's)"})
     seed: int = field(default=0, metadata={"help": "random seed (the reference uses seed + 1)"})

@@ -27,7 +27,7 @@ from lbf.buffers import BufferError, PixelBuffers, Reference, buffers_from_array
 
 #: Upper bound of samples traced in one integrator call (~23 floats each are kept per sample).
 MAX_SAMPLES_PER_PASS = 1 << 22
-DEFAULT_REF_PASS_SPP = 64
+DEFAULT_REF_PASS_SPP = 128  # per-pass overhead ~60 ms: bigger passes, fewer of them
 
 SetTime = Callable[[float], None]
 

@@ -67,7 +67,7 @@ def _path_mean_var(mi, scene, spp: int, passes: int, max_depth: int):
 def _block_z(mean_a, var_a, mean_b, var_b, block: int) -> np.ndarray:
     """z-scores of the difference of block means (block x block pixels, per channel).
 
-    Blocks where both sides are noise-free (empty sky) must agree exactly and are left out."""
+    Blocks where both sides are noise-free (constant sky) must agree to float precision and are left out."""
     h, w, c = mean_a.shape
 
     def blocks(x):
@@ -76,8 +76,9 @@ def _block_z(mean_a, var_a, mean_b, var_b, block: int) -> np.ndarray:
     n = block * block
     da = blocks(mean_a).mean((1, 3)) - blocks(mean_b).mean((1, 3))
     va = (blocks(var_a).sum((1, 3)) + blocks(var_b).sum((1, 3))) / (n * n)
-    noiseless = va == 0
-    assert (da[noiseless] == 0).all(), "noise-free blocks differ"
+    scale = np.maximum(np.abs(blocks(mean_a).mean((1, 3))), 1.0)
+    noiseless = np.sqrt(va) <= 1e-6 * scale  # constant colour: variance is float rounding only
+    assert (np.abs(da[noiseless]) <= 1e-6 * scale[noiseless]).all(), "noise-free blocks differ"
     return (da[~noiseless] / np.sqrt(va[~noiseless])).ravel()
 
 
@@ -297,3 +298,20 @@ def test_integrator_works_through_mi_render(mi):
     img = np.array(mi.render(scene, integrator=mi.load_dict({"type": "lbf_features"}), spp=4))
     assert img.shape == (8, 8, 3 + len(AOV_NAMES))
     assert np.isfinite(img).all() and img[..., :3].mean() > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", ["dof", "soft_shadows", "glossy", "glass", "textured", "envmap", "indirect",
+                                    "motion"])
+def test_colour_matches_builtin_path_on_scene_families(mi, family):
+    """Same block z-test on every procedural family (motion: the scene at its load-time pose)."""
+    from data_gen.renderer import render_reference
+    from data_gen.scenes import make_scene
+
+    scene = mi.load_dict(make_scene(family, 11, 32, 32).scene_dict)
+    ref = render_reference(scene, 512, seed=3, max_depth=8, pass_spp=128, progress=False)
+    p_mean, p_var = _path_mean_var(mi, scene, spp=64, passes=8, max_depth=8)
+    z = _block_z(ref.mean.astype(np.float64), ref.var.astype(np.float64), p_mean, p_var, block=8)
+    assert z.size >= 24
+    assert np.abs(z).max() < 4.5, f"max |z| = {np.abs(z).max():.2f}"
+    assert np.mean(z * z) < 2.0, f"mean z^2 = {np.mean(z * z):.2f}"
