@@ -1,0 +1,248 @@
+"""NL-means prefilter of the geometric features (world, normal, texture 1/2, visibility).
+
+Per feature group g with C channels, for a pixel i and each offset o in the
+11x11 search window (j = i + o inside the image):
+
+- pixel distance  d(p, o) = (1/C) sum_q (f_pq - f_(p+o)q)^2 / (1e-10 + v_pq + v_(p+o)q)
+- patch distance  D(p, o) = mean of d(p', o) over the 7x7 patch p' around p
+  (only pairs with p' and p'+o both inside the image are averaged)
+- weight          w(p, o) = exp(-max(0, D(p, o)))
+- final weight    W(i, o) = mean of w(p, o) over the 5x5 window p around i (same validity rule)
+
+then f~_i = sum_o W f_(i+o) / sum_o W and v~_i = sum_o W v_(i+o) / sum_o W.
+
+The variance is filtered with the *same* (not squared) weights: it stays an
+estimate of the per-pixel variance of the unfiltered mean, only less noisy.
+Squared weights would give the variance of the filtered value, which shrinks
+with the number of similar neighbours and would make the filter's feature
+normalisation (and std_block1) depend on local structure rather than on noise.
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from lbf.features._kernels import _OPTS
+
+NLM_SEARCH_RADIUS = 5   # 11x11 search window
+NLM_PATCH_RADIUS = 3    # 7x7 patches
+NLM_WEIGHT_RADIUS = 2   # weights box-averaged over 5x5
+#: Pixels of context one prefiltered value depends on.
+PREFILTER_REACH = NLM_SEARCH_RADIUS + NLM_PATCH_RADIUS + NLM_WEIGHT_RADIUS
+_STRIP = 24  # output rows per parallel work item
+
+
+_F0 = np.float32(0.0)
+_F1 = np.float32(1.0)
+_EPS = np.float32(1e-10)
+_EXP_CLAMP = np.float32(32.0)
+_INV32 = np.float32(1.0 / 32.0)
+_TAYLOR = tuple(np.float32(1.0 / k) for k in range(2, 8))
+
+
+@nb.njit(inline="always", **_OPTS)
+def _overlap(i: int, r: int, lo: int, hi: int) -> int:
+    """Number of integers in [i-r, i+r] ∩ [lo, hi)."""
+    return max(0, min(i + r + 1, hi) - max(i - r, lo))
+
+
+@nb.njit(inline="always", **_OPTS)
+def _exp_neg(d: np.float32) -> np.float32:
+    """exp(-d) for d >= 0 with mul/add only (vectorises; numba has no SIMD exp without SVML).
+
+    exp(-d) = (exp(-d/32))^32 with a degree-7 Taylor polynomial on [0, 1];
+    relative error < 1e-5 for d <= 10; d is clamped at 32 (weight ~1e-14).
+    """
+    t = min(d, _EXP_CLAMP) * _INV32
+    p = _F1 - t * _TAYLOR[5]
+    p = _F1 - t * _TAYLOR[4] * p
+    p = _F1 - t * _TAYLOR[3] * p
+    p = _F1 - t * _TAYLOR[2] * p
+    p = _F1 - t * _TAYLOR[1] * p
+    p = _F1 - t * _TAYLOR[0] * p
+    p = _F1 - t * p
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    return p * p
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _nlm(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: int,
+         strip: int) -> tuple[np.ndarray, np.ndarray]:
+    """Planar (C, H, W) NL-means; see the module docstring.
+
+    The final weight is symmetric, W(i, o) = W(i + o, -o) (pixel pairs, patch
+    and weight windows are all symmetric), so only half of the offsets are
+    evaluated and each W is used for both pixels of the pair. Work is split in
+    strips of output rows; every sum runs in an order fixed per pixel, which
+    keeps tiled results identical to untiled ones.
+    """
+    nc, h, w = m.shape
+    ng = gstart.shape[0] - 1
+    om = np.empty_like(m)
+    ov = np.empty_like(v)
+    nstrips = (h + strip - 1) // strip
+    rows_max = strip + R + 2 * (B + P)
+    for s in nb.prange(nstrips):
+        y0 = s * strip
+        y1 = min(h, y0 + strip)
+        sh = y1 - y0
+        # dv / wimg / wrow carry zero margins of P / B columns so that horizontal
+        # window sums have a fixed trip count (vectorised; margins add exact zeros)
+        d = np.zeros((ng, rows_max, w), np.float32)
+        dv = np.zeros((ng, rows_max, w + 2 * P), np.float32)
+        wimg = np.zeros((ng, rows_max, w + 2 * B), np.float32)
+        wrow = np.zeros(w + 2 * B, np.float32)
+        hacc = np.zeros(w, np.float32)
+        wfin = np.zeros(w, np.float32)
+        inv_px = np.zeros(w, np.float32)
+        inv_bx = np.zeros(w, np.float32)
+        acc_m = np.zeros((nc, sh, w), np.float32)
+        acc_v = np.zeros((nc, sh, w), np.float32)
+        wsum = np.ones((ng, sh, w), np.float32)  # the centre offset: weight exactly 1
+        for c in range(nc):
+            for yy in range(sh):
+                for x in range(w):
+                    acc_m[c, yy, x] = m[c, y0 + yy, x]
+                    acc_v[c, yy, x] = v[c, y0 + yy, x]
+        inv_c = np.empty(ng, np.float32)
+        for g in range(ng):
+            inv_c[g] = _F1 / np.float32(gstart[g + 1] - gstart[g])
+        for oy in range(0, R + 1):
+            # p rows whose W(p, o) is needed: p in the strip, or p + o in the strip; p + o inside
+            pr0 = max(0, y0 - oy)
+            pr1 = min(y1, h - oy)
+            if pr1 <= pr0:
+                continue
+            wr0 = max(0, pr0 - B)
+            wr1 = min(h, pr1 + B)
+            dr0 = max(0, wr0 - P)
+            dr1 = min(h, wr1 + P)
+            vr1 = h - oy  # valid p rows for this oy: [0, h - oy)
+            for ox in range(-R, R + 1):
+                if oy == 0 and ox <= 0:
+                    continue
+                vc0 = max(0, -ox)
+                vc1 = min(w, w - ox)
+                nx = vc1 - vc0
+                for x in range(w):
+                    inv_px[x] = _F1 / np.float32(max(1, _overlap(x, P, vc0, vc1)))
+                    inv_bx[x] = _F1 / np.float32(max(1, _overlap(x, B, vc0, vc1)))
+                # 1. pixel distances d(p, o) on rows [dr0, dr1); zero where p + o leaves the image
+                for y in range(dr0, dr1):
+                    for g in range(ng):
+                        drow = d[g, y - dr0]
+                        for x in range(w):
+                            drow[x] = _F0
+                        if y >= vr1:
+                            continue
+                        dseg = drow[vc0:vc1]
+                        for c in range(gstart[g], gstart[g + 1]):
+                            ma = m[c, y, vc0:vc1]
+                            mb = m[c, y + oy, vc0 + ox:vc1 + ox]
+                            va = v[c, y, vc0:vc1]
+                            vb = v[c, y + oy, vc0 + ox:vc1 + ox]
+                            for x in range(nx):
+                                diff = ma[x] - mb[x]
+                                dseg[x] += diff * diff / (_EPS + va[x] + vb[x])
+                        for x in range(nx):
+                            dseg[x] *= inv_c[g]
+                # 2. vertical patch sums, rows [wr0, wr1)
+                for y in range(wr0, wr1):
+                    for g in range(ng):
+                        out = dv[g, y - wr0, P:P + w]
+                        for x in range(w):
+                            out[x] = _F0
+                        for t in range(max(y - P, dr0), min(y + P + 1, dr1)):
+                            src = d[g, t - dr0]
+                            for x in range(w):
+                                out[x] += src[x]
+                # 3. horizontal patch sums -> patch mean -> w(p, o); zero for invalid p
+                for y in range(wr0, wr1):
+                    for g in range(ng):
+                        out = wimg[g, y - wr0, B:B + w]
+                        for x in range(w):
+                            out[x] = _F0
+                        if y >= vr1:
+                            continue
+                        inv_ny = _F1 / np.float32(_overlap(y, P, 0, vr1))
+                        src = dv[g, y - wr0]
+                        for x in range(w):
+                            hacc[x] = src[x]
+                        for k in range(1, 2 * P + 1):
+                            for x in range(w):
+                                hacc[x] += src[x + k]
+                        oseg = out[vc0:vc1]
+                        hseg = hacc[vc0:vc1]
+                        iseg = inv_px[vc0:vc1]
+                        for x in range(nx):
+                            oseg[x] = _exp_neg(max(hseg[x] * inv_ny * iseg[x], _F0))
+                # 4./5. 5x5 box of w -> W(p, o) for p rows [pr0, pr1); accumulate both pixels of each pair
+                for y in range(pr0, pr1):
+                    inv_ny = _F1 / np.float32(_overlap(y, B, 0, vr1))
+                    in_strip = y >= y0
+                    pair_in_strip = y + oy < y1
+                    for g in range(ng):
+                        for x in range(w + 2 * B):
+                            wrow[x] = _F0
+                        for t in range(max(y - B, wr0), min(y + B + 1, wr1)):
+                            src = wimg[g, t - wr0]
+                            for x in range(w + 2 * B):
+                                wrow[x] += src[x]
+                        for x in range(w):
+                            hacc[x] = wrow[x]
+                        for k in range(1, 2 * B + 1):
+                            for x in range(w):
+                                hacc[x] += wrow[x + k]
+                        for x in range(w):
+                            wfin[x] = hacc[x] * inv_ny * inv_bx[x]
+                        wseg = wfin[vc0:vc1]
+                        if in_strip:
+                            ws = wsum[g, y - y0, vc0:vc1]
+                            for x in range(nx):
+                                ws[x] += wseg[x]
+                            for c in range(gstart[g], gstart[g + 1]):
+                                am = acc_m[c, y - y0, vc0:vc1]
+                                av = acc_v[c, y - y0, vc0:vc1]
+                                mb = m[c, y + oy, vc0 + ox:vc1 + ox]
+                                vb = v[c, y + oy, vc0 + ox:vc1 + ox]
+                                for x in range(nx):
+                                    am[x] += wseg[x] * mb[x]
+                                    av[x] += wseg[x] * vb[x]
+                        if pair_in_strip:
+                            ws = wsum[g, y + oy - y0, vc0 + ox:vc1 + ox]
+                            for x in range(nx):
+                                ws[x] += wseg[x]
+                            for c in range(gstart[g], gstart[g + 1]):
+                                am = acc_m[c, y + oy - y0, vc0 + ox:vc1 + ox]
+                                av = acc_v[c, y + oy - y0, vc0 + ox:vc1 + ox]
+                                ma = m[c, y, vc0:vc1]
+                                va = v[c, y, vc0:vc1]
+                                for x in range(nx):
+                                    am[x] += wseg[x] * ma[x]
+                                    av[x] += wseg[x] * va[x]
+        for g in range(ng):
+            for c in range(gstart[g], gstart[g + 1]):
+                for yy in range(sh):
+                    for x in range(w):
+                        om[c, y0 + yy, x] = acc_m[c, yy, x] / wsum[g, yy, x]
+                        ov[c, y0 + yy, x] = acc_v[c, yy, x] / wsum[g, yy, x]
+    return om, ov
+
+
+def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """NL-means prefilter of stacked feature groups.
+
+    mean, var: (H, W, C) float32, C = sum(group_sizes); channels of group g are
+    consecutive and share g's patch distance. Returns (mean, var) (H, W, C)
+    float32. The centre offset always has weight > 0, so no division by zero.
+    """
+    if mean.shape != var.shape or mean.ndim != 3 or mean.shape[-1] != sum(group_sizes):
+        raise ValueError(f"mean {mean.shape} / var {var.shape} do not match groups {group_sizes}")
+    m = np.ascontiguousarray(np.moveaxis(mean, -1, 0), dtype=np.float32)
+    v = np.ascontiguousarray(np.moveaxis(var, -1, 0), dtype=np.float32)
+    gstart = np.concatenate([[0], np.cumsum(group_sizes)]).astype(np.int64)
+    om, ov = _nlm(m, v, gstart, NLM_SEARCH_RADIUS, NLM_PATCH_RADIUS, NLM_WEIGHT_RADIUS, _STRIP)
+    return (np.ascontiguousarray(np.moveaxis(om, 0, -1)), np.ascontiguousarray(np.moveaxis(ov, 0, -1)))

@@ -1,0 +1,151 @@
+"""Spike (firefly) removal: before filtering on the noisy colour, after filtering on the output.
+
+Both detectors compare a pixel to the mean and *population* standard deviation
+(1/n, not 1/(n-1)) of its neighbours with the pixel itself excluded, per
+channel; a pixel that deviates in any channel has every channel replaced by
+its truncated 3x3 median (centre included; even counts at borders average the
+two middle values). Medians read the input image, never already-replaced
+pixels, so the result does not depend on the scan order.
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from lbf.features._kernels import _OPTS, box_sum, median3x3_at, window_counts
+
+#: Half width of the pre-filter colour-spike window (55x55, centre excluded).
+COLOR_SPIKE_RADIUS = 27
+#: A colour channel this many sigmas away from its window mean marks a spike.
+COLOR_SPIKE_SIGMAS = 10.0
+#: Post-filter threshold (sigmas of the 8 neighbours).
+OUTPUT_SPIKE_SIGMAS = 2.0
+# Deviations below this fraction of |mean| are float rounding, not spikes
+# (a constant window has sigma 0 and would otherwise flag 1-ulp differences).
+_REL_TOL = 1e-5
+# Corner pixels have only 3 neighbours: their sigma is too unreliable for a
+# 2-sigma test (the corner of any linear ramp would be flagged), so the
+# post-filter test needs at least the 5 neighbours of an edge pixel.
+_MIN_NEIGHBOURS = 5
+
+
+def _planar(img: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(np.moveaxis(img, -1, 0))
+
+
+def _hwc(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(np.moveaxis(a, 0, -1), dtype=np.float32)
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _flag_window(c: np.ndarray, s: np.ndarray, q: np.ndarray, cnt: np.ndarray, k: float) -> np.ndarray:
+    """(H, W) bool: any channel |c - mu| > k * sigma + tol; mu/sigma from window sums s, q minus the centre."""
+    nc, h, w = c.shape
+    flag = np.zeros((h, w), np.bool_)
+    for y in nb.prange(h):
+        for x in range(w):
+            n = cnt[y, x] - 1.0
+            if n < 1.0:
+                continue
+            for ch in range(nc):
+                v = np.float64(c[ch, y, x])
+                mu = (s[ch, y, x] - v) / n
+                var = (q[ch, y, x] - v * v) / n - mu * mu
+                sigma = np.sqrt(var) if var > 0.0 else 0.0
+                dev = abs(v - mu)
+                if dev > k * sigma + _REL_TOL * abs(mu):
+                    flag[y, x] = True
+                    break
+    return flag
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _replace_flagged(a: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    """Copy of planar a with every channel of flagged pixels replaced by its truncated 3x3 median of a."""
+    nc, h, w = a.shape
+    out = a.copy()
+    for y in nb.prange(h):
+        vals = np.empty(9, a.dtype)
+        for x in range(w):
+            if flag[y, x]:
+                for ch in range(nc):
+                    out[ch, y, x] = median3x3_at(a, ch, y, x, vals)
+    return out
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _flag_neighbours(c: np.ndarray, k: float) -> np.ndarray:
+    """(H, W) bool: any channel deviates from the mean of its (up to 8) in-image neighbours by > k sigma."""
+    nc, h, w = c.shape
+    flag = np.zeros((h, w), np.bool_)
+    for y in nb.prange(h):
+        for x in range(w):
+            for ch in range(nc):
+                s = 0.0
+                q = 0.0
+                n = 0
+                for yy in range(max(0, y - 1), min(h, y + 2)):
+                    for xx in range(max(0, x - 1), min(w, x + 2)):
+                        if yy == y and xx == x:
+                            continue
+                        v = np.float64(c[ch, yy, xx])
+                        s += v
+                        q += v * v
+                        n += 1
+                if n < _MIN_NEIGHBOURS:
+                    continue
+                mu = s / n
+                var = q / n - mu * mu
+                sigma = np.sqrt(var) if var > 0.0 else 0.0
+                if abs(c[ch, y, x] - mu) > k * sigma + _REL_TOL * abs(mu):
+                    flag[y, x] = True
+                    break
+    return flag
+
+
+def color_spike_mask(color: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,
+                     sigmas: float = COLOR_SPIKE_SIGMAS) -> np.ndarray:
+    """(H, W) bool spikes of a (H, W, 3) float32 colour: > sigmas * std of the (2r+1)^2 window minus the centre.
+
+    Window mean and std come from float64 box sums of c and c^2 (O(1) per pixel).
+    """
+    c = _planar(color).astype(np.float64)
+    s = box_sum(c, radius)
+    q = box_sum(c * c, radius)
+    h, w = color.shape[:2]
+    cnt = window_counts(h, radius)[:, None] * window_counts(w, radius)[None, :]
+    return _flag_window(c, s, q, cnt, float(sigmas))
+
+
+def remove_color_spikes(color: np.ndarray, color_var: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,
+                        sigmas: float = COLOR_SPIKE_SIGMAS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pre-filter spike removal on the noisy colour mean.
+
+    color, color_var: (H, W, 3) float32. Returns (color, color_var, mask): at
+    every spike pixel (mask (H, W) bool, see color_spike_mask) each channel of
+    the colour *and* of its variance is replaced by its 3x3 median, so a
+    removed firefly does not keep the huge variance that would let the filter
+    spread it.
+    """
+    mask = color_spike_mask(color, radius, sigmas)
+    if not mask.any():
+        return color.copy(), color_var.copy(), mask
+    c = _replace_flagged(_planar(color), mask)
+    v = _replace_flagged(_planar(color_var), mask)
+    return _hwc(c), _hwc(v), mask
+
+
+def remove_output_spikes(image: np.ndarray, sigmas: float = OUTPUT_SPIKE_SIGMAS) -> np.ndarray:
+    """Post-filter spike removal of a (H, W, 3) float32 image -> (H, W, 3) float32.
+
+    A pixel is a spike when, in any channel, it is more than ``sigmas`` times
+    the population std of its 8 neighbours (5 at edges; centre excluded)
+    away from their mean; it then gets its 3x3 median in every channel.
+    Corner pixels (3 neighbours) are never flagged.
+    """
+    img = np.asarray(image, dtype=np.float32)
+    if img.ndim != 3:
+        raise ValueError(f"expected an (H, W, C) image, got shape {img.shape}")
+    p = _planar(img)
+    mask = _flag_neighbours(p, float(sigmas))
+    return _hwc(_replace_flagged(p, mask))
