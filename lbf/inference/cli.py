@@ -108,6 +108,7 @@ def run(args: argparse.Namespace) -> str:
     options = _method_options(args.method, args)
     t0 = time.perf_counter()
     method = cls(**options)  # load and validate the model before reading a large input
+    tm = time.perf_counter()
     buffers, counts = exr.read_buffers_sanitized(inp, load_samples=bool(cls.needs_samples))
     if counts and not args.sanitize:
         raise UsageError(f"{inp}: {_nonfinite_summary(counts)}; pass --sanitize to replace them")
@@ -125,7 +126,7 @@ def run(args: argparse.Namespace) -> str:
     exr.write_rgb(out, image, attrs)
     t3 = time.perf_counter()
     return "; ".join([f"{inp} ({buffers.width}x{buffers.height}, {buffers.spp} spp) -> {out} with {args.method}: "
-                      f"read {t1 - t0:.2f} s, denoise {t2 - t1:.2f} s, write {t3 - t2:.2f} s"] + notes)
+                      f"setup {tm - t0:.2f} s, read {t1 - tm:.2f} s, denoise {t2 - t1:.2f} s, write {t3 - t2:.2f} s"] + notes)
 
 
 def main(argv: list[str] | None = None) -> int:
