@@ -21,7 +21,8 @@ radiance it returns, per sample (see docs/format.md for the conventions):
 - ``light`` (2): the 2-D random numbers of the emitter sample at the first hit
   (drawn for every lane, also where the sample is unused).
 
-Only valid inside a Mitsuba variant set via data_gen.mitsuba_setup.init_mitsuba().
+Surfaces only, like Mitsuba's ``path`` (not ``volpath``): participating media are
+ignored. Only valid inside a Mitsuba variant set via data_gen.mitsuba_setup.init_mitsuba().
 """
 from __future__ import annotations
 
@@ -147,7 +148,6 @@ class LBFFeatureIntegrator(mi.SamplingIntegrator):
 
             # ---- emission hit by the previous BSDF sample (or the camera ray), MIS-weighted
             ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
-            em_pdf = mi.Float(0.0)
             em_pdf = scene.pdf_emitter_direction(prev_si, ds, active & ~prev_bsdf_delta)
             mis_bsdf = dr.select(prev_bsdf_delta, 1.0, _mis_weight(prev_bsdf_pdf, em_pdf))
             emitter = si.emitter(scene)

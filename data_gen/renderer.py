@@ -23,7 +23,7 @@ from typing import Callable
 import numpy as np
 
 from lbf import channels as ch
-from lbf.buffers import BufferError, PixelBuffers, Reference, buffers_from_arrays, validate_spp
+from lbf.buffers import PixelBuffers, Reference, buffers_from_arrays, validate_spp
 
 #: Upper bound of samples traced in one integrator call (~23 floats each are kept per sample).
 MAX_SAMPLES_PER_PASS = 1 << 22
@@ -49,7 +49,7 @@ def _mi():
     return mi
 
 
-def renderer_name(max_depth: int) -> str:
+def renderer_name() -> str:
     """The ``renderer`` header attribute, e.g. ``'mitsuba 3.9.1 llvm_ad_rgb lbf_features'``."""
     mi = _mi()
     from data_gen.integrator import INTEGRATOR_NAME
@@ -253,9 +253,11 @@ def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_sam
             slot += n_k
     bar = _progress(progress, len(jobs), "render")
     try:
+        current = None
         for half, k, c, t_k, p0, p1, n, slot in jobs:
-            if set_time is not None:
+            if set_time is not None and t_k != current:
                 set_time(float(t_k))
+                current = t_k
             mean_b, m2_b, x = runner.trace(p0, p1, n, pass_seed(seed, 1, half, k, c), True,
                                            t_k if set_time is not None else None, records is not None)
             acc[half].add(p0, p1, n, mean_b, m2_b)
@@ -275,7 +277,7 @@ def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_sam
         for stat, arr in stats.items():
             arrays[f"{feat}.{stat}"] = arr[:, sl].reshape(h, w, len(comps)).astype(np.float32)
         start += len(comps)
-    attrs = {"seed": int(seed), "renderer": renderer_name(max_depth), "max_depth": int(max_depth),
+    attrs = {"seed": int(seed), "renderer": renderer_name(), "max_depth": int(max_depth),
              "time_strata": int(strata)}
     samples = None if records is None else records.reshape(h, w, spp, _NCH)
     return buffers_from_arrays(arrays, spp, attrs, samples)
@@ -286,10 +288,11 @@ def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp
     """Render a high-spp colour reference of a loaded ``mi.Scene``.
 
     ``spp`` samples per pixel are traced in passes of at most ``pass_spp`` with
-    distinct seeds (and, with ``set_time``, at jittered-stratified times: the
-    pass count is rounded up to a multiple of ``time_strata``), accumulated in
-    float64. Returns Reference with colour mean and per-pixel variance of the
-    mean (float32 HWC) and attributes ``seed``, ``renderer``, ``max_depth``.
+    distinct seeds, accumulated in float64. With ``set_time``, the samples are
+    split evenly over K = min(time_strata, spp) time strata and every pass of
+    stratum k runs at its own jittered time (k + u)/K. Returns Reference with
+    colour mean and per-pixel variance of the mean (float32 HWC) and attributes
+    ``seed``, ``renderer``, ``max_depth``, ``time_strata``, ``passes``.
     """
     spp = int(spp)
     if spp < 1:
@@ -299,23 +302,24 @@ def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp
     _check_common(spp, time_strata, max_depth)
     runner = _PassRunner(scene, max_depth, spp)
     h, w, npix = runner.height, runner.width, runner.npix
-    strata = time_strata if set_time is not None else 1
-    passes = math.ceil(spp / pass_spp)
-    passes = min(spp, math.ceil(passes / strata) * strata)
-    times: list[float | None] = [None] * passes
-    if set_time is not None:
-        jitter = np.random.default_rng(pass_seed(seed, 9)).random(passes)
-        times = [((p % strata) + float(jitter[p])) / strata for p in range(passes)]
+    strata = min(time_strata, spp) if set_time is not None else 1
+    plan: list[tuple[int, float | None]] = []  # (samples per pixel, time) of every pass
+    rng = np.random.default_rng(pass_seed(seed, 9))
+    for k, n_k in enumerate(split_count(spp, strata)):
+        for n_p in split_count(n_k, math.ceil(n_k / pass_spp)):
+            plan.append((n_p, (k + float(rng.random())) / strata if set_time is not None else None))
     jobs = []
-    for p, n_p in enumerate(split_count(spp, passes)):
+    for p, (n_p, t_p) in enumerate(plan):
         for c, (p0, p1, s0, s1) in enumerate(runner.chunks(n_p)):
-            jobs.append((p, c, p0, p1, s1 - s0))
+            jobs.append((p, c, t_p, p0, p1, s1 - s0))
     acc = _Moments(npix, 3)
     bar = _progress(progress, len(jobs), "reference")
     try:
-        for p, c, p0, p1, n in jobs:
-            if set_time is not None:
-                set_time(float(times[p]))
+        current = None
+        for p, c, t_p, p0, p1, n in jobs:
+            if set_time is not None and t_p != current:
+                set_time(float(t_p))
+                current = t_p
             mean_b, m2_b, _ = runner.trace(p0, p1, n, pass_seed(seed, 2, p, c), False, None)
             acc.add(p0, p1, n, mean_b, m2_b)
             bar.update(1)
@@ -323,8 +327,8 @@ def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp
         bar.close()
     n = acc.counts[:, None].astype(np.float64)
     var = acc.m2 / (n * np.maximum(n - 1, 1))
-    attrs = {"seed": int(seed), "renderer": renderer_name(max_depth), "max_depth": int(max_depth),
-             "time_strata": int(strata), "passes": int(passes)}
+    attrs = {"seed": int(seed), "renderer": renderer_name(), "max_depth": int(max_depth),
+             "time_strata": int(strata), "passes": len(plan)}
     return Reference(acc.mean.reshape(h, w, 3).astype(np.float32), var.reshape(h, w, 3).astype(np.float32),
                      spp, attrs)
 
@@ -346,4 +350,4 @@ def _progress(enabled: bool, total: int, desc: str):
 
 
 __all__ = ["render_buffers", "render_reference", "renderer_name", "pass_seed", "split_count",
-           "MAX_SAMPLES_PER_PASS", "BufferError"]
+           "MAX_SAMPLES_PER_PASS"]

@@ -254,8 +254,13 @@ def test_time_strata(mi):
 
     rcalls = []
     ref = render_reference(scene, 20, seed=1, pass_spp=8, set_time=rcalls.append, time_strata=2, progress=False)
-    assert len(rcalls) == 4 and ref.attributes["passes"] == 4  # ceil(20/8)=3 passes, rounded up to 2 strata
-    assert sorted(int(t * 2) for t in rcalls) == [0, 0, 1, 1]
+    # 10 samples per stratum, each in ceil(10/8) = 2 passes of 5, each pass at its own time in its stratum.
+    assert len(rcalls) == 4 and ref.attributes["passes"] == 4 and ref.attributes["time_strata"] == 2
+    assert [int(t * 2) for t in rcalls] == [0, 0, 1, 1] and len(set(rcalls)) == 4
+    # Fewer samples than strata: the strata shrink to the sample count and still cover [0, 1).
+    rcalls.clear()
+    ref = render_reference(scene, 2, seed=1, pass_spp=8, set_time=rcalls.append, time_strata=4, progress=False)
+    assert [int(t * 2) for t in rcalls] == [0, 1] and ref.attributes["time_strata"] == 2
     # Without set_time the scene is static: one stratum.
     assert render_buffers(scene, 4, seed=1, time_strata=3).attributes["time_strata"] == 1
 
