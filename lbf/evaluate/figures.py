@@ -111,7 +111,7 @@ def plot_error_vs_spp(rows: list[ResultRow], methods: list[str], path: Path) -> 
     ax.set_title("Error against spp (lower is better)")
     ax.grid(True, which="both", alpha=0.3)
     if ax.lines:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))  # outside: lines stay visible
     try:
         return _save(fig, path)
     finally:
@@ -133,15 +133,18 @@ def plot_quality_vs_time(rows: list[ResultRow], methods: list[str], path: Path) 
             ax.plot([p[0] for p in xy], [p[1] for p in xy], marker="o", label=m)
     ax.set_xscale("log")
     ax.set_yscale("log")
-    from matplotlib.ticker import NullFormatter
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
-    ax.xaxis.set_minor_formatter(NullFormatter())  # minor log labels overlap on short ranges
+    # 1-2-5 labels: default log labels either overlap or vanish on ranges under a decade
+    ax.xaxis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("render time of the input + method time [s] (mean over scenes)")
     ax.set_ylabel(f"mean relMSE (eps={RELMSE_EPSILON:g})")
     ax.set_title("Quality against time (one point per spp level)")
     ax.grid(True, which="both", alpha=0.3)
     if ax.lines:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))  # outside: lines stay visible
     else:
         ax.text(0.5, 0.5, "no render timings in the manifest", ha="center", va="center", transform=ax.transAxes)
     try:
