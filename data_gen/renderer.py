@@ -25,8 +25,8 @@ import numpy as np
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers, Reference, buffers_from_arrays, validate_spp
 
-#: Upper bound of samples traced in one integrator call (~23 floats each are kept per sample).
-MAX_SAMPLES_PER_PASS = 1 << 22
+#: Upper bound of samples traced in one integrator call.
+MAX_SAMPLES_PER_PASS = 1 << 21  # ~0.2 GB of per-sample outputs; a 512x512, 64-spp render peaked at 0.9 GB RSS
 DEFAULT_REF_PASS_SPP = 128  # per-pass overhead ~60 ms: bigger passes, fewer of them
 
 SetTime = Callable[[float], None]
