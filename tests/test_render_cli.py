@@ -134,3 +134,29 @@ def test_help_exits_zero(capsys):
         main(["--help"])
     assert e.value.code == 0
     assert "--ref-spp" in capsys.readouterr().out
+
+
+def test_relative_mesh_path_resolves_against_the_scene_folder(mitsuba_variant, tmp_path, monkeypatch):
+    folder = tmp_path / "scene_dir"
+    (folder / "meshes").mkdir(parents=True)
+    (folder / "meshes" / "quad.obj").write_text(
+        "v -1 0 -1\nv 1 0 -1\nv 1 0 1\nv -1 0 1\nvn 0 1 0\nf 1//1 3//1 2//1\nf 1//1 4//1 3//1\n")
+    text = SCENE.format(integrator="", sphere="sphere").replace(
+        "<shape type=\"rectangle\">\n        <transform name=\"to_world\"><scale value=\"3\"/>",
+        "<shape type=\"obj\"><string name=\"filename\" value=\"meshes/quad.obj\"/>\n"
+        "        <transform name=\"to_world\"><scale value=\"3\"/>", 1).replace(
+        "<rotate x=\"1\" angle=\"-90\"/></transform>\n        <ref id=\"grey\"/>",
+        "</transform>\n        <ref id=\"grey\"/>", 1)
+    assert 'type="obj"' in text
+    scene = folder / "scene.xml"
+    scene.write_text(text)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert lbf_main(["render", str(scene), "--spp", "2", "--out", "o.exr", "--res", "12", "8"]) == 0
+    b = exr.read_buffers(elsewhere / "o.exr")
+    # The floor quad is hit: diffuse albedo (0.2, 0.4, 0.6) on its pixels at y = 0.
+    floor = (np.abs(b[ch.WORLD].mean[..., 1]) < 1e-4) & (b[ch.NORMAL].mean[..., 1] > 0.99)
+    assert floor.sum() > 10
+    np.testing.assert_allclose(b[ch.TEXTURE1].mean[floor], np.broadcast_to([0.2, 0.4, 0.6], (floor.sum(), 3)),
+                               atol=1e-6)
