@@ -263,17 +263,40 @@ def test_summary_marks_best_only_among_complete_means():
 
     rows = [ResultRow("s1", "f", 4, "a", "ok", relmse=0.2, psnr=30.0, ssim=0.9, time_s=1.0),
             ResultRow("s2", "f", 4, "a", "ok", relmse=0.4, psnr=20.0, ssim=0.7, time_s=1.0),
+            ResultRow("s3", "f", 4, "a", "ok", relmse=1.1, psnr=10.0, ssim=0.5, time_s=1.0),
             ResultRow("s1", "f", 4, "b", "ok", relmse=0.1, psnr=35.0, ssim=0.95, time_s=1.0),
             ResultRow("s2", "f", 4, "b", "failed", error="x")]
     page = summary_tables(SimpleNamespace(rows=rows), ["a", "b"])
     summary = page.split("per scene")[0]
-    first = summary.split("</table>")[0]  # relMSE means: a = 0.3 (ranked), b = 0.1 over 1 of 2 rows (not ranked)
-    assert '<td class="best">0.3 ★</td>' in first
-    assert '<td class="">0.1 (1/2)</td>' in first
+    first = summary.split("</table>")[0]  # relMSE means: a = 1.7/3 (ranked), b = 0.1 over 1 of 3 rows (not ranked)
+    assert "mean over 3 scenes" in first
+    assert '<td class="best">0.5667 ★</td>' in first
+    assert '<td class="">0.1 (1/3)</td>' in first
+    median = summary.split("</table>")[1]  # relMSE median of a: 0.4
+    assert "median over 3 scenes" in median and '<td class="best">0.4 ★</td>' in median
     per_scene = page.split("<h2 id='per-scene'>")[1].split("</table>")[0]
     assert '<td class="best">0.1 ★</td>' in per_scene  # s1: b wins
     assert '<td class="best">0.4 ★</td>' in per_scene  # s2: a wins, b failed
     assert '<td class="">failed</td>' in per_scene
+    assert '<td class="best">1.1 ★</td>' in per_scene and '<td class="na">–</td>' in per_scene  # s3: no b row
+
+
+def test_oidn_method(tiny_buffers):
+    from lbf.oidn import OIDNDenoiser
+
+    bufs, ref = tiny_buffers
+    m = OIDNDenoiser()
+    assert m.params.quality == "high" and m.params.hdr and not m.needs_samples
+    out = m.denoise(bufs)
+    assert out.shape == (32, 32, 3) and out.dtype == np.float32 and (out >= 0).all()
+    assert relmse(out, ref.mean) < 0.5 * relmse(bufs.color, ref.mean)
+    # the auxiliary images are really passed: colour-only OIDN gives a different image
+    colour_only = OIDNDenoiser(use_albedo=False, use_normal=False).denoise(bufs)
+    assert np.abs(colour_only - out).max() > 1e-3
+    with pytest.raises(ValueError, match="quality"):
+        OIDNDenoiser(quality="best")
+    with pytest.raises(TypeError):
+        OIDNDenoiser(strength=2)
 
 
 class NeedsSamples:

@@ -56,7 +56,7 @@ def test_report_loads_and_switches(report, tmp_path, chromium_path):
     assert result["errors"] == []
     assert result["images"] == n_img and result["images_loaded"] == n_img  # every embedded PNG decodes
     assert n_img == 2 + 4 * 7  # two plots; 4 viewers x (reference, noisy, oidn, equal_time + 3 heat maps)
-    assert result["tables"] == 8 and result["table_rows"] > 0
+    assert result["tables"] == 9 and result["table_rows"] > 0
     assert result["viewers"] == 4 and result["buttons"] == 4
     # initial view: the noisy input; click "reference"; right arrow -> noisy; 'e' button -> its heat map;
     # key 1 -> the reference (which has no heat map, so its image).

@@ -96,7 +96,10 @@ def summary_tables(ev: Evaluation, methods: list[str]) -> str:
     n_scenes = len({r.scene for r in rows})
     spps = sorted({r.spp for r in rows})
     parts = []
-    for metric, title, best_of in METRICS:
+    # relMSE means are dominated by a few firefly pixels/scenes: its median is shown too
+    aggregates = [(metric, title, best_of, "mean", np.mean) for metric, title, best_of in METRICS]
+    aggregates.insert(1, (METRICS[0][0], METRICS[0][1], METRICS[0][2], "median", np.median))
+    for metric, title, best_of, agg_name, agg in aggregates:
         cells: dict[tuple[str, str], tuple[float, str, bool]] = {}
         labels = [f"{s} spp" for s in spps] + ["all spp"]
         for m in methods:
@@ -106,12 +109,13 @@ def summary_tables(ev: Evaluation, methods: list[str]) -> str:
                 if not vals:
                     continue
                 total = len({(r.scene, r.spp) for r in sel})
-                text = _fmt(float(np.mean(vals)), metric)
+                value = float(agg(vals))
+                text = _fmt(value, metric)
                 partial = len(vals) < total
                 if partial:
-                    text += f" ({len(vals)}/{total})"  # mean over fewer rows: not comparable, not ranked
-                cells[(label, m)] = (float(np.mean(vals)), text, not partial)
-        parts.append(_table(f"{title}: mean over {n_scenes} scenes", labels, methods, cells, best_of))
+                    text += f" ({len(vals)}/{total})"  # over fewer rows: not comparable, not ranked
+                cells[(label, m)] = (value, text, not partial)
+        parts.append(_table(f"{title}: {agg_name} over {n_scenes} scenes", labels, methods, cells, best_of))
     per_scene = []
     for metric, title, best_of in METRICS:
         cells = {}
