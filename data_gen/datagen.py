@@ -56,7 +56,8 @@ class DatagenConfig:
     families: tuple[str, ...] = field(default=FAMILIES,
                                       metadata=_h("scene families, assigned round-robin", choices=FAMILIES))
     samples_spp: tuple[int, ...] = field(default=(8,), metadata=_h(
-        "spp levels that also record per-sample data for RPF (a subset of --spp; 0 for none)"))
+        "spp levels that also record per-sample data for RPF (a subset of --spp; 0 for none; "
+        "when not given: 8 if 8 is among --spp, else none)"))
     max_depth: int = field(default=8, metadata=_h("maximum path depth"))
     progress: bool = field(default=True, metadata=_h("show a progress bar over items"))
 
@@ -407,6 +408,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg = config_from_args(DatagenConfig, args)
+        if "samples_spp" not in vars(args):  # the default applies only where it fits
+            cfg = dataclasses.replace(cfg, samples_spp=tuple(s for s in cfg.samples_spp if s in cfg.spp) or (0,))
         cfg.validate()
     except (TypeError, ValueError) as exc:
         print(f"lbf datagen: error: {exc}", file=sys.stderr)

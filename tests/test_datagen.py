@@ -151,6 +151,15 @@ def test_bad_arguments_exit_2(tmp_path, capsys, args, message):
     assert not (tmp_path / "ds").exists()
 
 
+def test_default_samples_spp_only_where_it_fits(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(datagen, "generate", lambda cfg: seen.append(cfg) or (_ for _ in ()).throw(DatagenError("x")))
+    assert datagen.main(["--out", str(tmp_path), "--spp", "2", "4"]) == 2
+    assert datagen.main(["--out", str(tmp_path), "--spp", "4", "8"]) == 2
+    assert [c.samples_spp for c in seen] == [(0,), (8,)]
+    assert seen[0].record_spp == () and seen[1].record_spp == (8,)
+
+
 def test_unknown_family_is_argparse_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         datagen.main(["--out", str(tmp_path / "ds"), "--families", "nope"])
@@ -180,7 +189,8 @@ def test_cli_subprocess_killed_then_resumed(tmp_path, mitsuba_variant):
 
     out = tmp_path / "ds"
     cmd = [sys.executable, "-m", "lbf", "datagen", "--out", str(out), "--scenes", "3", "--spp", "2", "4",
-           "--ref-spp", "256", "--res", "32", "32", "--seed", "5", "--no-progress", "--workers", "2"]
+           "--ref-spp", "256", "--res", "32", "32", "--seed", "5", "--samples-spp", "4", "--no-progress",
+           "--workers", "2"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.time() + 300
     try:
@@ -195,6 +205,7 @@ def test_cli_subprocess_killed_then_resumed(tmp_path, mitsuba_variant):
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
     m = load_manifest(out)
+    assert m.extra["complete"] is False, "the run finished before it was killed: nothing was tested"
     for s in m.scenes:  # every listed file is readable
         exr.read_reference(s.reference_path)
         for spp in s.spp:
