@@ -177,7 +177,8 @@ class LBFFeatureIntegrator(mi.SamplingIntegrator):
             if record_features:
                 first = active & (depth == 0)
                 second = active & (depth == 1) & si.is_valid()
-                albedo = self._albedo(bsdf, bsdf_ctx, si, bsdf_weight, bsdf_sample, active & si.is_valid())
+                # Texture lookups only where they are recorded (first and second hit).
+                albedo = self._albedo(bsdf, bsdf_ctx, si, bsdf_weight, bsdf_sample, first | second)
                 world = dr.select(first & si.is_valid(), si.p, world)
                 normal = dr.select(first & si.is_valid(), si.sh_frame.n, normal)
                 tex1 = dr.select(first & si.is_valid(), albedo, tex1)
