@@ -221,6 +221,8 @@ def run_evaluation(cfg: EvaluateConfig, log: Callable[[str], None] | None = None
         except (ValueError, KeyError) as exc:
             raise EvaluateError(f"{results_path}: {exc}; use a fresh --out folder") from None
 
+    if cfg.model and "lbf" not in cfg.methods:
+        say("--model is given but 'lbf' is not among --methods: the model is not used")
     order = ev.method_order
     tasks: list[tuple[SceneEntry, int, str]] = []
     for scene in scenes:
