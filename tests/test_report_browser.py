@@ -19,7 +19,7 @@ from lbf.evaluate.config import EvaluateConfig
 from lbf.evaluate.report import build_report
 from lbf.evaluate.runner import run_evaluation
 
-from test_evaluate import Boom, make_dataset  # noqa: F401  (Boom is registered by name below)
+from test_evaluate import make_dataset  # the fixture registers test_evaluate:Boom by name
 
 pytestmark = pytest.mark.browser
 

@@ -25,7 +25,7 @@ from lbf.buffers import BufferError
 from lbf.config import config_to_dict
 from lbf.evaluate import figures
 from lbf.evaluate.config import EQUAL_TIME
-from lbf.evaluate.results import RELMSE_COLUMN, ResultRow
+from lbf.evaluate.results import RELMSE_COLUMN
 from lbf.evaluate.runner import Evaluation, output_path
 from lbf.exr import read_buffers, read_reference, read_rgb
 from lbf.fsutil import write_text_atomic
