@@ -37,13 +37,18 @@ def constant_features(h: int, w: int, color: np.ndarray) -> FilterInputs:
                         np.full((h, w, 13), 0.5, f32), np.zeros((h, w, 36), f32), 8)
 
 
-def torch_at(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig, dtype=torch.float64) -> np.ndarray:
-    return tf.filter_image(inputs, theta, config, dtype=dtype)
+def torch_at(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig, dtype=torch.float64,
+             backend: str = "numba") -> np.ndarray:
+    return tf.filter_image(inputs, theta, config, dtype=dtype, backend=backend)
+
+
+BACKENDS = pytest.mark.parametrize("backend", ["numba", "torch"])
 
 
 # ---------------------------------------------------------------- hand-computed
 
-def test_hand_computed_3x3_spatial_features_colour():
+@BACKENDS
+def test_hand_computed_3x3_spatial_features_colour(backend):
     """3×3 image, r=1, centre and corner pixels; every weight written out by hand."""
     color = np.arange(27, dtype=np.float32).reshape(3, 3, 3) / 10.0
     inp = constant_features(3, 3, color)
@@ -55,7 +60,7 @@ def test_hand_computed_3x3_spatial_features_colour():
     theta[..., 0] = 1.0   # spatial: edge neighbours e=1, corners e=2
     theta[..., 1] = 0.5   # world: pixel (1,2) gets + 0.5 * 2 = 1
     cfg = FilterConfig(radius=1, color_coefficient=0.0)
-    out = torch_at(inp, theta, cfg)
+    out = torch_at(inp, theta, cfg, backend=backend)
     e1, e2 = math.exp(-1), math.exp(-2)
     # centre (1,1): edges (0,1),(1,0),(2,1) weight e^-1, (1,2) weight e^-2, corners e^-2
     w = {(1, 1): 1.0, (0, 1): e1, (1, 0): e1, (2, 1): e1, (1, 2): e2,
@@ -72,7 +77,8 @@ def test_hand_computed_3x3_spatial_features_colour():
     np.testing.assert_allclose(out[1, 2], expect12, rtol=1e-6)
 
 
-def test_hand_computed_colour_term_and_variance_floor():
+@BACKENDS
+def test_hand_computed_colour_term_and_variance_floor(backend):
     """Colour distance Σ(Δc)²/(1e-10+σ²_i+σ²_j) times λ; feature variance floored at 1e-4."""
     color = np.zeros((3, 3, 3), np.float32)
     color[0, 1] = [1.0, 0.0, 0.0]      # Δ² = 1 in R; σ² 0.5 + 0.5 → distance 1
@@ -85,27 +91,29 @@ def test_hand_computed_colour_term_and_variance_floor():
     theta = np.zeros((3, 3, 6), np.float32)
     theta[..., 2] = 3.0                # normal: pixel (1,0) gets exponent 3
     cfg = FilterConfig(radius=1, color_coefficient=2.0)   # pixel (0,1) gets exponent 2
-    out = torch_at(inp, theta, cfg)
+    out = torch_at(inp, theta, cfg, backend=backend)
     wsum = 7 + math.exp(-2) + math.exp(-3)
     np.testing.assert_allclose(out[1, 1], [math.exp(-2) / wsum, 0, 0], rtol=1e-6, atol=1e-12)
 
 
 # ---------------------------------------------------------------- invariants
 
+@BACKENDS
 @pytest.mark.parametrize("variant", ["bilateral", "nlm"])
-def test_constant_image_stays_constant(rng, variant):
+def test_constant_image_stays_constant(rng, variant, backend):
     inp = random_inputs(rng, 9, 11)
     inp = replace(inp, color=np.full_like(inp.color, 0.7))
     cfg = FilterConfig(radius=3, variant=variant, nlm_patch_radius=1)
     theta = rng.random((9, 11, cfg.num_theta)).astype(np.float32)
-    out = torch_at(inp, theta, cfg)
+    out = torch_at(inp, theta, cfg, backend=backend)
     np.testing.assert_allclose(out, 0.7, rtol=1e-6)
 
 
-def test_zero_theta_zero_lambda_is_box_mean(rng):
+@BACKENDS
+def test_zero_theta_zero_lambda_is_box_mean(rng, backend):
     inp = random_inputs(rng, 8, 10)
     cfg = FilterConfig(radius=2, color_coefficient=0.0)
-    out = torch_at(inp, np.zeros((8, 10, 6), np.float32), cfg)
+    out = torch_at(inp, np.zeros((8, 10, 6), np.float32), cfg, backend=backend)
     c = inp.color.astype(np.float64)
     expect = np.zeros_like(c)
     for y in range(8):
@@ -114,27 +122,29 @@ def test_zero_theta_zero_lambda_is_box_mean(rng):
     np.testing.assert_allclose(out, expect, rtol=1e-5)
 
 
+@BACKENDS
 @pytest.mark.parametrize("variant", ["bilateral", "nlm"])
-def test_output_depends_only_on_own_theta(rng, variant):
+def test_output_depends_only_on_own_theta(rng, variant, backend):
     inp = random_inputs(rng, 7, 7)
     cfg = FilterConfig(radius=2, variant=variant, nlm_patch_radius=1)
     img = tf.image_tensors(inp, torch.float64)
     theta = 0.3 * torch.rand(49, cfg.num_theta, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     ys, xs = torch.arange(49) // 7, torch.arange(49) % 7
-    base = tf.filter_pixels(img, ys, xs, theta, cfg)
+    base = tf.filter_pixels(img, ys, xs, theta, cfg, backend=backend)
     changed = theta.clone()
     changed[24] *= 5.0                 # pixel (3, 3)
-    out = tf.filter_pixels(img, ys, xs, changed, cfg)
+    out = tf.filter_pixels(img, ys, xs, changed, cfg, backend=backend)
     diff = (out - base).abs().sum(1)
     assert diff[24] > 1e-6
     assert torch.all(diff[torch.arange(49) != 24] == 0)
     # a subset of pixels gives the same outputs as the full evaluation
     sub = torch.tensor([0, 24, 48, 5])
-    np.testing.assert_allclose(tf.filter_pixels(img, ys[sub], xs[sub], theta[sub], cfg).numpy(),
+    np.testing.assert_allclose(tf.filter_pixels(img, ys[sub], xs[sub], theta[sub], cfg, backend=backend).numpy(),
                                base[sub].numpy(), rtol=1e-12)
 
 
-def test_nlm_distance_hand_computed():
+@BACKENDS
+def test_nlm_distance_hand_computed(backend):
     """Patch radius 0: d² = max(0, mean_c [(Δu)² − (V_i + min(V_i,V_j))]/(V_i+V_j))."""
     color = np.zeros((1, 2, 3), np.float32)
     color[0, 1] = [2.0, 0.0, 1.0]
@@ -144,7 +154,7 @@ def test_nlm_distance_hand_computed():
     inp = replace(inp, color_var=cv)
     cfg = FilterConfig(radius=1, variant="nlm", nlm_patch_radius=0)
     img = tf.image_tensors(inp, torch.float64)
-    d = tf.nlm_color_distance(img, torch.tensor([0]), torch.tensor([0]), cfg)[0]
+    d = tf.nlm_color_distance(img, torch.tensor([0]), torch.tensor([0]), cfg, backend=backend)[0]
     # offset (0, +1) is index 5 in the 3×3 row-major window
     r = (4 - (0.5 + 0.5)) / 2.0
     g = (0 - 1.0) / 1.0
@@ -155,8 +165,9 @@ def test_nlm_distance_hand_computed():
 
 # ---------------------------------------------------------------- gradients
 
+@BACKENDS
 @pytest.mark.parametrize("variant", ["bilateral", "nlm"])
-def test_gradcheck(rng, variant):
+def test_gradcheck(rng, variant, backend):
     inp = random_inputs(rng, 6, 7)
     cfg = FilterConfig(radius=2, variant=variant, nlm_patch_radius=1, color_coefficient=0.05)
     img = tf.image_tensors(inp, torch.float64)
@@ -164,10 +175,12 @@ def test_gradcheck(rng, variant):
     xs = torch.tensor([0, 3, 6, 2, 4])
     theta = (0.05 + torch.rand(5, cfg.num_theta, dtype=torch.float64,
                                generator=torch.Generator().manual_seed(1))).requires_grad_()
-    assert torch.autograd.gradcheck(lambda t: tf.filter_pixels(img, ys, xs, t, cfg), (theta,), eps=1e-6, atol=1e-7)
+    assert torch.autograd.gradcheck(lambda t: tf.filter_pixels(img, ys, xs, t, cfg, backend=backend), (theta,),
+                                    eps=1e-6, atol=1e-7)
 
 
-def test_gradient_matches_autograd_of_direct_formula(rng):
+@BACKENDS
+def test_gradient_matches_autograd_of_direct_formula(rng, backend):
     """Custom backward equals autograd through a plain dense implementation (float64, r=2)."""
     inp = random_inputs(rng, 5, 5)
     cfg = FilterConfig(radius=2)
@@ -175,7 +188,7 @@ def test_gradient_matches_autograd_of_direct_formula(rng):
     theta = (0.1 + torch.rand(25, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(2)))
     ys, xs = torch.arange(25) // 5, torch.arange(25) % 5
     t1 = theta.clone().requires_grad_()
-    loss1 = (tf.filter_pixels(img, ys, xs, t1, cfg) ** 2).sum()
+    loss1 = (tf.filter_pixels(img, ys, xs, t1, cfg, backend=backend) ** 2).sum()
     loss1.backward()
     # dense: every pixel pair of the 5×5 image is within r=2 in both axes
     t2 = theta.clone().requires_grad_()
@@ -192,6 +205,32 @@ def test_gradient_matches_autograd_of_direct_formula(rng):
     out2 = (w @ c) / w.sum(1, keepdim=True)
     (out2 ** 2).sum().backward()
     np.testing.assert_allclose(t1.grad.numpy(), t2.grad.numpy(), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+def test_backends_agree_forward_and_gradient(rng, variant):
+    """numba and torch backends, float32, r=6 on random pixels: outputs and gradients."""
+    inp = random_inputs(rng, 21, 17)
+    cfg = FilterConfig(radius=6, variant=variant, nlm_patch_radius=2, color_coefficient=0.3)
+    img = tf.image_tensors(inp, torch.float32)
+    gen = torch.Generator().manual_seed(5)
+    ys, xs = torch.randint(0, 21, (300,), generator=gen), torch.randint(0, 17, (300,), generator=gen)
+    theta = 0.05 * torch.rand(300, cfg.num_theta, generator=gen)
+    dist = {b: tf.nlm_color_distance(img, ys, xs, cfg, backend=b) for b in ("numba", "torch")} \
+        if variant == "nlm" else {"numba": None, "torch": None}
+    if variant == "nlm":
+        np.testing.assert_allclose(dist["numba"].numpy(), dist["torch"].numpy(), rtol=1e-4, atol=1e-5)
+    outs, grads = {}, {}
+    weight = torch.rand(300, 3, generator=gen)
+    for b in ("numba", "torch"):
+        t = theta.clone().requires_grad_()
+        outs[b] = tf.filter_pixels(img, ys, xs, t, cfg, color_dist=dist[b], backend=b)
+        (outs[b] * weight).sum().backward()
+        grads[b] = t.grad
+    np.testing.assert_allclose(outs["numba"].detach().numpy(), outs["torch"].detach().numpy(), rtol=1e-4, atol=1e-6)
+    g_n, g_t = grads["numba"].numpy(), grads["torch"].numpy()
+    np.testing.assert_allclose(g_n, g_t, rtol=1e-3, atol=1e-4 * np.abs(g_t).max())
+    assert np.abs(g_t).max() > 0
 
 
 def test_bad_theta_shape_raises(rng):

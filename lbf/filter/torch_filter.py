@@ -11,14 +11,16 @@ outside the image skipped), w_ij = exp(−e_ij),
 
 and w_ij = 0 when e_ij >= config.EXPONENT_CUTOFF (same rule as lbf.filter.fast).
 
-Memory is bounded by chunking over window offsets: no tensor larger than ~CHUNK_ELEMENTS elements
-is built, whatever N and r. The backward pass is written out (custom autograd Function) and recomputes
-the weights chunk by chunk instead of storing them:
+Two backends compute exactly this (tested against each other and against hand-computed values):
+- "numba" (default): lbf.filter._kernels, parallel over the N pixels, per-pixel buffers only;
+- "torch": torch ops chunked over window offsets, no tensor larger than ~CHUNK_ELEMENTS elements.
+Both are a custom autograd Function with the backward written out, recomputing the weights instead
+of storing them (memory does not grow with N·(2r+1)²):
     ∂ĉ_i/∂θk = −Σ_j (w_ij/W_i)·D_k(i,j)·(c̄_j − ĉ_i),  W_i = Σ_j w_ij.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -33,7 +35,8 @@ CHUNK_ELEMENTS = 1 << 23
 
 @dataclass(frozen=True)
 class ImageTensors:
-    """One image's filter inputs as flat (H·W, C) tensors (row-major pixel index y·W + x)."""
+    """One image's filter inputs: flat (H·W, C) tensors (row-major pixel index y·W + x) for the torch
+    backend and planar (C, H, W) numpy copies of the same dtype for the numba backend."""
 
     color: torch.Tensor        # (H*W, 3) noisy colour c̄
     color_var: torch.Tensor    # (H*W, 3) its variance
@@ -41,21 +44,40 @@ class ImageTensors:
     feature_var: torch.Tensor  # (H*W, 13) their variances
     height: int
     width: int
+    planar: dict = field(default_factory=dict, repr=False, compare=False)  # name -> (C, H, W) ndarray
+    _padded: dict = field(default_factory=dict, repr=False, compare=False)  # pad -> padded colour/var
 
     @property
     def dtype(self) -> torch.dtype:
         return self.color.dtype
 
+    def padded(self, pad: int) -> tuple[np.ndarray, np.ndarray]:
+        """Replicate-padded planar colour and variance (3, H+2pad, W+2pad), cached per pad."""
+        if pad not in self._padded:
+            self._padded.clear()
+            p = ((0, 0), (pad, pad), (pad, pad))
+            self._padded[pad] = (np.pad(self.planar["color"], p, mode="edge"),
+                                 np.pad(self.planar["color_var"], p, mode="edge"))
+        return self._padded[pad]
+
 
 def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32) -> ImageTensors:
-    """Wrap ``inputs`` (float32 HWC arrays) as flat tensors of ``dtype`` for filter_pixels."""
+    """Wrap ``inputs`` (float32 HWC arrays) as tensors of ``dtype`` (float32 or float64) for filter_pixels."""
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
     h, w = inputs.height, inputs.width
+    npdt = np.float32 if dtype == torch.float32 else np.float64
 
     def flat(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a.reshape(h * w, a.shape[-1]))).to(dtype)
+        return torch.from_numpy(np.ascontiguousarray(a.reshape(h * w, a.shape[-1]), dtype=npdt))
 
+    def planar(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(np.moveaxis(a, -1, 0), dtype=npdt)
+
+    names = {"color": inputs.color, "color_var": inputs.color_var, "features": inputs.features,
+             "feature_var": inputs.feature_var}
     return ImageTensors(flat(inputs.color), flat(inputs.color_var), flat(inputs.features),
-                        flat(inputs.feature_var), h, w)
+                        flat(inputs.feature_var), h, w, planar={k: planar(v) for k, v in names.items()})
 
 
 def _group_matrix(dtype: torch.dtype) -> torch.Tensor:
@@ -78,8 +100,8 @@ def _chunks(total: int, per_item: int, n: int) -> list[tuple[int, int]]:
     return [(k, min(total, k + step)) for k in range(0, total, step)]
 
 
-@torch.no_grad()
-def nlm_color_distance(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, config: FilterConfig) -> torch.Tensor:
+def nlm_color_distance(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, config: FilterConfig,
+                       *, backend: str = "numba") -> torch.Tensor:
     """NL-means colour distance d²(i, j) of every pixel i=(ys, xs) to every window neighbour j.
 
     d² = max(0, mean over channels c and patch offsets s of
@@ -89,6 +111,22 @@ def nlm_color_distance(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, co
     values for neighbours outside the image are meaningless (the filter skips them). Independent of θ,
     so a training loop that reuses a pixel set can compute it once and pass it to filter_pixels.
     """
+    _check_backend(backend)
+    ys, xs = ys.long().reshape(-1), xs.long().reshape(-1)
+    if backend == "torch":
+        return _nlm_distance_torch(img, ys, xs, config)
+    from lbf.filter import _kernels
+
+    pad = config.radius + config.nlm_patch_radius
+    cp, vp = img.padded(pad)
+    out = np.empty((ys.shape[0], config.window ** 2), cp.dtype)
+    _kernels.nlm_distance(cp, vp, pad, ys.numpy(), xs.numpy(), config.radius, config.nlm_patch_radius,
+                          cp.dtype.type(COLOR_VAR_EPS), out)
+    return torch.from_numpy(out)
+
+
+@torch.no_grad()
+def _nlm_distance_torch(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, config: FilterConfig) -> torch.Tensor:
     h, w = img.height, img.width
     pr = config.nlm_patch_radius
     sy, sx = window_offsets(pr)
@@ -200,15 +238,75 @@ class _FilterFunction(torch.autograd.Function):
         return grad, None, None, None, None, None
 
 
+BACKENDS = ("numba", "torch")
+
+
+def _check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+
+
+def _numba_args(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: np.ndarray, config: FilterConfig,
+                nlm: torch.Tensor | None) -> tuple:
+    pl = img.planar
+    dt = pl["color"].dtype.type
+    groups = np.zeros(FEATURE_CHANNELS, np.int64)
+    for k, sl in enumerate(group_slices().values()):
+        groups[sl] = k
+    dy, dx = window_offsets(config.radius)
+    s2tab = (dy * dy + dx * dx).numpy().astype(pl["color"].dtype)
+    ndist = (np.ascontiguousarray(nlm.numpy()) if nlm is not None
+             else np.zeros((1, config.window ** 2), pl["color"].dtype))
+    return (pl["color"], pl["color_var"], pl["features"], pl["feature_var"], groups, ys.numpy(), xs.numpy(),
+            theta, config.radius, dt(config.color_coefficient), dt(config.feature_var_floor), dt(COLOR_VAR_EPS),
+            dt(EXPONENT_CUTOFF), nlm is not None, ndist, s2tab)
+
+
+class _NumbaFilterFunction(torch.autograd.Function):
+    """Same maths as _FilterFunction, forward and backward in numba kernels (lbf.filter._kernels)."""
+
+    @staticmethod
+    def forward(ctx, theta, img, ys, xs, config, nlm):  # type: ignore[override]
+        from lbf.filter import _kernels
+
+        th = np.ascontiguousarray(theta.detach().numpy())
+        args = _numba_args(img, ys, xs, th, config, nlm)
+        n = ys.shape[0]
+        out = np.empty((n, 3), th.dtype)
+        den = np.empty(n, th.dtype)
+        _kernels.pixels_forward(*args, out, den)
+        out_t, den_t = torch.from_numpy(out), torch.from_numpy(den)
+        ctx.save_for_backward(theta, out_t, den_t, ys, xs, *(() if nlm is None else (nlm,)))
+        ctx.img, ctx.config = img, config
+        return out_t.clone()
+
+    @staticmethod
+    def backward(ctx, grad_out):  # type: ignore[override]
+        from lbf.filter import _kernels
+
+        theta, out, den, ys, xs, *rest = ctx.saved_tensors
+        nlm = rest[0] if rest else None
+        th = np.ascontiguousarray(theta.detach().numpy())
+        args = _numba_args(ctx.img, ys, xs, th, ctx.config, nlm)
+        grad = np.empty_like(th)
+        _kernels.pixels_backward(*args, out.numpy(), den.numpy(),
+                                 np.ascontiguousarray(grad_out.detach().numpy(), dtype=th.dtype), grad)
+        return torch.from_numpy(grad), None, None, None, None, None
+
+
 def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: torch.Tensor,
-                  config: FilterConfig, *, color_dist: torch.Tensor | None = None) -> torch.Tensor:
+                  config: FilterConfig, *, color_dist: torch.Tensor | None = None,
+                  backend: str = "numba") -> torch.Tensor:
     """Filtered colour (N, 3) at pixels (ys[n], xs[n]) with per-pixel parameters theta (N, K).
 
     ``ys``, ``xs``: LongTensor(N) pixel coordinates inside the image; ``theta`` of img's dtype, K =
     config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR). Differentiable in theta only.
     ``color_dist``: optional precomputed nlm_color_distance(img, ys, xs, config) for the "nlm" variant.
+    ``backend``: "numba" (default; parallel CPU kernels, per-pixel memory only) or "torch" (pure torch
+    ops chunked over window offsets; the reference the numba kernels are tested against).
     """
-    ys, xs = ys.long().reshape(-1), xs.long().reshape(-1)
+    _check_backend(backend)
+    ys, xs = ys.long().reshape(-1).contiguous(), xs.long().reshape(-1).contiguous()
     n = ys.shape[0]
     if theta.shape != (n, config.num_theta):
         raise ValueError(f"theta has shape {tuple(theta.shape)}, expected ({n}, {config.num_theta}) "
@@ -219,19 +317,20 @@ def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: 
         raise ValueError(f"pixel coordinates outside the {img.height}x{img.width} image")
     nlm = None
     if config.variant == "nlm":
-        nlm = color_dist if color_dist is not None else nlm_color_distance(img, ys, xs, config)
+        nlm = color_dist if color_dist is not None else nlm_color_distance(img, ys, xs, config, backend=backend)
         if nlm.shape != (n, config.window ** 2):
             raise ValueError(f"color_dist has shape {tuple(nlm.shape)}, expected ({n}, {config.window ** 2})")
-        nlm = nlm.to(img.dtype)
-    return _FilterFunction.apply(theta, img, ys, xs, config, nlm)
+        nlm = nlm.to(img.dtype).contiguous()
+    fn = _NumbaFilterFunction if backend == "numba" else _FilterFunction
+    return fn.apply(theta, img, ys, xs, config, nlm)
 
 
 def filter_image(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
-                 dtype: torch.dtype = torch.float64) -> np.ndarray:
+                 dtype: torch.dtype = torch.float64, backend: str = "numba") -> np.ndarray:
     """Whole-image reference evaluation (for tests / small images): (H, W, 3) float32 from theta (H, W, K)."""
     img = image_tensors(inputs, dtype)
     ys, xs = torch.meshgrid(torch.arange(img.height), torch.arange(img.width), indexing="ij")
     th = torch.from_numpy(np.ascontiguousarray(theta.reshape(-1, theta.shape[-1]))).to(dtype)
     with torch.no_grad():
-        out = filter_pixels(img, ys.reshape(-1), xs.reshape(-1), th, config)
+        out = filter_pixels(img, ys.reshape(-1), xs.reshape(-1), th, config, backend=backend)
     return out.reshape(img.height, img.width, 3).to(torch.float32).numpy()
