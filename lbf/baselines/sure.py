@@ -89,9 +89,12 @@ def _bilateral_bank(values: np.ndarray, feats: np.ndarray, fvar: np.ndarray, gst
                             diff = feats[y, x, q] - feats[yy, xx, q]
                             d2 += diff * diff
                         e += inv_two_sigma2[g] * d2 / max(fvar[y, x, g] + fvar[yy, xx, g], var_floor)
+                    if e > 80.0:  # factor < 2e-35: no visible contribution (centre has e = 0)
+                        continue
                     ff = np.exp(-e)
+                    dist = max(abs(oy), abs(ox))
                     for s in range(ns):
-                        if abs(oy) > radii[s] or abs(ox) > radii[s]:
+                        if dist > radii[s]:
                             continue
                         wt = ff * spatial[s, oy + rmax, ox + rmax]
                         wsum[s] += wt
@@ -116,15 +119,15 @@ def _spatial_table(sigmas: tuple[float, ...], radii: list[int]) -> np.ndarray:
 def sure_features(buffers: PixelBuffers, params: SUREParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Feature stack of the SURE filters: normal, texture1, normalised world ("depth").
 
-    Returns feats (H,W,9) float64, per-group variance (H,W,3) float64 (sum over
+    Returns feats (H,W,9) float32, per-group variance (H,W,3) float32 (sum over
     components), group starts (4,) int64 and 1/(2 sigma_g^2) (3,) float64.
     """
     wmean, wvar = normalized_world(buffers)
     groups = [(buffers[ch.NORMAL].mean, buffers[ch.NORMAL].var, params.sigma_normal),
               (buffers[ch.TEXTURE1].mean, buffers[ch.TEXTURE1].var, params.sigma_texture),
               (wmean, wvar, params.sigma_depth)]
-    feats = np.ascontiguousarray(np.concatenate([g[0] for g in groups], axis=-1), dtype=np.float64)
-    fvar = np.ascontiguousarray(np.stack([g[1].sum(axis=-1) for g in groups], axis=-1), dtype=np.float64)
+    feats = np.ascontiguousarray(np.concatenate([g[0] for g in groups], axis=-1), dtype=np.float32)
+    fvar = np.ascontiguousarray(np.stack([g[1].sum(axis=-1) for g in groups], axis=-1), dtype=np.float32)
     sizes = [g[0].shape[-1] for g in groups]
     gstart = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     inv = np.array([1.0 / (2.0 * g[2] ** 2) for g in groups], np.float64)
