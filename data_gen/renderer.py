@@ -9,8 +9,9 @@ for the pixel it was drawn in, so pixel noise stays independent.
 Passes: half buffer 0 (the first spp/2 samples of each pixel) and half buffer 1
 are separate passes with distinct seeds; each is split further into time
 strata (motion blur) and into chunks of at most MAX_SAMPLES_PER_PASS samples
-(memory). Statistics accumulate in float64 with the pairwise (Chan et al.)
-update of mean and centred sum of squares.
+(memory). Within a pass, per-pixel sums of x and x^2 accumulate in float64
+inside the render kernel (scatter-add); passes are merged with the pairwise
+(Chan et al.) update of mean and centred sum of squares.
 
 Needs a Mitsuba variant set by data_gen.mitsuba_setup.init_mitsuba().
 """
@@ -26,7 +27,7 @@ from lbf import channels as ch
 from lbf.buffers import PixelBuffers, Reference, buffers_from_arrays, validate_spp
 
 #: Upper bound of samples traced in one integrator call.
-MAX_SAMPLES_PER_PASS = 1 << 21  # ~0.2 GB of per-sample outputs; a 512x512, 64-spp render peaked at 0.9 GB RSS
+MAX_SAMPLES_PER_PASS = 1 << 21  # bounds Dr.Jit's per-lane state (and the per-sample arrays with records)
 DEFAULT_REF_PASS_SPP = 128  # per-pass overhead ~60 ms: bigger passes, fewer of them
 
 SetTime = Callable[[float], None]
@@ -147,7 +148,7 @@ class _PassRunner:
               keep_samples: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Trace n samples for each pixel of [p0, p1): (mean, m2, samples).
 
-        ``mean`` and ``m2`` (centred sum of squares) are (p1-p0, C) float32 per-pixel moments of
+        ``mean`` and ``m2`` (centred sum of squares) are (p1-p0, C) float64 per-pixel moments of
         the pass, C = len(SAMPLE_CHANNELS) when ``record_features``, else 3 (colour only);
         ``samples`` is the (p1-p0, n, C) float32 per-sample data when ``keep_samples``, else None.
         ``time_value`` fills the time channel (None: the ray's own time).
@@ -192,20 +193,25 @@ class _PassRunner:
             out = [o if dr.width(o) == count else dr.full(mi.Float, o[0], count) for o in out]
         # A rare NaN/Inf sample (degenerate geometry) becomes 0 rather than poisoning its pixel.
         out = [dr.select(dr.isfinite(o), o, 0.0) for o in out]
-        dr.eval(*out)
-        # Per-pixel moments inside Dr.Jit (multi-threaded): mean, then the sum of squared
-        # deviations from it (centring avoids float32 cancellation for large-offset features).
-        block = dr.arange(mi.UInt32, count) // n if n > 1 else dr.arange(mi.UInt32, count)
-        means = [dr.block_sum(o, n, mode="symbolic") / n for o in out]
-        dr.eval(*means)
-        m2 = [dr.block_sum(dr.square(o - dr.gather(mi.Float, m, block)), n, mode="symbolic")
-              for o, m in zip(out, means)]
-        dr.eval(*m2)
-        mean_np = np.stack([np.asarray(m, dtype=np.float32) for m in means], axis=1)
-        m2_np = np.stack([np.asarray(m, dtype=np.float32) for m in m2], axis=1)
+        # Per-pixel sums of x and x^2 accumulated in float64 inside the render kernel itself
+        # (no per-sample arrays in memory); float64 keeps s2 - s1^2/n exact enough even for
+        # world positions far from the origin.
+        npx = p1 - p0
+        block = dr.arange(mi.UInt32, count) // dr.opaque(mi.UInt32, n)
+        sums = []
+        for o in out:
+            x = mi.Float64(o)
+            s1, s2 = dr.zeros(mi.Float64, npx), dr.zeros(mi.Float64, npx)
+            dr.scatter_reduce(dr.ReduceOp.Add, s1, x, block)
+            dr.scatter_reduce(dr.ReduceOp.Add, s2, x * x, block)
+            sums += [s1, s2]
+        dr.eval(*sums, *(out if keep_samples else ()))
+        s = np.stack([np.asarray(v, dtype=np.float64) for v in sums]).reshape(len(out), 2, npx)
+        mean_np = (s[:, 0] / n).T
+        m2_np = np.maximum(s[:, 1] - s[:, 0] * s[:, 0] / n, 0.0).T
         samples = None
         if keep_samples:
-            samples = np.stack([np.asarray(o, dtype=np.float32) for o in out], axis=1).reshape(p1 - p0, n, len(out))
+            samples = np.stack([np.asarray(o, dtype=np.float32) for o in out], axis=1).reshape(npx, n, len(out))
         return mean_np, m2_np, samples
 
 
