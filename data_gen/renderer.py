@@ -120,7 +120,7 @@ class _PassRunner:
         # Samplers that round the sample count (stratified, ldsampler, orthogonal) cannot draw
         # an arbitrary number of samples per pass: use the independent sampler for those.
         kind = str(base).split("[", 1)[0]
-        if kind in ("IndependentSampler", "MultiJitterSampler"):
+        if kind in ("IndependentSampler", "MultijitterSampler"):
             self.base_sampler = base
         else:
             warnings.warn(f"scene sampler {kind} needs square sample counts; using the independent sampler",

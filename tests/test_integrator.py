@@ -320,3 +320,21 @@ def test_colour_matches_builtin_path_on_scene_families(mi, family):
     assert z.size >= 24
     assert np.abs(z).max() < 4.5, f"max |z| = {np.abs(z).max():.2f}"
     assert np.mean(z * z) < 2.0, f"mean z^2 = {np.mean(z * z):.2f}"
+
+
+def test_scene_samplers(mi):
+    """Samplers that accept any sample count are used; square-count ones fall back to independent."""
+    import warnings
+
+    from data_gen.renderer import render_buffers
+
+    for kind, falls_back in (("independent", False), ("multijitter", False), ("stratified", True)):
+        d = mi.cornell_box()
+        d["sensor"]["film"].update(width=8, height=8, rfilter={"type": "box"})
+        d["sensor"]["sampler"] = {"type": kind}
+        scene = mi.load_dict(d)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            b = render_buffers(scene, 6, seed=1)
+        assert any("independent sampler" in str(w.message) for w in caught) == falls_back, kind
+        assert b.color.mean() > 0
