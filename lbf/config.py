@@ -5,6 +5,7 @@ import argparse
 import dataclasses
 import json
 import os
+import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
@@ -34,7 +35,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple
         kwargs: dict[str, Any] = {"dest": f.name, "default": argparse.SUPPRESS}
         origin = typing.get_origin(tp)
         args = typing.get_args(tp)
-        if origin is typing.Union or str(origin) == "types.UnionType":
+        if origin is typing.Union or origin is types.UnionType:
             tp = next(a for a in args if a is not type(None))
             origin, args = typing.get_origin(tp), typing.get_args(tp)
         if tp is bool:

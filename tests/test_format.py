@@ -135,3 +135,35 @@ def test_rgb_round_trip_and_atomic_write(tmp_path, rng):
     exr.write_rgb(p, img)
     np.testing.assert_array_equal(exr.read_rgb(p), img)
     assert [q.name for q in tmp_path.iterdir()] == ["out.exr"]  # no temporary left behind
+
+
+def test_config_flags_accept_optional_fields():
+    import argparse
+    from dataclasses import dataclass, field
+
+    from lbf.config import add_config_arguments, config_from_args
+
+    @dataclass(frozen=True)
+    class Demo:
+        name: str | None = field(default=None, metadata={"help": "a name"})
+        sizes: tuple[int, ...] = (1, 2)
+        fast: bool = False
+
+    p = argparse.ArgumentParser()
+    add_config_arguments(p, Demo)
+    cfg = config_from_args(Demo, p.parse_args(["--name", "x", "--sizes", "3", "4", "--fast"]))
+    assert cfg == Demo(name="x", sizes=(3, 4), fast=True)
+    assert config_from_args(Demo, p.parse_args([])) == Demo()
+
+
+def test_atomic_write_gives_normal_file_mode(tmp_path):
+    import os
+    import stat
+
+    from lbf.fsutil import write_text_atomic
+
+    p = tmp_path / "a.txt"
+    write_text_atomic(p, "hi")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask
