@@ -15,10 +15,11 @@ import numpy as np
 
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers
-from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter
-from lbf.features.secondary import MAD_REACH, SECONDARY_REACH, secondary_features
-from lbf.features.spikes import COLOR_SPIKE_RADIUS, remove_color_spikes, remove_output_spikes
-from lbf.features.variance import VARIANCE_BOX_RADIUS, robust_variance
+from lbf.features._kernels import to_hwc, to_planar
+from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
+from lbf.features.secondary import MAD_REACH, SECONDARY_REACH, secondary_planar
+from lbf.features.spikes import COLOR_SPIKE_RADIUS, remove_color_spikes_planar, remove_output_spikes
+from lbf.features.variance import VARIANCE_BOX_RADIUS, robust_variance, robust_variance_planar
 from lbf.filter_inputs import FilterInputs
 
 __all__ = ["PREPROCESS_HALO", "prepare_inputs", "remove_output_spikes", "robust_variance"]
@@ -34,6 +35,13 @@ PREPROCESS_HALO: int = max(
 )
 
 _GROUP_SIZES = tuple(len(ch.PRIMARY_FEATURES[g]) for g in ch.SECONDARY_GROUPS)
+_GSTART = np.concatenate([[0], np.cumsum(_GROUP_SIZES)]).astype(np.int64)
+
+
+def _stack_planar(buffers: PixelBuffers, stat: str) -> np.ndarray:
+    """(16, H, W) float32: colour then the five groups' channels of one statistic."""
+    feats = (ch.COLOR,) + ch.SECONDARY_GROUPS
+    return to_planar(np.concatenate([buffers[f].stat(stat) for f in feats], axis=-1))
 
 
 def prepare_inputs(buffers: PixelBuffers) -> FilterInputs:
@@ -43,13 +51,14 @@ def prepare_inputs(buffers: PixelBuffers) -> FilterInputs:
     2. colour spike removal (55x55 window, 10 sigma) on colour mean and its variance;
     3. NL-means prefilter of the five feature groups (means and variances);
     4. the 36 secondary features (MAD from raw means, the rest from prefiltered ones).
-    Returns FilterInputs with float32 (H, W, C) arrays.
+    Returns FilterInputs with float32 (H, W, C) arrays. Work is planar (C, H, W) inside.
     """
-    color_var = robust_variance(buffers[ch.COLOR])
-    color, color_var, _ = remove_color_spikes(buffers.color, color_var)
-    raw = np.concatenate([buffers[g].mean for g in ch.SECONDARY_GROUPS], axis=-1)
-    raw_var = np.concatenate([robust_variance(buffers[g]) for g in ch.SECONDARY_GROUPS], axis=-1)
-    feats, feat_var = nlm_prefilter(raw, raw_var, _GROUP_SIZES)
-    secondary = secondary_features(raw, feats, feat_var, buffers.spp, _GROUP_SIZES)
-    return FilterInputs(color=color, color_var=color_var, features=feats, feature_var=feat_var,
-                        secondary=secondary, spp=int(buffers.spp))
+    mean = _stack_planar(buffers, ch.MEAN)
+    var = robust_variance_planar(_stack_planar(buffers, ch.VAR), _stack_planar(buffers, ch.HALF0),
+                                 _stack_planar(buffers, ch.HALF1))
+    color, color_var, _ = remove_color_spikes_planar(mean[:3], var[:3])
+    raw = np.ascontiguousarray(mean[3:])
+    feats, feat_var = nlm_prefilter_planar(raw, np.ascontiguousarray(var[3:]), _GSTART)
+    secondary = secondary_planar(raw, feats, feat_var, int(buffers.spp), _GSTART)
+    return FilterInputs(color=to_hwc(color), color_var=to_hwc(color_var), features=to_hwc(feats),
+                        feature_var=to_hwc(feat_var), secondary=to_hwc(secondary), spp=int(buffers.spp))

@@ -1,9 +1,9 @@
 """Numba kernels shared by the preprocessing steps (planar (C, H, W) or (H, W) arrays).
 
-Every window sum is built from pairwise partial sums anchored at the window's
-first element, so its floating-point value depends only on the window's
-contents, never on where the image (or a tile of it) starts: a tile cropped
-with ``PREPROCESS_HALO`` reproduces the full-image result bit for bit.
+Every window sum adds the window's elements in a fixed order relative to the
+window, so its floating-point value depends only on the window's contents,
+never on where the image (or a tile of it) starts: a tile cropped with
+``PREPROCESS_HALO`` reproduces the full-image result bit for bit.
 Windows are truncated at the image border (missing pixels contribute nothing
 and are not counted).
 """
@@ -19,63 +19,30 @@ _OPTS = dict(fastmath={"nnan", "ninf", "nsz"}, cache=True, nogil=True)
 
 
 @nb.njit(parallel=True, **_OPTS)
-def vsum(a: np.ndarray, r: int) -> np.ndarray:
-    """(H, W) window sums along axis 0: out[y] = sum(a[y-r : y+r+1]) (truncated), same dtype."""
-    h, w = a.shape
-    n = 2 * r + 1
-    length = h + 2 * r
-    cur = np.zeros((length, w), a.dtype)
-    cur[r:r + h] = a
-    nxt = np.empty_like(cur)
-    acc = np.zeros((h, w), a.dtype)
-    width = 1
-    off = 0
-    k = n
-    while k:
-        if k & 1:
-            for y in nb.prange(h):
-                for x in range(w):
-                    acc[y, x] += cur[y + off, x]
-            off += width
-        k >>= 1
-        if k:
-            length -= width
-            for y in nb.prange(length):
-                for x in range(w):
-                    nxt[y, x] = cur[y, x] + cur[y + width, x]
-            cur, nxt = nxt, cur
-            width *= 2
-    return acc
+def _box_sum3(a: np.ndarray, r: int) -> np.ndarray:
+    """(C, H, W) truncated (2r+1)^2 window sums, one parallel item per (channel, row).
 
-
-@nb.njit(parallel=True, **_OPTS)
-def hsum(a: np.ndarray, r: int) -> np.ndarray:
-    """(H, W) window sums along axis 1: out[:, x] = sum(a[:, x-r : x+r+1]) (truncated)."""
-    h, w = a.shape
-    n = 2 * r + 1
-    out = np.empty((h, w), a.dtype)
-    for y in nb.prange(h):
-        length = w + 2 * r
-        cur = np.zeros(length, a.dtype)
-        cur[r:r + w] = a[y]
-        nxt = np.empty_like(cur)
-        acc = np.zeros(w, a.dtype)
-        width = 1
-        off = 0
-        k = n
-        while k:
-            if k & 1:
-                for x in range(w):
-                    acc[x] += cur[x + off]
-                off += width
-            k >>= 1
-            if k:
-                length -= width
-                for x in range(length):
-                    nxt[x] = cur[x] + cur[x + width]
-                cur, nxt = nxt, cur
-                width *= 2
-        out[y] = acc
+    Vertical sum of the 2r+1 rows in order, then horizontal sum over a
+    zero-margined row buffer in order: a fixed, position-independent sequence
+    of additions per pixel (adding the margin's exact zeros changes nothing).
+    """
+    nc, h, w = a.shape
+    out = np.empty_like(a)
+    for item in nb.prange(nc * h):
+        c = item // h
+        y = item % h
+        row = np.zeros(w + 2 * r, a.dtype)
+        seg = row[r:r + w]
+        for t in range(max(0, y - r), min(h, y + r + 1)):
+            src = a[c, t]
+            for x in range(w):
+                seg[x] += src[x]
+        dst = out[c, y]
+        for x in range(w):
+            dst[x] = row[x]
+        for k in range(1, 2 * r + 1):
+            for x in range(w):
+                dst[x] += row[x + k]
     return out
 
 
@@ -88,8 +55,8 @@ def window_counts(n: int, r: int) -> np.ndarray:
 def box_sum(a: np.ndarray, r: int) -> np.ndarray:
     """Truncated (2r+1)^2 box sums of a (C, H, W) or (H, W) array, same dtype."""
     if a.ndim == 2:
-        return vsum(hsum(np.ascontiguousarray(a), r), r)
-    return np.stack([box_sum(p, r) for p in a])
+        return box_sum(a[None], r)[0]
+    return _box_sum3(np.ascontiguousarray(a), int(r))
 
 
 def box_mean(a: np.ndarray, r: int) -> np.ndarray:
@@ -124,3 +91,35 @@ def median3x3_at(a: np.ndarray, c: int, y: int, x: int, vals: np.ndarray) -> flo
             vals[n] = a[c, yy, xx]
             n += 1
     return _median(vals, n)
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _to_planar(a: np.ndarray) -> np.ndarray:
+    h, w, nc = a.shape
+    out = np.empty((nc, h, w), a.dtype)
+    for y in nb.prange(h):
+        for x in range(w):
+            for c in range(nc):
+                out[c, y, x] = a[y, x, c]
+    return out
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _to_hwc(a: np.ndarray) -> np.ndarray:
+    nc, h, w = a.shape
+    out = np.empty((h, w, nc), a.dtype)
+    for y in nb.prange(h):
+        for x in range(w):
+            for c in range(nc):
+                out[y, x, c] = a[c, y, x]
+    return out
+
+
+def to_planar(img: np.ndarray, dtype=np.float32) -> np.ndarray:
+    """(H, W, C) -> contiguous (C, H, W) of ``dtype`` (numpy's strided transpose is ~10x slower)."""
+    return _to_planar(np.ascontiguousarray(img, dtype=dtype))
+
+
+def to_hwc(a: np.ndarray, dtype=np.float32) -> np.ndarray:
+    """(C, H, W) -> contiguous (H, W, C) of ``dtype``."""
+    return _to_hwc(np.ascontiguousarray(a, dtype=dtype))

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from lbf.features._kernels import _OPTS
+from lbf.features._kernels import _OPTS, to_hwc, to_planar
 
 NLM_SEARCH_RADIUS = 5   # 11x11 search window
 NLM_PATCH_RADIUS = 3    # 7x7 patches
@@ -241,8 +241,11 @@ def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...
     """
     if mean.shape != var.shape or mean.ndim != 3 or mean.shape[-1] != sum(group_sizes):
         raise ValueError(f"mean {mean.shape} / var {var.shape} do not match groups {group_sizes}")
-    m = np.ascontiguousarray(np.moveaxis(mean, -1, 0), dtype=np.float32)
-    v = np.ascontiguousarray(np.moveaxis(var, -1, 0), dtype=np.float32)
     gstart = np.concatenate([[0], np.cumsum(group_sizes)]).astype(np.int64)
-    om, ov = _nlm(m, v, gstart, NLM_SEARCH_RADIUS, NLM_PATCH_RADIUS, NLM_WEIGHT_RADIUS, _STRIP)
-    return (np.ascontiguousarray(np.moveaxis(om, 0, -1)), np.ascontiguousarray(np.moveaxis(ov, 0, -1)))
+    om, ov = nlm_prefilter_planar(to_planar(mean), to_planar(var), gstart)
+    return to_hwc(om), to_hwc(ov)
+
+
+def nlm_prefilter_planar(m: np.ndarray, v: np.ndarray, gstart: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Planar (C, H, W) float32 version; gstart (G+1,) int64 first channel of each group."""
+    return _nlm(m, v, gstart, NLM_SEARCH_RADIUS, NLM_PATCH_RADIUS, NLM_WEIGHT_RADIUS, _STRIP)

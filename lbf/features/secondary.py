@@ -8,7 +8,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from lbf.features._kernels import _OPTS, _median, box_mean, box_sum, window_counts
+from lbf.features._kernels import _OPTS, _median, to_hwc, to_planar
 
 MAD_BLOCK = 8           # MAD block side (16 Haar cells of 2x2)
 BLOCK7_RADIUS = 3       # 7x7 statistics
@@ -18,13 +18,65 @@ SECONDARY_REACH = BLOCK7_RADIUS      # on the prefiltered features
 _MAD_SCALE = 0.6745
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _mad_raw(a: np.ndarray) -> np.ndarray:
-    """(C, H, W) -> (C, H, W) float32 median(|HH|)/0.6745 over the 8x8 block of each pixel.
+def _batcher_network(n: int) -> np.ndarray:
+    """(K, 2) comparator pairs of Batcher's odd-even merge sort for n = 2^k inputs."""
+    pairs = []
+    p = 1
+    while p < n:
+        k = p
+        while k >= 1:
+            for j in range(k % p, n - k, 2 * k):
+                for i in range(min(k, n - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return np.array(pairs, np.int64)
 
-    The block spans rows y-4..y+3 (cols likewise), shifted inside the image at
-    borders; its 2x2 cells start at the block origin. HH = (a00 - a01 - a10 + a11) / 2.
-    """
+
+_NET16 = _batcher_network(16)
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _mad16(a: np.ndarray, net: np.ndarray) -> np.ndarray:
+    """_mad_raw for blocks of 16 cells: cells gathered per row, sorted by a comparator network
+    (elementwise min/max across the pixels of a row, so it vectorises)."""
+    nc, h, w = a.shape
+    out = np.zeros((nc, h, w), np.float32)
+    half = MAD_BLOCK // 2
+    for item in nb.prange(nc * h):
+        c = item // h
+        y = item % h
+        by = min(max(y - half, 0), h - MAD_BLOCK)
+        buf = np.empty((16, w), np.float32)
+        for x in range(w):
+            bx = min(max(x - half, 0), w - MAD_BLOCK)
+            n = 0
+            for cy in range(by, by + MAD_BLOCK, 2):
+                r0 = a[c, cy]
+                r1 = a[c, cy + 1]
+                for cx in range(bx, bx + MAD_BLOCK, 2):
+                    buf[n, x] = abs(np.float32(0.5) * (r0[cx] - r0[cx + 1] - r1[cx] + r1[cx + 1]))
+                    n += 1
+        for k in range(net.shape[0]):
+            lo = buf[net[k, 0]]
+            hi = buf[net[k, 1]]
+            for x in range(w):
+                p = lo[x]
+                q = hi[x]
+                lo[x] = min(p, q)
+                hi[x] = max(p, q)
+        dst = out[c, y]
+        lo = buf[7]
+        hi = buf[8]
+        for x in range(w):
+            dst[x] = np.float32(0.5) * (lo[x] + hi[x]) / np.float32(_MAD_SCALE)
+    return out
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _mad_small(a: np.ndarray) -> np.ndarray:
+    """_mad_raw for images narrower or shorter than a block (fewer than 16 cells)."""
     nc, h, w = a.shape
     out = np.zeros((nc, h, w), np.float32)
     bh = min(MAD_BLOCK, h) // 2 * 2
@@ -46,6 +98,18 @@ def _mad_raw(a: np.ndarray) -> np.ndarray:
                         n += 1
                 out[c, y, x] = _median(vals, n) / _MAD_SCALE
     return out
+
+
+def _mad_raw(a: np.ndarray) -> np.ndarray:
+    """(C, H, W) -> (C, H, W) float32 median(|HH|)/0.6745 over the 8x8 block of each pixel.
+
+    The block spans rows y-4..y+3 (cols likewise), shifted inside the image at
+    borders; its 2x2 cells start at the block origin. HH = (a00 - a01 - a10 + a11) / 2.
+    The median of the 16 cells is the mean of the 8th and 9th smallest.
+    """
+    if a.shape[1] >= MAD_BLOCK and a.shape[2] >= MAD_BLOCK:
+        return _mad16(a, _NET16)
+    return _mad_small(a)
 
 
 @nb.njit(parallel=True, **_OPTS)
@@ -76,56 +140,144 @@ def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(parallel=True, **_OPTS)
-def _local3(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(C, H, W) -> (mean absolute deviation over the truncated 3x3 window, gradient energy), float32.
+def _block_stats(a: np.ndarray, gstart: np.ndarray) -> np.ndarray:
+    """(C, H, W) prefiltered means -> (4, G, H, W) float32 group-averaged local statistics.
 
-    MAD3 = mean |a_j - mean_3x3| over the window; gradient: Prewitt-style
-    gx = sum_dy (a[y+dy, x+1] - a[y+dy, x-1]) / 9 (coordinates clamped to the
-    image), gy likewise, energy (gx^2 + gy^2) / 2.
+    [0] mean over the truncated 7x7 window; [1] its unbiased (n-1) std, two-pass
+    (deviations from the window mean, accurate for large world coordinates);
+    [2] mean |a_j - mean_3x3| over the truncated 3x3 window; [3] gradient
+    energy (gx^2 + gy^2)/2 with Prewitt-style gx = sum_dy (a[y+dy, x+1] -
+    a[y+dy, x-1]) / 9, gy likewise, coordinates clamped to the image.
     """
     nc, h, w = a.shape
-    mad = np.empty((nc, h, w), np.float32)
-    grad = np.empty((nc, h, w), np.float32)
+    ng = gstart.shape[0] - 1
+    R7 = BLOCK7_RADIUS
+    out = np.zeros((4, ng, h, w), np.float32)
     for y in nb.prange(h):
-        for c in range(nc):
-            for x in range(w):
-                s = np.float32(0.0)
-                n = 0
-                for yy in range(max(0, y - 1), min(h, y + 2)):
-                    for xx in range(max(0, x - 1), min(w, x + 2)):
-                        s += a[c, yy, xx]
-                        n += 1
-                mu = s / n
-                t = np.float32(0.0)
-                for yy in range(max(0, y - 1), min(h, y + 2)):
-                    for xx in range(max(0, x - 1), min(w, x + 2)):
-                        t += abs(a[c, yy, xx] - mu)
-                mad[c, y, x] = t / n
-                gx = np.float32(0.0)
-                gy = np.float32(0.0)
-                xm = max(x - 1, 0)
-                xp = min(x + 1, w - 1)
+        pad = np.zeros(w + 2 * R7, np.float32)
+        mu = np.empty(w, np.float32)
+        acc = np.empty(w, np.float32)
+        cnt = np.empty(w, np.float32)
+        dr = np.empty(w, np.float32)
+        for g in range(ng):
+            inv_c = np.float32(1.0) / np.float32(gstart[g + 1] - gstart[g])
+            for c in range(gstart[g], gstart[g + 1]):
+                for r, kmean, kdev in ((R7, 0, 1), (1, -1, 2)):
+                    t0 = max(0, y - r)
+                    t1 = min(h, y + r + 1)
+                    # window mean (vertical then horizontal sums, fixed order)
+                    for x in range(w + 2 * r):
+                        pad[x] = 0.0
+                    seg = pad[r:r + w]
+                    for t in range(t0, t1):
+                        src = a[c, t]
+                        for x in range(w):
+                            seg[x] += src[x]
+                    for x in range(w):
+                        acc[x] = pad[x]
+                    for k in range(1, 2 * r + 1):
+                        for x in range(w):
+                            acc[x] += pad[x + k]
+                    for x in range(w):
+                        cnt[x] = np.float32((t1 - t0) * (min(x + r, w - 1) - max(x - r, 0) + 1))
+                        mu[x] = acc[x] / cnt[x]
+                        acc[x] = 0.0
+                    # second pass: squared (7x7) or absolute (3x3) deviations from the window mean
+                    for t in range(t0, t1):
+                        src = a[c, t]
+                        for dx in range(-r, r + 1):
+                            x0 = max(0, -dx)
+                            x1 = min(w, w - dx)
+                            s_src = src[x0 + dx:x1 + dx]
+                            s_mu = mu[x0:x1]
+                            s_acc = acc[x0:x1]
+                            if kdev == 1:
+                                for x in range(x1 - x0):
+                                    d = s_src[x] - s_mu[x]
+                                    s_acc[x] += d * d
+                            else:
+                                for x in range(x1 - x0):
+                                    s_acc[x] += abs(s_src[x] - s_mu[x])
+                    dst = out[kdev, g, y]
+                    if kdev == 1:
+                        dmean = out[0, g, y]
+                        for x in range(w):
+                            dmean[x] += mu[x] * inv_c
+                            dst[x] += np.sqrt(acc[x] / max(cnt[x] - np.float32(1.0), np.float32(1.0))) * inv_c
+                    else:
+                        for x in range(w):
+                            dst[x] += acc[x] / cnt[x] * inv_c
+                # gradient
                 ym = max(y - 1, 0)
                 yp = min(y + 1, h - 1)
+                for x in range(w):
+                    acc[x] = 0.0
                 for dd in range(-1, 2):
-                    yy = min(max(y + dd, 0), h - 1)
-                    xx = min(max(x + dd, 0), w - 1)
-                    gx += a[c, yy, xp] - a[c, yy, xm]
-                    gy += a[c, yp, xx] - a[c, ym, xx]
-                gx /= 9.0
-                gy /= 9.0
-                grad[c, y, x] = 0.5 * (gx * gx + gy * gy)
-    return mad, grad
+                    src = a[c, min(max(y + dd, 0), h - 1)]
+                    acc[0] += src[min(1, w - 1)] - src[0]
+                    for x in range(1, w - 1):
+                        acc[x] += src[x + 1] - src[x - 1]
+                    if w > 1:
+                        acc[w - 1] += src[w - 1] - src[w - 2]
+                ra = a[c, yp]
+                rb = a[c, ym]
+                for x in range(w):
+                    dr[x] = ra[x] - rb[x]
+                dst = out[3, g, y]
+                for x in range(w):
+                    gy = (dr[max(x - 1, 0)] + dr[x]) + dr[min(x + 1, w - 1)]
+                    gx = acc[x] / np.float32(9.0)
+                    gy = gy / np.float32(9.0)
+                    dst[x] += np.float32(0.5) * (gx * gx + gy * gy) * inv_c
+    return out
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _group_mean_planar(a: np.ndarray, gstart: np.ndarray, take_sqrt: bool) -> np.ndarray:
+    """(C, H, W) -> (G, H, W): mean over each group's channels (of sqrt(max(a, 0)) if take_sqrt)."""
+    nc, h, w = a.shape
+    ng = gstart.shape[0] - 1
+    out = np.zeros((ng, h, w), np.float32)
+    for item in nb.prange(ng * h):
+        g = item // h
+        y = item % h
+        inv_c = np.float32(1.0) / np.float32(gstart[g + 1] - gstart[g])
+        dst = out[g, y]
+        for c in range(gstart[g], gstart[g + 1]):
+            src = a[c, y]
+            if take_sqrt:
+                for x in range(w):
+                    dst[x] += np.sqrt(max(src[x], np.float32(0.0))) * inv_c
+            else:
+                for x in range(w):
+                    dst[x] += src[x] * inv_c
+    return out
 
 
 def _group_mean(a: np.ndarray, gstart: np.ndarray) -> np.ndarray:
     """(C, H, W) -> (G, H, W) mean over each group's channels."""
-    return np.stack([a[gstart[g]:gstart[g + 1]].mean(axis=0) for g in range(len(gstart) - 1)]).astype(np.float32)
+    return _group_mean_planar(np.ascontiguousarray(a, dtype=np.float32), gstart, False)
+
+
+def secondary_planar(raw: np.ndarray, m: np.ndarray, v: np.ndarray, spp: int, gstart: np.ndarray) -> np.ndarray:
+    """Planar version of secondary_features: (C, H, W) float32 inputs -> (36, H, W) float32."""
+    h, w = m.shape[1:]
+    out = np.empty((36, h, w), np.float32)
+    out[0:5] = _avg2_dilate3(_group_mean_planar(_mad_raw(raw), gstart, False))
+    out[5:10] = _group_mean_planar(m, gstart, False)
+    out[10:15] = _group_mean_planar(v, gstart, True)
+    block = _block_stats(m, gstart)
+    out[15:20] = block[0]
+    out[20:25] = block[1]
+    out[25:30] = block[2]
+    out[30] = np.float32(1.0 / spp)
+    out[31:36] = block[3]
+    return out
 
 
 def secondary_features(raw_mean: np.ndarray, mean: np.ndarray, var: np.ndarray, spp: int,
                        group_sizes: tuple[int, ...]) -> np.ndarray:
-    """(H, W, 36) float32 secondary features.
+    """(H, W, 36) float32 secondary features, channels.SECONDARY_FEATURE_NAMES order.
 
     raw_mean: (H, W, C) unfiltered feature means (MAD noise estimate only);
     mean, var: (H, W, C) prefiltered means and variances; C = sum(group_sizes)
@@ -134,24 +286,5 @@ def secondary_features(raw_mean: np.ndarray, mean: np.ndarray, var: np.ndarray, 
     if len(group_sizes) != 5:
         raise ValueError(f"expected 5 feature groups, got {len(group_sizes)}")
     gstart = np.concatenate([[0], np.cumsum(group_sizes)]).astype(np.int64)
-    raw = np.ascontiguousarray(np.moveaxis(raw_mean, -1, 0), dtype=np.float32)
-    m = np.ascontiguousarray(np.moveaxis(mean, -1, 0), dtype=np.float32)
-    v = np.ascontiguousarray(np.moveaxis(var, -1, 0), dtype=np.float32)
-    h, w = m.shape[1:]
-
-    mad = _avg2_dilate3(_group_mean(_mad_raw(raw), gstart))
-    mean1 = _group_mean(m, gstart)
-    std1 = _group_mean(np.sqrt(np.maximum(v, 0)), gstart)
-    mean7 = _group_mean(box_mean(m, BLOCK7_RADIUS), gstart)
-    # unbiased 7x7 std from float64 sums (world positions can be large, their spread small)
-    m64 = m.astype(np.float64)
-    s = box_sum(m64, BLOCK7_RADIUS)
-    q = box_sum(m64 * m64, BLOCK7_RADIUS)
-    n = (window_counts(h, BLOCK7_RADIUS)[:, None] * window_counts(w, BLOCK7_RADIUS)[None, :])
-    var7 = np.maximum(q - s * s / n, 0) / np.maximum(n - 1, 1)
-    std7 = _group_mean(np.sqrt(var7).astype(np.float32), gstart)
-    mad3, grad = _local3(m)
-    rate = np.full((1, h, w), 1.0 / spp, np.float32)
-    out = np.concatenate([mad, mean1, std1, mean7, std7, _group_mean(mad3, gstart), rate,
-                          _group_mean(grad, gstart)])
-    return np.ascontiguousarray(np.moveaxis(out, 0, -1), dtype=np.float32)
+    out = secondary_planar(to_planar(raw_mean), to_planar(mean), to_planar(var), spp, gstart)
+    return to_hwc(out)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from lbf.features._kernels import _OPTS, box_sum, median3x3_at, window_counts
+from lbf.features._kernels import _OPTS, box_sum, median3x3_at, to_hwc, to_planar, window_counts
 
 #: Half width of the pre-filter colour-spike window (55x55, centre excluded).
 COLOR_SPIKE_RADIUS = 27
@@ -29,12 +29,8 @@ _REL_TOL = 1e-5
 _MIN_NEIGHBOURS = 5
 
 
-def _planar(img: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(np.moveaxis(img, -1, 0))
-
-
-def _hwc(a: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(np.moveaxis(a, 0, -1), dtype=np.float32)
+_planar = to_planar
+_hwc = to_hwc
 
 
 @nb.njit(parallel=True, **_OPTS)
@@ -109,10 +105,14 @@ def color_spike_mask(color: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,
 
     Window mean and std come from float64 box sums of c and c^2 (O(1) per pixel).
     """
-    c = _planar(color).astype(np.float64)
+    return _color_spike_mask_planar(_planar(color), radius, sigmas)
+
+
+def _color_spike_mask_planar(color: np.ndarray, radius: int, sigmas: float) -> np.ndarray:
+    c = color.astype(np.float64)
     s = box_sum(c, radius)
     q = box_sum(c * c, radius)
-    h, w = color.shape[:2]
+    h, w = color.shape[1:]
     cnt = window_counts(h, radius)[:, None] * window_counts(w, radius)[None, :]
     return _flag_window(c, s, q, cnt, float(sigmas))
 
@@ -127,12 +127,17 @@ def remove_color_spikes(color: np.ndarray, color_var: np.ndarray, radius: int = 
     removed firefly does not keep the huge variance that would let the filter
     spread it.
     """
-    mask = color_spike_mask(color, radius, sigmas)
+    c, v, mask = remove_color_spikes_planar(_planar(color), _planar(color_var), radius, sigmas)
+    return _hwc(c), _hwc(v), mask
+
+
+def remove_color_spikes_planar(color: np.ndarray, color_var: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,
+                               sigmas: float = COLOR_SPIKE_SIGMAS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Planar (3, H, W) version of remove_color_spikes."""
+    mask = _color_spike_mask_planar(color, radius, sigmas)
     if not mask.any():
         return color.copy(), color_var.copy(), mask
-    c = _replace_flagged(_planar(color), mask)
-    v = _replace_flagged(_planar(color_var), mask)
-    return _hwc(c), _hwc(v), mask
+    return _replace_flagged(color, mask), _replace_flagged(color_var, mask), mask
 
 
 def remove_output_spikes(image: np.ndarray, sigmas: float = OUTPUT_SPIKE_SIGMAS) -> np.ndarray:
