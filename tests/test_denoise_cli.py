@@ -115,6 +115,7 @@ def test_default_model_missing_is_a_clear_error(monkeypatch, tmp_path):
         method.LBFDenoiser()
 
 
+@pytest.mark.slow  # ~10 s warm; minutes when numba has to compile the features on a loaded machine
 def test_lbf_tiled_equals_untiled(tmp_path):
     pytest.importorskip("lbf.features")
     model = export_model(tmp_path / "m.onnx", radius=4)
@@ -253,7 +254,7 @@ sys.exit(rc)
 """
 
 
-@pytest.mark.parametrize("which", ["lbf", "noisy"])
+@pytest.mark.parametrize("which", [pytest.param("lbf", marks=pytest.mark.slow), "noisy"])
 def test_denoise_never_imports_torch(tmp_path, which):
     pytest.importorskip("lbf.features")
     inp = write_input(tmp_path / "in.exr", h=40, w=36)
