@@ -28,7 +28,7 @@ def _exp_neg_overload(e):
     return lambda e: math.exp(-e)
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=True, inline="always", error_model="numpy")
 def _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2row, ndrow, nlm, lam, eps,
                dbuf, cbuf):
     """Fill dbuf[k, 0:m] with the θ_k-multiplied distances of pixel (y, x) to row yj, columns xa..xb-1,
@@ -66,7 +66,7 @@ def _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2ro
                 cbuf[k] += lam * d * d / (eps + vi + vj[k])
 
 
-@njit(parallel=True, fastmath=True, cache=True)
+@njit(parallel=True, fastmath=True, cache=True, error_model="numpy")
 def pixels_forward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, floor, eps, cutoff,
                    nlm, ndist, s2tab, out, den):
     """out (N, 3), den (N,) ← filter at pixels (ys, xs) with theta (N, K).
@@ -122,7 +122,7 @@ def pixels_forward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, fl
         den[n] = wsum
 
 
-@njit(parallel=True, fastmath=True, cache=True)
+@njit(parallel=True, fastmath=True, cache=True, error_model="numpy")
 def pixels_backward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, floor, eps, cutoff,
                     nlm, ndist, s2tab, out, den, grad_out, grad):
     """grad (N, K) ← ∂L/∂θ = −(1/W) Σ_j w_ij D_k(i,j) Σ_c g_c (c̄_jc − ĉ_ic), recomputing the weights."""
@@ -178,7 +178,7 @@ def pixels_backward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, f
             grad[n, t] = -acc[t] / den[n]
 
 
-@njit(parallel=True, fastmath=True, cache=True)
+@njit(parallel=True, fastmath=True, cache=True, error_model="numpy")
 def nlm_distance(col_pad, var_pad, pad, ys, xs, radius, patch_r, eps, out):
     """out (N, (2r+1)²) ← NL-means colour distance of pixel (ys, xs) to each window offset.
 

@@ -54,7 +54,7 @@ _C2, _C3, _C4 = np.float32(1 / 2), np.float32(1 / 6), np.float32(1 / 24)
 _C5, _C6, _C7 = np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040)
 
 
-@njit(inline="always", fastmath=True)
+@njit(inline="always", fastmath=True, error_model="numpy")
 def _exp_neg(e):
     """exp(−e) for float32 e in [−87, 87]: 2^n · exp(x), |x| <= ln2/2, degree-7 Taylor polynomial."""
     t = -e * _LOG2E
@@ -64,7 +64,7 @@ def _exp_neg(e):
     return p * _bits_to_float32((np.int32(n) + np.int32(127)) << np.int32(23))
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, error_model="numpy")
 def exp_neg_array(e: np.ndarray) -> np.ndarray:
     """Vector of _exp_neg (for tests of the approximation)."""
     out = np.empty_like(e)
@@ -73,7 +73,7 @@ def exp_neg_array(e: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(parallel=True, fastmath=True, cache=True)
+@njit(parallel=True, fastmath=True, cache=True, error_model="numpy")
 def _filter_kernel(col, cvar, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad,
                    radius, lam, nlm, patch_r, cutoff, tile_h, tile_w, out):
     """col/cvar (3,H,W), feat/coef (13,H,W), theta0/theta_nlm (H,W), col_pad/var_pad (3,H+2pad,W+2pad)
