@@ -131,6 +131,18 @@ def test_prefilter_matches_direct_definition(rng):
         np.testing.assert_allclose(got_v[..., sl], want_v, rtol=2e-4, atol=1e-7)
 
 
+def test_prefilter_work_split_does_not_change_results(rng):
+    from lbf.features.prefilter import _nlm
+
+    m = rng.random((4, 37, 45)).astype(np.float32)
+    v = (0.01 + 0.1 * rng.random((4, 37, 45))).astype(np.float32)
+    gstart = np.array([0, 3, 4], np.int64)
+    whole = _nlm(m, v, gstart, 5, 3, 2, 64, 64)
+    split = _nlm(m, v, gstart, 5, 3, 2, 7, 11)  # many small tiles, edges everywhere
+    np.testing.assert_array_equal(split[0], whole[0])
+    np.testing.assert_array_equal(split[1], whole[1])
+
+
 def test_prefilter_leaves_constant_image_unchanged():
     f = np.full((16, 16, 13), 0.37, np.float32)
     v = np.full((16, 16, 13), 0.01, np.float32)

@@ -15,7 +15,7 @@ import numpy as np
 
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers
-from lbf.features._kernels import to_hwc, to_planar
+from lbf.features._kernels import stack_planar, to_hwc
 from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
 from lbf.features.secondary import MAD_REACH, SECONDARY_REACH, secondary_planar
 from lbf.features.spikes import COLOR_SPIKE_RADIUS, remove_color_spikes_planar, remove_output_spikes
@@ -41,7 +41,7 @@ _GSTART = np.concatenate([[0], np.cumsum(_GROUP_SIZES)]).astype(np.int64)
 def _stack_planar(buffers: PixelBuffers, stat: str) -> np.ndarray:
     """(16, H, W) float32: colour then the five groups' channels of one statistic."""
     feats = (ch.COLOR,) + ch.SECONDARY_GROUPS
-    return to_planar(np.concatenate([buffers[f].stat(stat) for f in feats], axis=-1))
+    return stack_planar(tuple(np.ascontiguousarray(buffers[f].stat(stat), dtype=np.float32) for f in feats))
 
 
 def prepare_inputs(buffers: PixelBuffers) -> FilterInputs:

@@ -123,3 +123,26 @@ def to_planar(img: np.ndarray, dtype=np.float32) -> np.ndarray:
 def to_hwc(a: np.ndarray, dtype=np.float32) -> np.ndarray:
     """(C, H, W) -> contiguous (H, W, C) of ``dtype``."""
     return _to_hwc(np.ascontiguousarray(a, dtype=dtype))
+
+
+@nb.njit(parallel=True, **_OPTS)
+def _stack_planar(arrays) -> np.ndarray:
+    h, w = arrays[0].shape[0], arrays[0].shape[1]
+    nc = 0
+    for a in arrays:
+        nc += a.shape[2]
+    out = np.empty((nc, h, w), np.float32)
+    for y in nb.prange(h):
+        c0 = 0
+        for a in arrays:
+            k = a.shape[2]
+            for x in range(w):
+                for c in range(k):
+                    out[c0 + c, y, x] = a[y, x, c]
+            c0 += k
+    return out
+
+
+def stack_planar(arrays: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Tuple of (H, W, C_i) float32 arrays -> (sum C_i, H, W) float32, channels concatenated in order."""
+    return _stack_planar(tuple(np.ascontiguousarray(a, dtype=np.float32) for a in arrays))

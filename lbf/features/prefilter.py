@@ -29,7 +29,8 @@ NLM_PATCH_RADIUS = 3    # 7x7 patches
 NLM_WEIGHT_RADIUS = 2   # weights box-averaged over 5x5
 #: Pixels of context one prefiltered value depends on.
 PREFILTER_REACH = NLM_SEARCH_RADIUS + NLM_PATCH_RADIUS + NLM_WEIGHT_RADIUS
-_STRIP = 24  # output rows per parallel work item
+_STRIP = 32   # output rows per parallel work item
+_BLOCK = 320  # output columns per parallel work item (keeps a tile's rows in cache)
 
 
 _F0 = np.float32(0.0)
@@ -70,48 +71,58 @@ def _exp_neg(d: np.float32) -> np.float32:
 
 @nb.njit(parallel=True, **_OPTS)
 def _nlm(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: int,
-         strip: int) -> tuple[np.ndarray, np.ndarray]:
+         strip: int, block: int) -> tuple[np.ndarray, np.ndarray]:
     """Planar (C, H, W) NL-means; see the module docstring.
 
     The final weight is symmetric, W(i, o) = W(i + o, -o) (pixel pairs, patch
     and weight windows are all symmetric), so only half of the offsets are
-    evaluated and each W is used for both pixels of the pair. Work is split in
-    strips of output rows; every sum runs in an order fixed per pixel, which
-    keeps tiled results identical to untiled ones.
+    evaluated and each W is used for both pixels of the pair. Work items are
+    tiles of strip x block output pixels (cache-sized), each computed on a
+    local window with R + B + P columns of context; every sum runs in an order
+    fixed per pixel, which keeps tiled results identical to untiled ones.
     """
     nc, h, w = m.shape
     ng = gstart.shape[0] - 1
     om = np.empty_like(m)
     ov = np.empty_like(v)
-    nstrips = (h + strip - 1) // strip
+    nsy = (h + strip - 1) // strip
+    nsx = (w + block - 1) // block
     rows_max = strip + R + 2 * (B + P)
-    for s in nb.prange(nstrips):
-        y0 = s * strip
+    M = R + B + P
+    for item in nb.prange(nsy * nsx):
+        y0 = (item // nsx) * strip
         y1 = min(h, y0 + strip)
         sh = y1 - y0
+        x0 = (item % nsx) * block
+        x1 = min(w, x0 + block)
+        bw = x1 - x0
+        cx0 = max(0, x0 - M)
+        lw = min(w, x1 + M) - cx0
+        bx0 = x0 - cx0
+        bx1 = x1 - cx0
         # dv / wimg / wrow carry zero margins of P / B columns so that horizontal
         # window sums have a fixed trip count (vectorised; margins add exact zeros)
-        d = np.zeros((ng, rows_max, w), np.float32)
-        dv = np.zeros((ng, rows_max, w + 2 * P), np.float32)
-        wimg = np.zeros((ng, rows_max, w + 2 * B), np.float32)
-        wrow = np.zeros(w + 2 * B, np.float32)
-        hacc = np.zeros(w, np.float32)
-        wfin = np.zeros(w, np.float32)
-        inv_px = np.zeros(w, np.float32)
-        inv_bx = np.zeros(w, np.float32)
-        acc_m = np.zeros((nc, sh, w), np.float32)
-        acc_v = np.zeros((nc, sh, w), np.float32)
-        wsum = np.ones((ng, sh, w), np.float32)  # the centre offset: weight exactly 1
+        d = np.zeros((ng, rows_max, lw), np.float32)
+        dv = np.zeros((ng, rows_max, lw + 2 * P), np.float32)
+        wimg = np.zeros((ng, rows_max, lw + 2 * B), np.float32)
+        wrow = np.zeros(lw + 2 * B, np.float32)
+        hacc = np.zeros(lw, np.float32)
+        wfin = np.zeros(lw, np.float32)
+        inv_px = np.zeros(lw, np.float32)
+        inv_bx = np.zeros(lw, np.float32)
+        acc_m = np.empty((nc, sh, bw), np.float32)
+        acc_v = np.empty((nc, sh, bw), np.float32)
+        wsum = np.ones((ng, sh, bw), np.float32)  # the centre offset: weight exactly 1
         for c in range(nc):
             for yy in range(sh):
-                for x in range(w):
-                    acc_m[c, yy, x] = m[c, y0 + yy, x]
-                    acc_v[c, yy, x] = v[c, y0 + yy, x]
+                for x in range(bw):
+                    acc_m[c, yy, x] = m[c, y0 + yy, x0 + x]
+                    acc_v[c, yy, x] = v[c, y0 + yy, x0 + x]
         inv_c = np.empty(ng, np.float32)
         for g in range(ng):
             inv_c[g] = _F1 / np.float32(gstart[g + 1] - gstart[g])
         for oy in range(0, R + 1):
-            # p rows whose W(p, o) is needed: p in the strip, or p + o in the strip; p + o inside
+            # p rows whose W(p, o) is needed: p in the tile, or p + o in the tile; p + o inside
             pr0 = max(0, y0 - oy)
             pr1 = min(y1, h - oy)
             if pr1 <= pr0:
@@ -124,26 +135,30 @@ def _nlm(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: in
             for ox in range(-R, R + 1):
                 if oy == 0 and ox <= 0:
                     continue
-                vc0 = max(0, -ox)
-                vc1 = min(w, w - ox)
-                nx = vc1 - vc0
-                for x in range(w):
-                    inv_px[x] = _F1 / np.float32(max(1, _overlap(x, P, vc0, vc1)))
-                    inv_bx[x] = _F1 / np.float32(max(1, _overlap(x, B, vc0, vc1)))
+                gvc0 = max(0, -ox)  # valid p columns (image coordinates)
+                gvc1 = min(w, w - ox)
+                lvc0 = max(gvc0 - cx0, -ox, 0)  # ... in local coordinates, p + o inside the window
+                lvc1 = min(gvc1 - cx0, lw - ox, lw)
+                if lvc1 <= lvc0:
+                    continue
+                nx = lvc1 - lvc0
+                for x in range(lw):
+                    inv_px[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, P, gvc0, gvc1)))
+                    inv_bx[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, B, gvc0, gvc1)))
                 # 1. pixel distances d(p, o) on rows [dr0, dr1); zero where p + o leaves the image
                 for y in range(dr0, dr1):
                     for g in range(ng):
                         drow = d[g, y - dr0]
-                        for x in range(w):
+                        for x in range(lw):
                             drow[x] = _F0
                         if y >= vr1:
                             continue
-                        dseg = drow[vc0:vc1]
+                        dseg = drow[lvc0:lvc1]
                         for c in range(gstart[g], gstart[g + 1]):
-                            ma = m[c, y, vc0:vc1]
-                            mb = m[c, y + oy, vc0 + ox:vc1 + ox]
-                            va = v[c, y, vc0:vc1]
-                            vb = v[c, y + oy, vc0 + ox:vc1 + ox]
+                            ma = m[c, y, cx0 + lvc0:cx0 + lvc1]
+                            mb = m[c, y + oy, cx0 + lvc0 + ox:cx0 + lvc1 + ox]
+                            va = v[c, y, cx0 + lvc0:cx0 + lvc1]
+                            vb = v[c, y + oy, cx0 + lvc0 + ox:cx0 + lvc1 + ox]
                             for x in range(nx):
                                 diff = ma[x] - mb[x]
                                 dseg[x] += diff * diff / (_EPS + va[x] + vb[x])
@@ -152,83 +167,92 @@ def _nlm(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: in
                 # 2. vertical patch sums, rows [wr0, wr1)
                 for y in range(wr0, wr1):
                     for g in range(ng):
-                        out = dv[g, y - wr0, P:P + w]
-                        for x in range(w):
+                        out = dv[g, y - wr0, P:P + lw]
+                        for x in range(lw):
                             out[x] = _F0
                         for t in range(max(y - P, dr0), min(y + P + 1, dr1)):
                             src = d[g, t - dr0]
-                            for x in range(w):
+                            for x in range(lw):
                                 out[x] += src[x]
                 # 3. horizontal patch sums -> patch mean -> w(p, o); zero for invalid p
                 for y in range(wr0, wr1):
                     for g in range(ng):
-                        out = wimg[g, y - wr0, B:B + w]
-                        for x in range(w):
+                        out = wimg[g, y - wr0, B:B + lw]
+                        for x in range(lw):
                             out[x] = _F0
                         if y >= vr1:
                             continue
                         inv_ny = _F1 / np.float32(_overlap(y, P, 0, vr1))
                         src = dv[g, y - wr0]
-                        for x in range(w):
+                        for x in range(lw):
                             hacc[x] = src[x]
                         for k in range(1, 2 * P + 1):
-                            for x in range(w):
+                            for x in range(lw):
                                 hacc[x] += src[x + k]
-                        oseg = out[vc0:vc1]
-                        hseg = hacc[vc0:vc1]
-                        iseg = inv_px[vc0:vc1]
+                        oseg = out[lvc0:lvc1]
+                        hseg = hacc[lvc0:lvc1]
+                        iseg = inv_px[lvc0:lvc1]
                         for x in range(nx):
                             oseg[x] = _exp_neg(max(hseg[x] * inv_ny * iseg[x], _F0))
                 # 4./5. 5x5 box of w -> W(p, o) for p rows [pr0, pr1); accumulate both pixels of each pair
+                a0 = max(lvc0, bx0)  # p in the tile
+                a1 = min(lvc1, bx1)
+                b0 = max(lvc0, bx0 - ox)  # p + o in the tile
+                b1 = min(lvc1, bx1 - ox)
                 for y in range(pr0, pr1):
                     inv_ny = _F1 / np.float32(_overlap(y, B, 0, vr1))
-                    in_strip = y >= y0
-                    pair_in_strip = y + oy < y1
+                    in_tile = y >= y0 and a1 > a0
+                    pair_in_tile = y + oy < y1 and b1 > b0
+                    if not (in_tile or pair_in_tile):
+                        continue
                     for g in range(ng):
-                        for x in range(w + 2 * B):
+                        for x in range(lw + 2 * B):
                             wrow[x] = _F0
                         for t in range(max(y - B, wr0), min(y + B + 1, wr1)):
                             src = wimg[g, t - wr0]
-                            for x in range(w + 2 * B):
+                            for x in range(lw + 2 * B):
                                 wrow[x] += src[x]
-                        for x in range(w):
+                        for x in range(lw):
                             hacc[x] = wrow[x]
                         for k in range(1, 2 * B + 1):
-                            for x in range(w):
+                            for x in range(lw):
                                 hacc[x] += wrow[x + k]
-                        for x in range(w):
+                        for x in range(lw):
                             wfin[x] = hacc[x] * inv_ny * inv_bx[x]
-                        wseg = wfin[vc0:vc1]
-                        if in_strip:
-                            ws = wsum[g, y - y0, vc0:vc1]
-                            for x in range(nx):
+                        if in_tile:
+                            n = a1 - a0
+                            wseg = wfin[a0:a1]
+                            ws = wsum[g, y - y0, a0 - bx0:a1 - bx0]
+                            for x in range(n):
                                 ws[x] += wseg[x]
                             for c in range(gstart[g], gstart[g + 1]):
-                                am = acc_m[c, y - y0, vc0:vc1]
-                                av = acc_v[c, y - y0, vc0:vc1]
-                                mb = m[c, y + oy, vc0 + ox:vc1 + ox]
-                                vb = v[c, y + oy, vc0 + ox:vc1 + ox]
-                                for x in range(nx):
+                                am = acc_m[c, y - y0, a0 - bx0:a1 - bx0]
+                                av = acc_v[c, y - y0, a0 - bx0:a1 - bx0]
+                                mb = m[c, y + oy, cx0 + a0 + ox:cx0 + a1 + ox]
+                                vb = v[c, y + oy, cx0 + a0 + ox:cx0 + a1 + ox]
+                                for x in range(n):
                                     am[x] += wseg[x] * mb[x]
                                     av[x] += wseg[x] * vb[x]
-                        if pair_in_strip:
-                            ws = wsum[g, y + oy - y0, vc0 + ox:vc1 + ox]
-                            for x in range(nx):
+                        if pair_in_tile:
+                            n = b1 - b0
+                            wseg = wfin[b0:b1]
+                            ws = wsum[g, y + oy - y0, b0 + ox - bx0:b1 + ox - bx0]
+                            for x in range(n):
                                 ws[x] += wseg[x]
                             for c in range(gstart[g], gstart[g + 1]):
-                                am = acc_m[c, y + oy - y0, vc0 + ox:vc1 + ox]
-                                av = acc_v[c, y + oy - y0, vc0 + ox:vc1 + ox]
-                                ma = m[c, y, vc0:vc1]
-                                va = v[c, y, vc0:vc1]
-                                for x in range(nx):
+                                am = acc_m[c, y + oy - y0, b0 + ox - bx0:b1 + ox - bx0]
+                                av = acc_v[c, y + oy - y0, b0 + ox - bx0:b1 + ox - bx0]
+                                ma = m[c, y, cx0 + b0:cx0 + b1]
+                                va = v[c, y, cx0 + b0:cx0 + b1]
+                                for x in range(n):
                                     am[x] += wseg[x] * ma[x]
                                     av[x] += wseg[x] * va[x]
         for g in range(ng):
             for c in range(gstart[g], gstart[g + 1]):
                 for yy in range(sh):
-                    for x in range(w):
-                        om[c, y0 + yy, x] = acc_m[c, yy, x] / wsum[g, yy, x]
-                        ov[c, y0 + yy, x] = acc_v[c, yy, x] / wsum[g, yy, x]
+                    for x in range(bw):
+                        om[c, y0 + yy, x0 + x] = acc_m[c, yy, x] / wsum[g, yy, x]
+                        ov[c, y0 + yy, x0 + x] = acc_v[c, yy, x] / wsum[g, yy, x]
     return om, ov
 
 
@@ -248,4 +272,4 @@ def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...
 
 def nlm_prefilter_planar(m: np.ndarray, v: np.ndarray, gstart: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Planar (C, H, W) float32 version; gstart (G+1,) int64 first channel of each group."""
-    return _nlm(m, v, gstart, NLM_SEARCH_RADIUS, NLM_PATCH_RADIUS, NLM_WEIGHT_RADIUS, _STRIP)
+    return _nlm(m, v, gstart, NLM_SEARCH_RADIUS, NLM_PATCH_RADIUS, NLM_WEIGHT_RADIUS, _STRIP, _BLOCK)
