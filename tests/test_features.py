@@ -193,6 +193,17 @@ def test_mad_of_a_two_pixel_checker_shows_block_alignment():
     np.testing.assert_allclose(out[5:11, 5:11], 0.25 / 0.6745, rtol=1e-6)
 
 
+def test_mad_sorting_network_matches_the_sorting_path(rng):
+    from lbf.features.secondary import _NET16, _mad16, _mad_small
+
+    a = rng.standard_normal((2, 13, 17)).astype(np.float32)
+    np.testing.assert_allclose(_mad16(a, _NET16), _mad_small(a), rtol=1e-6, atol=1e-7)
+    # by hand at (6, 6): block rows/cols 2..9, cells start at even offsets from 2
+    cells = [abs(a[0, y, x] - a[0, y, x + 1] - a[0, y + 1, x] + a[0, y + 1, x + 1]) / 2
+             for y in range(2, 10, 2) for x in range(2, 10, 2)]
+    assert _mad16(a, _NET16)[0, 6, 6] == pytest.approx(np.median(cells) / 0.6745, rel=1e-5)
+
+
 def test_mad_of_constant_is_zero():
     out = _secondary(np.zeros((10, 10)), raw=np.full((10, 10), 3.0))
     np.testing.assert_array_equal(out[..., 0:5], 0.0)

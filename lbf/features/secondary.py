@@ -48,16 +48,32 @@ def _mad16(a: np.ndarray, net: np.ndarray) -> np.ndarray:
         c = item // h
         y = item % h
         by = min(max(y - half, 0), h - MAD_BLOCK)
+        # |HH| of the 2x2 cells starting on the block's four cell rows, every column
+        hh = np.zeros((4, w), np.float32)
+        for i in range(4):
+            r0 = a[c, by + 2 * i]
+            r1 = a[c, by + 2 * i + 1]
+            dst = hh[i]
+            for x in range(w - 1):
+                dst[x] = abs(np.float32(0.5) * (r0[x] - r0[x + 1] - r1[x] + r1[x + 1]))
         buf = np.empty((16, w), np.float32)
+        # interior columns: block origin x - 4, a shifted copy per cell (vectorises)
+        xa = half
+        xb = w - half + 1
+        for i in range(4):
+            src = hh[i]
+            for j in range(4):
+                dst = buf[4 * i + j]
+                for x in range(xa, xb):
+                    dst[x] = src[x - half + 2 * j]
+        # border columns: the block is shifted inside the image
         for x in range(w):
+            if xa <= x < xb:
+                continue
             bx = min(max(x - half, 0), w - MAD_BLOCK)
-            n = 0
-            for cy in range(by, by + MAD_BLOCK, 2):
-                r0 = a[c, cy]
-                r1 = a[c, cy + 1]
-                for cx in range(bx, bx + MAD_BLOCK, 2):
-                    buf[n, x] = abs(np.float32(0.5) * (r0[cx] - r0[cx + 1] - r1[cx] + r1[cx + 1]))
-                    n += 1
+            for i in range(4):
+                for j in range(4):
+                    buf[4 * i + j, x] = hh[i, bx + 2 * j]
         for k in range(net.shape[0]):
             lo = buf[net[k, 0]]
             hi = buf[net[k, 1]]
