@@ -14,6 +14,7 @@ refuses to touch a folder made with a different configuration.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import queue as queue_mod
@@ -21,7 +22,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -35,6 +36,8 @@ from lbf.dataset import SCENES_DIR, DatasetError, Manifest, SceneEntry, load_man
 RESUMABLE_FIELDS = ("out", "workers", "progress")
 
 REFERENCE_ITEM = "reference"
+#: Lock file in the dataset folder while a datagen process writes it.
+LOCK_NAME = ".datagen.lock"
 
 
 def _h(text: str, **extra: Any) -> dict[str, Any]:
@@ -275,12 +278,59 @@ def _open_dataset(cfg: DatagenConfig) -> Manifest:
     return Manifest(root, [], {}, {})
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def folder_lock(root: Path) -> Iterator[None]:
+    """Hold ``root/.datagen.lock`` (our pid) while writing; a lock of a dead process is taken over."""
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_NAME
+    for _attempt in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(path.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _pid_alive(pid):
+                raise DatagenError(f"{root}: another 'lbf datagen' (pid {pid}) is writing this folder; wait for it "
+                                   f"to finish (or delete {path} if that process is not datagen)") from None
+            if pid == os.getpid():
+                raise DatagenError(f"{root}: this process already holds {path}") from None
+            path.unlink(missing_ok=True)  # stale: its process is gone (killed run)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{os.getpid()}\n")
+        break
+    else:
+        raise DatagenError(f"{root}: could not take {path}")
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+
+
 def generate(cfg: DatagenConfig, on_item: Callable[[dict[str, Any]], None] | None = None) -> DatagenSummary:
     """Render (or resume) the dataset of ``cfg``. ``on_item`` is called after each item is recorded.
 
-    Raises ValueError for a bad config, DatagenError for a folder that cannot be used.
+    Raises ValueError for a bad config, DatagenError for a folder that cannot be used
+    (different config, foreign folder, another datagen writing it).
     """
     cfg.validate()
+    with folder_lock(Path(cfg.out)):
+        return _generate(cfg, on_item)
+
+
+def _generate(cfg: DatagenConfig, on_item: Callable[[dict[str, Any]], None] | None) -> DatagenSummary:
     t_start = time.perf_counter()
     manifest = _open_dataset(cfg)
     root = Path(cfg.out)

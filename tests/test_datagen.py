@@ -128,6 +128,27 @@ def test_config_mismatch_refused(tmp_path, mitsuba_variant, capsys):
     assert (out / "manifest.json").read_text() == manifest_before
 
 
+def test_folder_lock(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "ds"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / datagen.LOCK_NAME).write_text(f"{holder.pid}\n")
+        with pytest.raises(DatagenError, match=f"another 'lbf datagen' \\(pid {holder.pid}\\)"):
+            generate(_cfg(out))
+        assert (out / datagen.LOCK_NAME).exists()  # someone else's lock is left alone
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder is gone: its stale lock is taken over, and released afterwards
+    with datagen.folder_lock(out):
+        assert (out / datagen.LOCK_NAME).read_text().strip() == str(os.getpid())
+    assert not (out / datagen.LOCK_NAME).exists()
+
+
 def test_foreign_folder_refused(tmp_path):
     (tmp_path / "scenes" / "x").mkdir(parents=True)
     with pytest.raises(DatagenError, match="no manifest.json"):
