@@ -102,7 +102,8 @@ def test_run_tiled_equals_untiled_with_enough_halo():
 
 def test_cbf_params_and_validation():
     p = method.CBFParams()
-    np.testing.assert_allclose(p.theta, [0.005, 0.0, 0.01, 0.09, 0.8, 1.3])
+    np.testing.assert_allclose(p.theta, [0.02, 0.0, 0.02, 0.18, 1.6, 2.6])
+    assert list(method.LBF_TYPICAL_THETA) == list(ch.THETA_NAMES)
     with pytest.raises(ValueError, match="texture1"):
         method.CBFParams(texture1=-1.0)
     with pytest.raises(TypeError):

@@ -107,20 +107,29 @@ class LBFDenoiser(_FilterDenoiser):
         return self.model.predict(inputs.secondary)
 
 
+#: lbf.md's typical learned theta (inputs at their training means): where the hand-tuning started.
+LBF_TYPICAL_THETA = {"spatial": 0.005, "world": 0.0, "normal": 0.01, "texture1": 0.09, "texture2": 0.8,
+                     "visibility": 1.3}
+
+
 @dataclass(frozen=True)
 class CBFParams:
-    """Fixed filter parameters of the ablation: lbf.md's typical learned values, one for every pixel.
+    """Fixed filter parameters of the ablation, one theta for every pixel.
 
-    ``spatial`` multiplies the squared pixel distance (1/(2 sigma_s^2); 0.005 ~ sigma_s 10 px);
+    ``spatial`` multiplies the squared pixel distance (1/(2 sigma_s^2); 0.02 ~ sigma_s 5 px);
     the others multiply each feature group's variance-normalised squared distance.
+    Defaults: hand-tuned from LBF_TYPICAL_THETA with bench/tune_cbf.py on 8 procedural 96x96 scenes
+    at 4 and 8 spp (datagen seed 77, not the test set): spatial x4 and every feature theta x2
+    took mean relMSE from 0.0278 to 0.0227; the optimum is flat (0.0227-0.0231 over spatial
+    0.02-0.04, features x1-x2).
     """
 
-    spatial: float = 0.005
+    spatial: float = 0.02
     world: float = 0.0
-    normal: float = 0.01
-    texture1: float = 0.09
-    texture2: float = 0.8
-    visibility: float = 1.3
+    normal: float = 0.02
+    texture1: float = 0.18
+    texture2: float = 1.6
+    visibility: float = 2.6
     radius: int = 27
     tile: int = 512
 
