@@ -1,6 +1,7 @@
 """LBF preprocessing: robust variance, NL-means prefilter, secondary features, tiling (docs/features.md)."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -276,6 +277,16 @@ def test_tiles_with_the_halo_match_the_full_image():
     # a tile with too little context differs (the halo is not oversized for nothing)
     small = prepare_inputs(bufs.crop(y0 - 12, y1 + 12, x0 - 12, x1 + 12)).crop(12, 12 + y1 - y0, 12, 12 + x1 - x0)
     assert not np.array_equal(small.feature_var, want.feature_var)
+
+
+def test_results_do_not_depend_on_the_thread_count(tmp_path):
+    bufs, _ = synthetic_buffers(40, 36, 4, seed=11)
+    here = prepare_inputs(bufs).secondary
+    out = tmp_path / "one_thread.npy"
+    code = ("import numpy as np; from lbf.synthetic import synthetic_buffers; from lbf.features import prepare_inputs;"
+            f"np.save({str(out)!r}, prepare_inputs(synthetic_buffers(40, 36, 4, seed=11)[0]).secondary)")
+    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "NUMBA_NUM_THREADS": "1"})
+    np.testing.assert_array_equal(np.load(out), here)
 
 
 def test_features_do_not_import_torch():
