@@ -3,8 +3,9 @@
 Each measurement runs in its own child process (clean peak-RSS), on FilterInputs prepared from the
 synthetic scene (lbf.synthetic + lbf.features.prepare_inputs), r = 27 unless --radius:
 
-- ``torch``: filter_pixels forward + backward (float32) on a batch of --batch random pixels,
-  ms per batch (best of --repeats), and the peak RSS added by one forward+backward;
+- ``torch``: filter_pixels forward + backward (float32, each of --backends) on a batch of --batch random
+  pixels, ms per batch (best of --repeats), and the peak RSS added by forward+backward; for "nlm" also
+  the distance precomputation alone and a step with it precomputed;
 - ``fast`` : lbf.filter.fast.apply_filter on the whole image, seconds and ns per (centre, neighbour)
   pair, against its peer torch filter_pixels (no grad) over the same pixels in the same child.
 
@@ -85,20 +86,20 @@ def child_torch(args) -> dict:
         for _ in range(args.repeats):
             th = theta0.clone().requires_grad_()
             t = time.perf_counter()
-            out = tf.filter_pixels(img, ys, xs, th, cfg)
+            out = tf.filter_pixels(img, ys, xs, th, cfg, backend=args.backend)
             out.square().sum().backward()
             times.append(time.perf_counter() - t)
-    res = {"what": "torch", "variant": cfg.variant, "batch": n, "radius": cfg.radius, "size": f"{w}x{h}",
+    res = {"what": "torch", "backend": args.backend, "variant": cfg.variant, "batch": n, "radius": cfg.radius, "size": f"{w}x{h}",
            "threads": torch.get_num_threads(), "ms_fwd_bwd": 1e3 * min(times),
            "peak_rss_added_mb": (mem.peak - mem.base) / 2**20, "peak_rss_mb": mem.peak / 2**20}
     if cfg.variant == "nlm":
         t = time.perf_counter()
-        dist = tf.nlm_color_distance(img, ys, xs, cfg)
+        dist = tf.nlm_color_distance(img, ys, xs, cfg, backend=args.backend)
         res["ms_nlm_distance"] = 1e3 * (time.perf_counter() - t)
         for _ in range(args.repeats):
             th = theta0.clone().requires_grad_()
             t = time.perf_counter()
-            tf.filter_pixels(img, ys, xs, th, cfg, color_dist=dist).square().sum().backward()
+            tf.filter_pixels(img, ys, xs, th, cfg, color_dist=dist, backend=args.backend).square().sum().backward()
             times_pre.append(time.perf_counter() - t)
         res["ms_fwd_bwd_precomputed_distance"] = 1e3 * min(times_pre)
     return res
@@ -146,10 +147,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radius", type=int, default=27, help="filter radius (default 27: 55x55)")
     p.add_argument("--batch", type=int, nargs="+", default=[2048, 4096], help="torch batch sizes (pixels)")
     p.add_argument("--variants", nargs="+", default=["bilateral", "nlm"], choices=["bilateral", "nlm"])
+    p.add_argument("--backends", nargs="+", default=["numba", "torch"], choices=["numba", "torch"],
+                   help="filter_pixels backends to time (default both)")
     p.add_argument("--parts", nargs="+", default=["torch", "fast"], choices=["torch", "fast"])
     p.add_argument("--repeats", type=int, default=3, help="timed repetitions, best reported (default 3)")
     p.add_argument("--child", choices=["torch", "fast"], help=argparse.SUPPRESS)
     p.add_argument("--variant", default="bilateral", help=argparse.SUPPRESS)
+    p.add_argument("--backend", default="numba", help=argparse.SUPPRESS)
     p.add_argument("--json", help="also write the results to this JSON file")
     args = p.parse_args(argv)
     try:
@@ -167,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     jobs = []
     for variant in args.variants:
         if "torch" in args.parts:
-            jobs += [base + ["--child", "torch", "--variant", variant, "--batch", str(b)] for b in args.batch]
+            jobs += [base + ["--child", "torch", "--variant", variant, "--batch", str(b), "--backend", be]
+                     for be in args.backends for b in args.batch]
         if "fast" in args.parts:
             jobs.append(base + ["--child", "fast", "--variant", variant])
     for cmd in jobs:
@@ -177,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         res = json.loads(proc.stdout.strip().splitlines()[-1])
         results.append(res)
-        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()}), flush=True)
+        print(json.dumps({k: (float(f"{v:.4g}") if isinstance(v, float) else v) for k, v in res.items()}), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)

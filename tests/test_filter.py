@@ -298,6 +298,9 @@ def test_fast_rejects_bad_theta(rng):
     bad[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         fast.apply_filter(inp, bad, FilterConfig())
+    bad[0, 0, 0] = -0.1
+    with pytest.raises(ValueError, match="negative"):
+        fast.apply_filter(inp, bad, FilterConfig())
 
 
 def test_pairs_count():

@@ -211,8 +211,8 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
                  *, tile: tuple[int, int] = (TILE_H, TILE_W)) -> np.ndarray:
     """Filter the whole image: (H, W, 3) float32 from ``inputs`` and per-pixel ``theta`` (H, W, K) float32.
 
-    K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant).
-    Raises ValueError on a shape mismatch or non-finite theta.
+    K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant), all >= 0.
+    Raises ValueError on a shape mismatch, non-finite or negative theta.
     """
     h, w = inputs.height, inputs.width
     k = config.num_theta
@@ -221,6 +221,9 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         raise ValueError(f"theta has shape {theta.shape}, expected ({h}, {w}, {k}) for the {config.variant!r} variant")
     if not np.isfinite(theta).all():
         raise ValueError("theta holds NaN/Inf")
+    if (theta < 0).any():
+        # every exponent is then >= 0, which the fast exp and the cutoff rely on (LBFNet outputs are > 0)
+        raise ValueError("theta has negative values; the filter parameters must be >= 0")
     theta = theta.astype(np.float32, copy=False)
     col, cvar, feat = _planar(inputs.color), _planar(inputs.color_var), _planar(inputs.features)
     if feat.shape[0] != FEATURE_CHANNELS:

@@ -249,6 +249,8 @@ def _check_backend(backend: str) -> None:
 def _numba_args(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: np.ndarray, config: FilterConfig,
                 nlm: torch.Tensor | None) -> tuple:
     pl = img.planar
+    if not pl:
+        raise ValueError("ImageTensors has no planar arrays: build it with image_tensors(inputs, dtype)")
     dt = pl["color"].dtype.type
     groups = np.zeros(FEATURE_CHANNELS, np.int64)
     for k, sl in enumerate(group_slices().values()):
