@@ -26,7 +26,7 @@ def steps(out: Path) -> list[tuple[str, list[str]]]:
                                      "--spp", *SPP, "--ref-spp", "512", "--seed", "0", "--workers", "2"]),
         ("render the test set", ["datagen", "--out", str(test_data), "--scenes", "4", "--res", *RES,
                                  "--spp", *SPP, "--ref-spp", "1024", "--seed", "9000", "--workers", "2",
-                                 "--samples-spp", *SPP]),
+                                 "--samples-spp", "8", "--families", "dof", "glossy", "textured", "motion"]),
         ("train a small model", ["train", "--data", str(train_data), "--out", str(run), "--spp", *SPP,
                                  "--val-scenes", "2", "--epochs", "4", "--steps-per-epoch", "40",
                                  "--batch-pixels", "1024"]),
