@@ -270,11 +270,6 @@ def _group_mean_planar(a: np.ndarray, gstart: np.ndarray, take_sqrt: bool) -> np
     return out
 
 
-def _group_mean(a: np.ndarray, gstart: np.ndarray) -> np.ndarray:
-    """(C, H, W) -> (G, H, W) mean over each group's channels."""
-    return _group_mean_planar(np.ascontiguousarray(a, dtype=np.float32), gstart, False)
-
-
 def secondary_planar(raw: np.ndarray, m: np.ndarray, v: np.ndarray, spp: int, gstart: np.ndarray) -> np.ndarray:
     """Planar version of secondary_features: (C, H, W) float32 inputs -> (36, H, W) float32."""
     h, w = m.shape[1:]
