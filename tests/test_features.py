@@ -144,6 +144,24 @@ def test_prefilter_work_split_does_not_change_results(rng):
     np.testing.assert_array_equal(split[1], whole[1])
 
 
+def test_polynomial_exp_is_accurate():
+    import numba as nb
+
+    from lbf.features.prefilter import _exp_neg
+
+    @nb.njit
+    def ev(d):
+        out = np.empty_like(d)
+        for i in range(d.size):
+            out[i] = _exp_neg(d[i])
+        return out
+
+    d = np.linspace(0, 10, 20001).astype(np.float32)
+    ref = np.exp(-d.astype(np.float64))
+    assert (np.abs(ev(d) - ref) / ref).max() < 1e-5
+    assert ev(np.array([0.0], np.float32))[0] == 1.0
+
+
 def test_prefilter_leaves_constant_image_unchanged():
     f = np.full((16, 16, 13), 0.37, np.float32)
     v = np.full((16, 16, 13), 0.01, np.float32)
