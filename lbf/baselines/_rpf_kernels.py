@@ -341,15 +341,16 @@ def rpf_iteration(t: int, box: int, count_div: float, sample_fraction: float, si
                 out[y, x, i, 0] = a0 / wsum
                 out[y, x, i, 1] = a1 / wsum
                 out[y, x, i, 2] = a2 / wsum
-            # 6. clamp each sample from above at mean + 0.5 std of its pixel
+            # 6. clamp each filtered sample from above at mean + 0.5 std of its pixel's original samples
+            # (statistics of the filtered samples themselves would cut ~0.2 std of energy per iteration)
             for k in range(3):
                 m = 0.0
                 for i in range(s):
-                    m += out[y, x, i, k]
+                    m += rec[y, x, i, C0 + k]
                 m /= s
                 v = 0.0
                 for i in range(s):
-                    v += (out[y, x, i, k] - m) ** 2
+                    v += (rec[y, x, i, C0 + k] - m) ** 2
                 lim = m + 0.5 * np.sqrt(v / max(s - 1, 1))
                 for i in range(s):
                     if out[y, x, i, k] > lim:
