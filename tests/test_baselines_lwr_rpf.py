@@ -200,3 +200,12 @@ def test_rpf_rejects_bad_params():
         create_method("rpf", sample_fraction=0.0)
     with pytest.raises(ValueError):
         create_method("rpf", sigma2=-1.0)
+
+
+def test_lwr_depth_proxy_keeps_depth_edge(rng):
+    """Our buffers hold no camera depth: the world-position proxy must still separate a depth jump."""
+    h = w = 32
+    color = step_color(rng, h, w, 8, 0.4, 0.6, 0.3)
+    z = np.where(np.arange(w)[None, :] < w // 2, 1.0, 2.0) * np.ones((h, w))
+    out = create_method("lwr").denoise(make_buffers(color, world_z=z.astype(np.float32)))
+    assert edge_contrast(out) > 0.15  # without the jump the same colour is blurred (< 0.1, test above)
