@@ -104,31 +104,3 @@ def test_bad_data_is_named_and_skipped(tmp_path):
     assert man.scenes[1].id in skipped and "spp0008" in skipped
     assert sum("skipped" in s for s in logs) == 3  # two spp levels of the bad scene + the missing file
 
-
-@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
-def test_fast_training_filter_matches_torch_filter(variant):
-    """train.fast_filter (numba forward + Jacobian) equals lbf.filter.torch_filter in value and gradient."""
-    import torch
-
-    from lbf.features import prepare_inputs
-    from lbf.filter.config import FilterConfig
-    from lbf.filter.torch_filter import filter_pixels, image_tensors
-    from lbf.synthetic import synthetic_buffers
-    from train.fast_filter import PixelFilter
-
-    bufs, _ = synthetic_buffers(24, 24, 8, seed=2)
-    img = image_tensors(prepare_inputs(bufs), torch.float64)
-    cfg = FilterConfig(radius=3, variant=variant)
-    rng = np.random.default_rng(4)
-    flat = torch.from_numpy(rng.integers(0, 24 * 24, 40))
-    ys, xs = flat // 24, flat % 24
-    theta = torch.from_numpy(rng.uniform(0.01, 1.0, (40, cfg.num_theta))).requires_grad_(True)
-    g = torch.from_numpy(rng.standard_normal((40, 3)))
-    ref = filter_pixels(img, ys, xs, theta, cfg)
-    (g_ref,) = torch.autograd.grad((ref * g).sum(), theta)
-    fast = PixelFilter(img)(ys, xs, theta, cfg)
-    (g_fast,) = torch.autograd.grad((fast * g).sum(), theta)
-    torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(g_fast, g_ref, rtol=1e-8, atol=1e-12)
-    small = theta[:4].detach().clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda t: PixelFilter(img)(ys[:4], xs[:4], t, cfg), (small,))

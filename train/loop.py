@@ -72,10 +72,9 @@ class _ImageBank:
 
     def __init__(self, images: list[TrainingImage], fcfg: FilterConfig):
         from lbf.filter.torch_filter import image_tensors
-        from train.fast_filter import PixelFilter
 
         self.images = images
-        self.filters = [PixelFilter(image_tensors(im.inputs, torch.float32)) for im in images]
+        self.tensors = [image_tensors(im.inputs, torch.float32) for im in images]
         self.secondary = [torch.from_numpy(im.inputs.secondary.reshape(-1, im.inputs.secondary.shape[-1]))
                           for im in images]
         self.reference = [torch.from_numpy(im.reference.reshape(-1, 3)) for im in images]
@@ -205,6 +204,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict[str, Any
                      feature_mean=mean, feature_std=std)
         opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
 
+    from lbf.filter.torch_filter import filter_pixels
     from tqdm import tqdm
 
     bank = _ImageBank(train_images, fcfg)
@@ -224,7 +224,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict[str, Any
                 flat = torch.from_numpy(rng.integers(0, im.inputs.height * im.inputs.width, per_image))
                 ys, xs = flat // im.inputs.width, flat % im.inputs.width
                 theta = net(bank.secondary[idx][flat])
-                pred = bank.filters[idx](ys, xs, theta, fcfg)
+                pred = filter_pixels(bank.tensors[idx], ys, xs, theta, fcfg)
                 total = total + relmse_loss(pred, bank.reference[idx][flat], cfg.loss_epsilon) / cfg.images_per_batch
             total.backward()
             opt.step()
