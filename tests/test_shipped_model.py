@@ -1,0 +1,43 @@
+"""The built-in default model (lbf/models/default.onnx) matches the code it runs with."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lbf import channels as ch
+
+MODELS = Path(__file__).resolve().parent.parent / "lbf" / "models"
+
+
+@pytest.fixture
+def shipped():
+    if not (MODELS / "default.onnx").exists():
+        pytest.fail("lbf/models/default.onnx is missing: ship one with scripts/ship_model.py")
+    return json.loads((MODELS / "default.json").read_text())
+
+
+def test_metadata_matches_code(shipped):
+    from lbf.inference.onnx_model import ThetaModel
+
+    model = ThetaModel(MODELS / "default.onnx")
+    assert model.num_theta == len(ch.THETA_NAMES)
+    theta = model.predict(np.zeros((4, 5, len(ch.SECONDARY_FEATURE_NAMES)), np.float32))
+    assert theta.shape == (4, 5, model.num_theta) and (theta > 0).all()
+
+
+def test_feature_code_unchanged_since_training(shipped):
+    """The features the model was trained on are the features the code computes now."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("ship_model", MODELS.parent.parent / "scripts" / "ship_model.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["ship_model"] = mod
+    spec.loader.exec_module(mod)
+    now = np.array(mod.feature_fingerprint())
+    then = np.array(shipped["feature_fingerprint"])
+    np.testing.assert_allclose(now, then, rtol=1e-4, atol=1e-7,
+                               err_msg="feature extraction changed since the shipped model was trained: retrain")
