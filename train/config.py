@@ -18,11 +18,11 @@ class TrainConfig:
     spp: tuple[int, ...] = field(default=(4, 8, 16, 32, 64),
                                  metadata=_h("spp levels to train on, sampled in equal proportion"))
     val_scenes: int = field(default=4, metadata=_h("scenes held out for validation (chosen by seed)"))
-    epochs: int = field(default=12, metadata=_h("training epochs (may be raised when resuming)"))
+    epochs: int = field(default=40, metadata=_h("training epochs (may be raised when resuming)"))
     steps_per_epoch: int = field(default=100, metadata=_h("optimiser steps per epoch"))
-    batch_pixels: int = field(default=2048, metadata=_h("pixels per optimiser step"))
-    images_per_batch: int = field(default=4, metadata=_h("images (scene, spp) each step's pixels come from"))
-    lr: float = field(default=2e-3, metadata=_h("Adam learning rate"))
+    batch_pixels: int = field(default=4096, metadata=_h("pixels per optimiser step"))
+    images_per_batch: int = field(default=8, metadata=_h("images (scene, spp) each step's pixels come from"))
+    lr: float = field(default=1e-2, metadata=_h("Adam learning rate"))
     hidden: tuple[int, ...] = field(default=(10,), metadata=_h("hidden layer sizes of the per-pixel MLP"))
     variant: str = field(default="bilateral", metadata=_h("filter variant: colour term per pixel or NL-means patch",
                                                           choices=("bilateral", "nlm")))
