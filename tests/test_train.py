@@ -104,3 +104,15 @@ def test_bad_data_is_named_and_skipped(tmp_path):
     assert man.scenes[1].id in skipped and "spp0008" in skipped
     assert sum("skipped" in s for s in logs) == 3  # two spp levels of the bad scene + the missing file
 
+
+
+def test_nlm_variant_trains_and_exports(dataset, tmp_path):
+    """The NL-means-colour variant trains end to end (7 outputs) and its checkpoint says so."""
+    from train.loop import train
+
+    run = tmp_path / "nlm"
+    train(_cfg(dataset, run, epochs=1, steps_per_epoch=2, variant="nlm"), log=lambda s: None)
+    ck = _state(run)
+    assert ck["filter_config"]["variant"] == "nlm"
+    assert ck["init_kwargs"]["n_outputs"] == 7 and ck["theta_names"][-1] == "nlm_color"
+    assert np.isfinite(ck["metrics"]["val_relmse"])
