@@ -1,5 +1,5 @@
 # The README's two commands: `make demo` (main job on built-in defaults) and `make test`.
-.PHONY: setup demo test test-all bench clean-demo
+.PHONY: setup demo test test-all
 
 setup:
 	bash scripts/setup.sh
@@ -16,5 +16,4 @@ test-all:
 	bash scripts/setup.sh --browser
 	.venv/bin/python -m pytest -q
 
-bench: setup
-	.venv/bin/python -m bench.run_all
+# Benchmarks are separate scripts (minutes each); their commands and results are in docs/benchmarks.md.
