@@ -25,6 +25,7 @@ import numpy as np
 
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers, Reference, buffers_from_arrays, validate_spp
+from lbf.stats import PixelMoments, half_buffer_stats, variance_of_mean
 
 #: Upper bound of samples traced in one integrator call.
 MAX_SAMPLES_PER_PASS = 1 << 21  # bounds Dr.Jit's per-lane state (and the per-sample arrays with records)
@@ -67,36 +68,6 @@ def split_count(total: int, parts: int) -> list[int]:
     """``total`` split into ``parts`` near-equal non-negative integers (larger ones first)."""
     base, extra = divmod(int(total), int(parts))
     return [base + (1 if i < extra else 0) for i in range(parts)]
-
-
-class _Moments:
-    """Per-pixel sample count, mean and centred sum of squares (float64), merged pass by pass."""
-
-    def __init__(self, npix: int, nch: int):
-        self.counts = np.zeros(npix, np.int64)
-        self.mean = np.zeros((npix, nch), np.float64)
-        self.m2 = np.zeros((npix, nch), np.float64)
-
-    def add(self, p0: int, p1: int, n_b: int, mean_b: np.ndarray, m2_b: np.ndarray) -> None:
-        """Merge a pass of n_b samples per pixel of pixels [p0, p1): its (P, C) means and centred M2."""
-        mean_b = np.asarray(mean_b, np.float64)
-        m2_b = np.asarray(m2_b, np.float64)
-        n_a = self.counts[p0:p1, None].astype(np.float64)
-        n = n_a + n_b
-        delta = mean_b - self.mean[p0:p1]
-        self.mean[p0:p1] += delta * (n_b / n)
-        self.m2[p0:p1] += m2_b + delta * delta * (n_a * n_b / n)
-        self.counts[p0:p1] += n_b
-
-
-def _merge(a: _Moments, b: _Moments) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(n, mean, m2) of the union of two accumulators (per pixel)."""
-    na, nb = a.counts[:, None].astype(np.float64), b.counts[:, None].astype(np.float64)
-    n = na + nb
-    delta = b.mean - a.mean
-    mean = a.mean + delta * (nb / n)
-    m2 = a.m2 + b.m2 + delta * delta * (na * nb / n)
-    return n, mean, m2
 
 
 class _PassRunner:
@@ -247,7 +218,7 @@ def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_sam
     h, w, npix = runner.height, runner.width, runner.npix
     half_n = spp // 2
     strata = time_strata if set_time is not None else 1
-    acc = [_Moments(npix, _NCH), _Moments(npix, _NCH)]
+    acc = [PixelMoments(npix, _NCH), PixelMoments(npix, _NCH)]
     records = np.zeros((npix, spp, _NCH), np.float32) if record_samples else None
 
     jobs = []
@@ -273,9 +244,7 @@ def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_sam
     finally:
         bar.close()
 
-    n, mean, m2 = _merge(acc[0], acc[1])
-    var = m2 / (n * np.maximum(n - 1, 1))
-    stats = {ch.MEAN: mean, ch.VAR: var, ch.HALF0: acc[0].mean, ch.HALF1: acc[1].mean}
+    stats = half_buffer_stats(acc[0], acc[1])
     arrays: dict[str, np.ndarray] = {}
     start = 0
     for feat, comps in ch.PRIMARY_FEATURES.items():
@@ -318,7 +287,7 @@ def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp
     for p, (n_p, t_p) in enumerate(plan):
         for c, (p0, p1, s0, s1) in enumerate(runner.chunks(n_p)):
             jobs.append((p, c, t_p, p0, p1, s1 - s0))
-    acc = _Moments(npix, 3)
+    acc = PixelMoments(npix, 3)
     bar = _progress(progress, len(jobs), "reference")
     try:
         current = None
@@ -331,8 +300,7 @@ def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp
             bar.update(1)
     finally:
         bar.close()
-    n = acc.counts[:, None].astype(np.float64)
-    var = acc.m2 / (n * np.maximum(n - 1, 1))
+    var = variance_of_mean(acc.counts, acc.m2)
     attrs = {"seed": int(seed), "renderer": renderer_name(), "max_depth": int(max_depth),
              "time_strata": int(strata), "passes": len(plan)}
     return Reference(acc.mean.reshape(h, w, 3).astype(np.float32), var.reshape(h, w, 3).astype(np.float32),

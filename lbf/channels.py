@@ -113,11 +113,6 @@ def buffer_channels() -> list[str]:
     return [ch for f in PRIMARY_FEATURES for s in STATS for ch in feature_channels(f, s)]
 
 
-def reference_channels() -> list[str]:
-    """Every channel a reference file must hold."""
-    return [ch for s in REFERENCE_STATS for ch in feature_channels(COLOR, s)]
-
-
 def sample_channel_index(name: str) -> int:
     """Index of a per-sample channel (e.g. ``'lens.U'``) in SAMPLE_CHANNELS."""
     return SAMPLE_CHANNELS.index(name)

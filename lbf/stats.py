@@ -1,6 +1,8 @@
 """Per-pixel sample statistics: mean, variance of the mean and half-buffer means.
 
-Accumulation is in float64 so that many passes (high-spp references) stay exact.
+One accumulator serves the renderer (pass by pass) and the synthetic data: per-pixel
+count, mean and centred sum of squares in float64, merged with Chan et al.'s
+pairwise update, so many passes (high-spp references) stay exact.
 """
 from __future__ import annotations
 
@@ -9,52 +11,57 @@ import numpy as np
 from lbf import channels as ch
 
 
-class MomentAccumulator:
-    """Accumulate per-pixel sums of x and x^2 of one feature, separately per half buffer.
+class PixelMoments:
+    """Per-pixel sample count, mean and centred sum of squares M2 (float64) of P pixels × C channels."""
 
-    ``add(half, samples)`` takes samples of shape (H, W, n, C) (any float dtype);
-    ``add_sums`` takes precomputed (H, W, C) sums. Half 0 holds the first spp/2
-    samples of each pixel, half 1 the rest.
-    """
+    def __init__(self, npix: int, nch: int):
+        self.counts = np.zeros(npix, np.int64)
+        self.mean = np.zeros((npix, nch), np.float64)
+        self.m2 = np.zeros((npix, nch), np.float64)
 
-    def __init__(self, height: int, width: int, components: int):
-        shape = (2, height, width, components)
-        self.sum = np.zeros(shape, np.float64)
-        self.sum_sq = np.zeros(shape, np.float64)
-        self.count = np.zeros(2, np.int64)
+    def add(self, p0: int, p1: int, n_b: int, mean_b: np.ndarray, m2_b: np.ndarray) -> None:
+        """Merge a pass of n_b samples per pixel of pixels [p0, p1): its (P, C) means and centred M2."""
+        mean_b = np.asarray(mean_b, np.float64)
+        m2_b = np.asarray(m2_b, np.float64)
+        n_a = self.counts[p0:p1, None].astype(np.float64)
+        n = n_a + n_b
+        delta = mean_b - self.mean[p0:p1]
+        self.mean[p0:p1] += delta * (n_b / n)
+        self.m2[p0:p1] += m2_b + delta * delta * (n_a * n_b / n)
+        self.counts[p0:p1] += n_b
 
-    def add(self, half: int, samples: np.ndarray) -> None:
+    def add_samples(self, samples: np.ndarray) -> None:
+        """Merge raw samples of shape (P, n, C) (any float dtype) into every pixel."""
         x = np.asarray(samples, np.float64)
-        self.add_sums(half, x.sum(axis=2), (x * x).sum(axis=2), x.shape[2])
+        mean_b = x.mean(axis=1)
+        self.add(0, x.shape[0], x.shape[1], mean_b, ((x - mean_b[:, None]) ** 2).sum(axis=1))
 
-    def add_sums(self, half: int, s1: np.ndarray, s2: np.ndarray, n: int) -> None:
-        self.sum[half] += s1
-        self.sum_sq[half] += s2
-        self.count[half] += n
 
-    def result(self) -> dict[str, np.ndarray]:
-        """``{'mean','var','half0','half1'}`` -> (H, W, C) float32; needs both halves, >= 1 sample each."""
-        if (self.count < 1).any():
-            raise ValueError(f"half buffers need samples, have counts {self.count.tolist()}")
-        n = int(self.count.sum())
-        total = self.sum.sum(axis=0)
-        mean = total / n
-        m2 = np.maximum(self.sum_sq.sum(axis=0) - n * mean * mean, 0.0)
-        var = m2 / (n * max(n - 1, 1))
-        return {
-            ch.MEAN: mean.astype(np.float32),
-            ch.VAR: var.astype(np.float32),
-            ch.HALF0: (self.sum[0] / self.count[0]).astype(np.float32),
-            ch.HALF1: (self.sum[1] / self.count[1]).astype(np.float32),
-        }
+def variance_of_mean(counts: np.ndarray, m2: np.ndarray) -> np.ndarray:
+    """M2/(n(n−1)) per pixel; ``counts`` (P,) or (P, 1), ``m2`` (P, C)."""
+    n = np.asarray(counts, np.float64).reshape(m2.shape[0], -1)
+    return m2 / (n * np.maximum(n - 1, 1))
+
+
+def half_buffer_stats(half0: PixelMoments, half1: PixelMoments) -> dict[str, np.ndarray]:
+    """``{'mean','var','half0','half1'}`` -> (P, C) float64 from the two half-buffer accumulators."""
+    if (half0.counts < 1).any() or (half1.counts < 1).any():
+        raise ValueError("half buffers need at least one sample per pixel each")
+    na, nb = half0.counts[:, None].astype(np.float64), half1.counts[:, None].astype(np.float64)
+    n = na + nb
+    delta = half1.mean - half0.mean
+    mean = half0.mean + delta * (nb / n)
+    m2 = half0.m2 + half1.m2 + delta * delta * (na * nb / n)
+    return {ch.MEAN: mean, ch.VAR: variance_of_mean(n, m2), ch.HALF0: half0.mean, ch.HALF1: half1.mean}
 
 
 def stats_from_samples(samples: np.ndarray) -> dict[str, np.ndarray]:
-    """Statistics of (H, W, S, C) samples, S even: the first S/2 form half 0."""
-    s = samples.shape[2]
+    """Statistics of (H, W, S, C) samples, S even: the first S/2 form half 0. Returns (H, W, C) float32."""
+    h, w, s, c = samples.shape
     if s < 2 or s % 2:
         raise ValueError(f"need an even sample count >= 2, got {s}")
-    acc = MomentAccumulator(samples.shape[0], samples.shape[1], samples.shape[3])
-    acc.add(0, samples[:, :, : s // 2])
-    acc.add(1, samples[:, :, s // 2:])
-    return acc.result()
+    flat = samples.reshape(h * w, s, c)
+    halves = [PixelMoments(h * w, c), PixelMoments(h * w, c)]
+    halves[0].add_samples(flat[:, : s // 2])
+    halves[1].add_samples(flat[:, s // 2:])
+    return {k: v.reshape(h, w, c).astype(np.float32) for k, v in half_buffer_stats(*halves).items()}

@@ -156,9 +156,4 @@ def cache_dir_for(data: str, cache: str) -> Path:
     return Path(cache) if cache else Path(data) / ".lbf_cache"
 
 
-def describe_problems(problems: list[str]) -> str:
-    return "\n".join(f"  skipped: {p}" for p in problems)
-
-
-__all__ = ["TrainingImage", "DataProblem", "load_images", "split_scenes", "fit_standardisation", "cache_dir_for",
-           "describe_problems"]
+__all__ = ["TrainingImage", "DataProblem", "load_images", "split_scenes", "fit_standardisation", "cache_dir_for"]
