@@ -18,38 +18,12 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 
-PAGE = os.sysconf("SC_PAGE_SIZE")
-
-
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * PAGE
-
-
-class PeakRSS:
-    """Samples the resident set size every 2 ms while active; .peak - .base = memory added."""
-
-    def __enter__(self) -> "PeakRSS":
-        self.base = self.peak = _rss()
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._poll, daemon=True)
-        self._t.start()
-        return self
-
-    def _poll(self) -> None:
-        while not self._stop.is_set():
-            self.peak = max(self.peak, _rss())
-            time.sleep(0.002)
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._t.join()
-        self.peak = max(self.peak, _rss())
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # bench/ helpers, run as a script
+from _memory import PeakRSS  # noqa: E402
 
 
 def _inputs(height: int, width: int):

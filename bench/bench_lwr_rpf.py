@@ -21,18 +21,13 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-PAGE = os.sysconf("SC_PAGE_SIZE")
-
-
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * PAGE
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # bench/ helpers, run as a script
+from _memory import PeakRSS  # noqa: E402
 
 
 def _make_method(name: str):
@@ -68,25 +63,13 @@ def run_child(method: str, path: str) -> dict:
     ref = data["reference"]
     den = _make_method(method)
     den.denoise(synthetic_buffers(16, 16, 8, seed=1, with_samples=den.needs_samples)[0])  # JIT, not timed
-    base = _rss()
-    peak = [base]
-    stop = threading.Event()
-
-    def poll() -> None:
-        while not stop.is_set():
-            peak[0] = max(peak[0], _rss())
-            time.sleep(0.01)
-
-    th = threading.Thread(target=poll, daemon=True)
-    th.start()
-    t0, c0 = time.perf_counter(), time.process_time()
-    out = den.denoise(bufs)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    stop.set()
-    th.join()
+    with PeakRSS(interval=0.01) as mem:
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = den.denoise(bufs)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"method": method, "width": bufs.width, "height": bufs.height, "spp": bufs.spp,
-            "seconds": wall, "cpu_seconds": cpu, "peak_rss_mb": peak[0] / 2**20,
-            "extra_rss_mb": (peak[0] - base) / 2**20,
+            "seconds": wall, "cpu_seconds": cpu, "peak_rss_mb": mem.peak / 2**20,
+            "extra_rss_mb": (mem.peak - mem.base) / 2**20,
             "relmse_noisy": relmse(bufs.color, ref), "relmse": relmse(out, ref)}
 
 

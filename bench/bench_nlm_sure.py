@@ -16,18 +16,13 @@ import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-PAGE = os.sysconf("SC_PAGE_SIZE")
-
-
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * PAGE
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # bench/ helpers, run as a script
+from _memory import PeakRSS  # noqa: E402
 
 
 def _save_input(path: Path, width: int, height: int, spp: int, seed: int) -> None:
@@ -51,26 +46,14 @@ def _child(method: str, path: str, repeats: int) -> dict:
     ref = data["reference"]
     den = create_method(method)
     den.denoise(synthetic_buffers(32, 32, 8, seed=1)[0])  # JIT / device warm-up, not timed
-    base = _rss()
-    peak = [base]
-    stop = threading.Event()
-
-    def poll() -> None:
-        while not stop.is_set():
-            peak[0] = max(peak[0], _rss())
-            time.sleep(0.005)
-
-    thread = threading.Thread(target=poll, daemon=True)
-    thread.start()
     times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = den.denoise(bufs)
-        times.append(time.perf_counter() - t0)
-    stop.set()
-    thread.join()
-    return {"method": method, "seconds": min(times), "peak_rss_mb": peak[0] / 2**20,
-            "extra_rss_mb": (peak[0] - base) / 2**20, "input_rss_mb": base / 2**20,
+    with PeakRSS(interval=0.005) as mem:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = den.denoise(bufs)
+            times.append(time.perf_counter() - t0)
+    return {"method": method, "seconds": min(times), "peak_rss_mb": mem.peak / 2**20,
+            "extra_rss_mb": (mem.peak - mem.base) / 2**20, "input_rss_mb": mem.base / 2**20,
             "relmse_noisy": relmse(bufs.color, ref), "relmse": relmse(out, ref)}
 
 
