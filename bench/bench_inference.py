@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_filter import PeakRSS  # noqa: E402
+from _memory import PeakRSS  # noqa: E402
 
 
 def lbf_stages(buffers, net, config, torch) -> tuple[np.ndarray, dict[str, float]]:
