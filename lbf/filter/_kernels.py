@@ -66,6 +66,27 @@ def _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2ro
                 cbuf[k] += lam * d * d / (eps + vi + vj[k])
 
 
+@njit(cache=True, fastmath=True, inline="always", error_model="numpy")
+def _centre_coefficients(feat, fvar, y, x, floor, dtype):
+    """1 / max(floor, σ²) of every feature channel at the centre pixel (y, x)."""
+    coef = np.empty(feat.shape[0], dtype)
+    for q in range(feat.shape[0]):
+        coef[q] = 1.0 / max(floor, fvar[q, y, x])
+    return coef
+
+
+@njit(cache=True, fastmath=True, inline="always", error_model="numpy")
+def _row_exponents(theta, n, m, dbuf, cbuf, ebuf):
+    """ebuf[0:m] ← cbuf + Σ_t θ[n, t]·dbuf[t]: the weight exponents of one window row."""
+    for k in range(m):
+        ebuf[k] = cbuf[k]
+    for t in range(theta.shape[1]):
+        tk = theta[n, t]
+        drow = dbuf[t]
+        for k in range(m):
+            ebuf[k] += tk * drow[k]
+
+
 @njit(parallel=True, fastmath=True, cache=True, error_model="numpy")
 def pixels_forward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, floor, eps, cutoff,
                    nlm, ndist, s2tab, out, den):
@@ -81,9 +102,7 @@ def pixels_forward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, fl
     for n in prange(ys.shape[0]):
         y, x = ys[n], xs[n]
         nrow = np.int64(n) if nlm else np.int64(0)
-        coef = np.empty(feat.shape[0], theta.dtype)
-        for q in range(feat.shape[0]):
-            coef[q] = 1.0 / max(floor, fvar[q, y, x])
+        coef = _centre_coefficients(feat, fvar, y, x, floor, theta.dtype)
         dbuf = np.empty((nth, win), theta.dtype)
         cbuf = np.empty(win, theta.dtype)
         ebuf = np.empty(win, theta.dtype)
@@ -99,13 +118,7 @@ def pixels_forward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, fl
             base = (dy + radius) * win + (xa - x + radius)
             _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2tab[base:base + m],
                        ndist[nrow, base:base + m], nlm, lam, eps, dbuf, cbuf)
-            for k in range(m):
-                ebuf[k] = cbuf[k]
-            for t in range(nth):
-                tk = theta[n, t]
-                drow = dbuf[t]
-                for k in range(m):
-                    ebuf[k] += tk * drow[k]
+            _row_exponents(theta, n, m, dbuf, cbuf, ebuf)
             c0 = col[0, yj, xa:xb]
             c1 = col[1, yj, xa:xb]
             c2 = col[2, yj, xa:xb]
@@ -133,9 +146,7 @@ def pixels_backward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, f
     for n in prange(ys.shape[0]):
         y, x = ys[n], xs[n]
         nrow = np.int64(n) if nlm else np.int64(0)
-        coef = np.empty(feat.shape[0], theta.dtype)
-        for q in range(feat.shape[0]):
-            coef[q] = 1.0 / max(floor, fvar[q, y, x])
+        coef = _centre_coefficients(feat, fvar, y, x, floor, theta.dtype)
         dbuf = np.empty((nth, win), theta.dtype)
         cbuf = np.empty(win, theta.dtype)
         ebuf = np.empty(win, theta.dtype)
@@ -153,13 +164,7 @@ def pixels_backward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, f
             base = (dy + radius) * win + (xa - x + radius)
             _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2tab[base:base + m],
                        ndist[nrow, base:base + m], nlm, lam, eps, dbuf, cbuf)
-            for k in range(m):
-                ebuf[k] = cbuf[k]
-            for t in range(nth):
-                tk = theta[n, t]
-                drow = dbuf[t]
-                for k in range(m):
-                    ebuf[k] += tk * drow[k]
+            _row_exponents(theta, n, m, dbuf, cbuf, ebuf)
             c0 = col[0, yj, xa:xb]
             c1 = col[1, yj, xa:xb]
             c2 = col[2, yj, xa:xb]
