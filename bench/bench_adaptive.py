@@ -6,6 +6,8 @@ test set) plus bench/scenes/spheres.xml, references at --ref-spp, and for each b
 --denoisers method and scored by relMSE against the reference. Prints per-scene rows and
 geometric means of (strategy / uniform) per denoiser, the render and estimate seconds
 (equal-time view) and, with --overhead-size, the loop overhead (estimates / render time).
+A strategy ``NAME@S`` runs method NAME's error estimate with ``estimate_scale`` S (``lbf@1``: at
+full resolution; plain ``lbf`` uses the method's default, lbf.sampling.auto_estimate_scale).
 
     nice .venv/bin/python bench/bench_adaptive.py --out out/bench_adaptive.json
 """
@@ -79,7 +81,14 @@ def main(argv=None) -> int:
     from lbf.metrics import relmse
 
     dens = {n: create_method(n) for n in args.denoisers}
-    estimators = {n: dens.get(n) or create_method(n) for n in args.strategies if n not in ("uniform", "threshold")}
+    estimators = {}
+    for n in args.strategies:
+        base, _, scale = n.partition("@")
+        if base in ("uniform", "threshold"):
+            continue
+        estimators[n] = create_method(base) if scale or base not in dens else dens[base]
+        if scale:
+            estimators[n].estimate_scale = int(scale)
     rows = []
     print(f"load before: {os.getloadavg()}", flush=True)
     for name, scene, set_time, strata in _scenes(args):
@@ -95,7 +104,7 @@ def main(argv=None) -> int:
                     bufs = render_buffers(scene, budget, rseed, set_time=set_time, time_strata=strata)
                     t_render, t_est = time.perf_counter() - t0, 0.0
                 else:
-                    res = render_adaptive(scene, budget, rseed, strategy=strat, initial_spp=init,
+                    res = render_adaptive(scene, budget, rseed, strategy=strat.partition("@")[0], initial_spp=init,
                                           iterations=args.iterations, set_time=set_time, time_strata=strata,
                                           method=estimators.get(strat))
                     bufs, t_render, t_est = res.buffers, res.render_seconds, res.estimate_seconds
@@ -151,8 +160,12 @@ def per_scene_table(rows, args, budget: int = 8, initial: int = 4) -> str:
     return "\n".join(lines)
 
 
-def measure_overhead(args, estimators) -> dict:
-    """Estimate time / render time of the loop (4 -> 8, the given iterations) on one scene at overhead_size²."""
+def measure_overhead(args, estimators, repeats: int = 3) -> dict:
+    """Estimate time / render time of the loop (4 -> 8, the given iterations) on one scene at overhead_size².
+
+    Each strategy runs ``repeats`` times (render seeds 3, 4, ...); the median ratio is reported beside
+    every run. ``uniform`` is the loop's own bookkeeping (current buffers + allocation, no estimate).
+    """
     import mitsuba as mi
 
     from lbf.datagen.adaptive import render_adaptive
@@ -160,13 +173,21 @@ def measure_overhead(args, estimators) -> dict:
 
     spec = make_scene("soft_shadows", args.seed, args.overhead_size, args.overhead_size)
     scene = mi.load_dict(spec.scene_dict)
-    out = {"size": args.overhead_size, "load": os.getloadavg()}
+    out = {"size": args.overhead_size, "load_before": os.getloadavg()}
     render_adaptive(scene, 8, 1, strategy="uniform", initial_spp=4, iterations=1)  # warm-up (JIT)
-    for strat, m in estimators.items():
-        m.error_estimate(render_adaptive(scene, 8, 1, strategy="uniform", initial_spp=4, iterations=1).buffers)
-        res = render_adaptive(scene, 8, 3, strategy=strat, initial_spp=4, iterations=args.iterations, method=m)
-        out[strat] = {"render_s": res.render_seconds, "estimate_s": res.estimate_seconds,
-                      "overhead": res.estimate_seconds / res.render_seconds}
+    warm = render_adaptive(scene, 8, 2, strategy="uniform", initial_spp=4, iterations=1).buffers
+    for strat, m in [("uniform", None)] + list(estimators.items()):
+        if m is not None:
+            m.error_estimate(warm)  # warm-up of the estimate's kernels
+        runs = []
+        for k in range(repeats):
+            res = render_adaptive(scene, 8, 3 + k, strategy=strat.partition("@")[0], initial_spp=4,
+                                  iterations=args.iterations, method=m)
+            runs.append({"render_s": res.render_seconds, "estimate_s": res.estimate_seconds,
+                         "overhead": res.estimate_seconds / res.render_seconds})
+        out[strat] = {"median_overhead": float(np.median([r["overhead"] for r in runs])), "runs": runs}
+        print(strat, json.dumps(out[strat]), flush=True)
+    out["load_after"] = os.getloadavg()
     return out
 
 

@@ -2,7 +2,8 @@
 
 For every scene of a dataset and spp level: the estimator's map and the true relative squared
 error of its method's output against the reference (for ``threshold``: of the noisy input),
-both box-smoothed 5x5 (what the allocation sees), and the raw maps.
+both box-smoothed 5x5 (what the allocation sees), and the raw maps. ``NAME@S`` runs method NAME's
+estimate on S x S block-merged buffers (its ``estimate_scale``; e.g. ``lbf@4``).
 
     nice .venv/bin/python bench/bench_error_estimates.py data/test --spp 4 8
 """
@@ -30,15 +31,25 @@ def main(argv=None) -> int:
 
     print(f"load before: {os.getloadavg()}")
     man = load_manifest(args.dataset)
-    methods = {n: (ThresholdSampler() if n == "threshold" else create_method(n)) for n in args.estimators}
+    methods = {}
+    for n in args.estimators:
+        base, _, scale = n.partition("@")
+        methods[n] = ThresholdSampler() if base == "threshold" else create_method(base)
+        if scale:
+            methods[n].estimate_scale = int(scale)
     rows = []
+    outputs = {}  # denoised output of each base method for the current buffers (a scale changes only the estimate)
     for scene in man.scenes:
         ref = exr.read_reference(scene.reference_path).mean
         for spp in args.spp:
             bufs = exr.read_buffers(scene.buffer_path(spp))
             row = {"scene": scene.id, "spp": spp}
+            outputs.clear()
             for n, m in methods.items():
-                out = bufs.color if n == "threshold" else m.denoise(bufs)
+                base = n.partition("@")[0]
+                if base not in outputs:
+                    outputs[base] = bufs.color if base == "threshold" else m.denoise(bufs)
+                out = outputs[base]
                 true = relmse_map(out, ref)
                 est = m.error_estimate(bufs)
                 row[n] = round(spearman(smooth_error(est, 2), smooth_error(true, 2)), 3)

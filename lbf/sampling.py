@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import maximum_filter, uniform_filter
 
-from lbf.buffers import PixelBuffers
+from lbf import channels as ch
+from lbf.buffers import PixelBuffers, buffers_from_arrays
 from lbf.errors import UsageError
 from lbf.metrics import RELMSE_EPSILON
 
@@ -80,8 +81,6 @@ def cycles_error(buffers: PixelBuffers) -> np.ndarray:
 
     I is the pixel mean over all samples, A the mean of its second half (``half1``).
     """
-    from lbf import channels as ch
-
     i = buffers[ch.COLOR].mean.astype(np.float64)
     a = buffers[ch.COLOR].half1.astype(np.float64)
     return (np.abs(i - a).sum(-1) / (1e-4 + np.sqrt(np.maximum(i.sum(-1), 0.0)))).astype(np.float32)
@@ -99,8 +98,6 @@ class ThresholdSampler:
 
     def error_estimate(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W) relative squared error of the *unfiltered* mean: half-buffer variance / (mean^2 + eps)."""
-        from lbf import channels as ch
-
         c = buffers[ch.COLOR]
         var = (c.half0.astype(np.float64) - c.half1.astype(np.float64)) ** 2 / 4.0
         return relative_error(var, c.mean)
@@ -115,6 +112,61 @@ def smooth_error(error: np.ndarray, radius: int = 2) -> np.ndarray:
     """Box-average an (H, W) error map over (2r+1)^2 pixels (edges: nearest), after clipping NaN/neg to 0."""
     e = np.nan_to_num(np.maximum(np.asarray(error, np.float64), 0.0), nan=0.0, posinf=0.0)
     return uniform_filter(e, size=2 * radius + 1, mode="nearest") if radius > 0 else e
+
+
+def downsample_buffers(buffers: PixelBuffers, factor: int) -> PixelBuffers:
+    """The buffers of a render ``factor`` times coarser: each block of factor x factor pixels merged.
+
+    Merging is exact for the statistics: a block's mean (and half means) is the count-weighted mean
+    of its pixels, its ``var`` (variance of the mean) sum(n_i^2 var_i) / (sum n_i)^2, its count the
+    sum of the counts. The image is edge-padded to a multiple of ``factor``. Per-sample records are
+    dropped. Returns PixelBuffers of ceil(H/f) x ceil(W/f) with a per-pixel ``spp`` map.
+    """
+    f = int(factor)
+    if f < 1:
+        raise ValueError(f"factor must be >= 1, got {factor}")
+    h, w = buffers.height, buffers.width
+    hc, wc = -(-h // f), -(-w // f)
+
+    def block_sum(a: np.ndarray) -> np.ndarray:  # (H, W, C) -> (hc, wc, C) sums over blocks, edge-padded
+        if (hc * f, wc * f) != (h, w):
+            a = np.pad(a, [(0, hc * f - h), (0, wc * f - w), (0, 0)], mode="edge")
+        return a.reshape(hc, f, wc, f, a.shape[-1]).sum(axis=(1, 3), dtype=np.float64)
+
+    n = np.asarray(buffers.pixel_spp, np.float32)[..., None]  # (H, W, 1)
+    total = block_sum(n)
+    inv_total, inv_total2 = 1.0 / total, 1.0 / total ** 2
+    n2 = n * n
+    arrays = {}
+    for name, st in buffers.features.items():
+        for stat in ch.STATS:
+            a = st.stat(stat)
+            if stat == ch.VAR:
+                arrays[f"{name}.{stat}"] = block_sum(n2 * a) * inv_total2
+            else:  # mean and the two half means: weighted by the pixel counts (halves hold n/2 each)
+                arrays[f"{name}.{stat}"] = block_sum(n * a) * inv_total
+    return buffers_from_arrays(arrays, 0, dict(buffers.attributes), spp_map=total[..., 0])
+
+
+#: The coarsest estimate keeps at least this many pixels on the shorter side.
+MIN_ESTIMATE_SIDE = 64
+#: ... and merges at most this many pixels per side into one.
+MAX_ESTIMATE_SCALE = 4
+
+
+def auto_estimate_scale(height: int, width: int) -> int:
+    """Block size for a cheap error estimate: the largest of 1, 2, 4 leaving >= 64 px on the short side."""
+    s = 1
+    while 2 * s <= MAX_ESTIMATE_SCALE and min(int(height), int(width)) // (2 * s) >= MIN_ESTIMATE_SIDE:
+        s *= 2
+    return s
+
+
+def upsample_map(coarse: np.ndarray, factor: int, shape: tuple[int, int]) -> np.ndarray:
+    """(hc, wc) map -> (H, W): each coarse value repeated over its factor x factor block, cropped."""
+    f = int(factor)
+    up = np.repeat(np.repeat(np.asarray(coarse), f, axis=0), f, axis=1)
+    return np.ascontiguousarray(up[:shape[0], :shape[1]])
 
 
 def strategy_weights(strategy: str, buffers: PixelBuffers, method: Any = None, *, smooth_radius: int = 2,

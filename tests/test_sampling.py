@@ -87,3 +87,66 @@ def test_method_error_estimates_are_finite_relative_maps(tiny_buffers):
         e = create_method(name).error_estimate(bufs)
         assert e.shape == (32, 32) and e.dtype == np.float32
         assert np.isfinite(e).all() and (e >= 0).all() and e.max() > 0
+
+
+def _with_counts(bufs, counts):
+    """The same buffers with a per-pixel spp map ``counts`` (values untouched)."""
+    from dataclasses import replace
+
+    from lbf.buffers import mean_spp
+
+    return replace(bufs, spp_map=np.asarray(counts, np.float32), spp=mean_spp(np.asarray(counts, np.float32)))
+
+
+def test_downsample_merges_blocks_exactly_by_count(tiny_buffers):
+    from lbf import channels as ch
+
+    bufs, _ = tiny_buffers
+    counts = np.full((32, 32), 2.0)
+    counts[0, 1], counts[1, 0], counts[1, 1] = 4.0, 6.0, 8.0  # one 2x2 block with counts 2, 4, 6, 8
+    b = _with_counts(bufs, counts)
+    c = sampling.downsample_buffers(b, 2)
+    assert (c.height, c.width) == (16, 16) and c.spp_map[0, 0] == 20 and c.spp_map[0, 1] == 8
+    n = np.array([2.0, 4.0, 6.0, 8.0])
+    col = b[ch.COLOR]
+    blk = lambda a: np.array([a[0, 0], a[0, 1], a[1, 0], a[1, 1]], np.float64)  # noqa: E731
+    np.testing.assert_allclose(c[ch.COLOR].mean[0, 0], (n[:, None] * blk(col.mean)).sum(0) / 20, rtol=1e-6)
+    np.testing.assert_allclose(c[ch.COLOR].half1[0, 0], (n[:, None] * blk(col.half1)).sum(0) / 20, rtol=1e-6)
+    np.testing.assert_allclose(c[ch.COLOR].var[0, 0], (n[:, None] ** 2 * blk(col.var)).sum(0) / 400, rtol=1e-5)
+    # equal counts: the plain block mean, variance of the mean divided by 4
+    np.testing.assert_allclose(c[ch.NORMAL].mean[0, 1], b[ch.NORMAL].mean[0:2, 2:4].mean((0, 1)), rtol=1e-6)
+    np.testing.assert_allclose(c[ch.NORMAL].var[0, 1], b[ch.NORMAL].var[0:2, 2:4].mean((0, 1)) / 4, rtol=1e-5)
+
+
+def test_downsample_pads_odd_sizes_and_upsample_crops(tiny_buffers):
+    bufs, _ = tiny_buffers
+    b = bufs.crop(0, 7, 0, 10)
+    c = sampling.downsample_buffers(b, 4)
+    assert (c.height, c.width) == (2, 3)
+    # the last block row holds rows 4..6 and row 6 again (edge padding): 4 pixels of 8 spp each
+    assert c.spp_map[1, 2] == 16 * 8
+    np.testing.assert_allclose(c.color[1, 0], (b.color[4:7, 0:4].sum((0, 1)) + b.color[6, 0:4].sum(0)) / 16,
+                               rtol=1e-5)
+    up = sampling.upsample_map(np.arange(6.0).reshape(2, 3), 4, (7, 10))
+    assert up.shape == (7, 10) and up[6, 9] == 5 and up[3, 3] == 0 and up[4, 4] == 4
+
+
+def test_auto_estimate_scale_keeps_64_pixels():
+    assert [sampling.auto_estimate_scale(n, n) for n in (32, 127, 128, 255, 256, 1024)] == [1, 1, 2, 2, 4, 4]
+    assert sampling.auto_estimate_scale(128, 512) == 2
+
+
+def test_lbf_coarse_estimate_is_the_upsampled_estimate_of_the_merged_buffers(tiny_buffers):
+    from dataclasses import replace
+
+    from lbf.methods import create_method
+
+    bufs, _ = tiny_buffers
+    m = create_method("lbf")
+    assert m.estimate_scale is None  # by image size: 32 px -> full resolution
+    m.estimate_scale = 2
+    e = m.error_estimate(bufs)
+    assert e.shape == (32, 32) and np.isfinite(e).all() and e.max() > 0
+    assert (e[0::2, 0::2] == e[1::2, 1::2]).all()  # one value per 2x2 block
+    coarse = m._dual_buffer_estimate(sampling.downsample_buffers(bufs, 2), replace(m.config, radius=14))
+    np.testing.assert_array_equal(e[::2, ::2], coarse)

@@ -21,6 +21,10 @@ Rerunning with the same --out computes only the missing rows. A method that
 cannot be imported or raises is recorded as failed rows, not dropped.
 The 'equal_time' row is the noisy input at the spp level that the peer
 method's (default lbf) time would buy, from the manifest's render timings.
+With --sampling STRATEGY..., the scenes of --xml (or of --data) are first
+rendered with every sampling strategy at every --spp mean budget (plus uniform
+renders at equal time) into OUT/inputs, then evaluated; sampling.csv and the
+report's "Sampling strategies" section compare them (docs/adaptive.md).
 See docs/evaluation.md."""
 
 
@@ -45,7 +49,12 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(f"lbf evaluate: {msg}", file=sys.stderr)
 
-    ev = run_evaluation(cfg, log=log)  # EvaluateError, DatasetError, DiskFullError: one line, exit 2
+    if cfg.sampling:
+        from lbf.evaluate.sampling import run_sampling_evaluation
+
+        ev = run_sampling_evaluation(cfg, log=log)
+    else:
+        ev = run_evaluation(cfg, log=log)  # EvaluateError, DatasetError, DiskFullError: one line, exit 2
     page = build_report(ev)
     failed = sorted({r.method for r in ev.rows if r.status == "failed"})
     print(f"{len(ev.rows)} rows ({ev.ran} computed, {ev.kept} kept from before) -> {ev.out_dir / 'results.csv'}")

@@ -15,6 +15,8 @@ class EvaluateConfigError(UsageError, ValueError):
 
 #: Pseudo-method name of the equal-time row (noisy input at a higher spp).
 EQUAL_TIME = "equal_time"
+#: Denoisers of a --sampling comparison when --methods is not given.
+SAMPLING_METHODS = ("lbf", "sure", "oidn")
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,23 @@ class EvaluateConfig:
         "help": "run the method rows as tasks on the Ray cluster at this address (host:port or 'auto'); inputs "
                 "are sent from here and outputs written here, no shared filesystem needed (docs/cluster.md)"})
 
+    sampling: Optional[tuple[str, ...]] = field(default=None, metadata={
+        "help": "compare these sampling strategies (uniform, threshold, lbf, sure, ... see docs/adaptive.md) at "
+                "equal budget and equal time: render every scene of --xml or --data with each strategy at every "
+                "--spp mean budget into OUT/inputs (needs Mitsuba), then evaluate --methods (default lbf sure "
+                "oidn) on them; report.html gets a sampling section"})
+    xml: Optional[tuple[str, ...]] = field(default=None, metadata={
+        "help": "with --sampling: the Mitsuba XML scene files to render (instead of --data)"})
+    initial_spp: int = field(default=4, metadata={"help": "with --sampling: uniform first pass of the adaptive strategies"})
+    iterations: int = field(default=1, metadata={"help": "with --sampling: adaptive rounds after the first pass"})
+    ref_spp: int = field(default=1024, metadata={
+        "help": "with --sampling --xml: samples per pixel of the rendered references (a --data set's are reused)"})
+    res: Optional[tuple[int, ...]] = field(default=None, metadata={
+        "help": "with --sampling --xml: render at --res W H instead of the scene film's resolution"})
+    render_seed: int = field(default=7, metadata={"help": "with --sampling: seed of the noisy renders"})
+
     def __post_init__(self) -> None:
+        self._check_sampling()
         if self.border < 0:
             raise EvaluateConfigError(f"border must be >= 0, got {self.border}")
         if not self.methods:
@@ -56,6 +74,31 @@ class EvaluateConfig:
             raise EvaluateConfigError(f"{EQUAL_TIME!r} is not a method; it is added by --equal-time")
         if not self.spp or any(s < 2 or s % 2 for s in self.spp):
             raise EvaluateConfigError(f"spp levels must be even integers >= 2, got {self.spp}")
+
+
+    def _check_sampling(self) -> None:
+        if self.sampling is None:
+            for name in ("xml", "res"):
+                if getattr(self, name) is not None:
+                    raise EvaluateConfigError(f"--{name} needs --sampling")
+            return
+        if not self.sampling:
+            raise EvaluateConfigError("--sampling needs at least one strategy")
+        if bool(self.xml) == bool(self.data):
+            raise EvaluateConfigError("--sampling needs exactly one of --xml SCENE.xml... or --data DATASET")
+        if self.res is not None and (len(self.res) != 2 or min(self.res) < 1):
+            raise EvaluateConfigError(f"--res takes a width and a height >= 1, got {' '.join(map(str, self.res))}")
+        if self.ref_spp < 2:
+            raise EvaluateConfigError(f"--ref-spp {self.ref_spp}: must be >= 2")
+        from lbf import sampling
+
+        for name in self.sampling:
+            sampling.check_strategy(name)  # UsageError: unknown strategy, or a method without an estimate
+        for budget in self.spp:
+            try:
+                sampling.check_adaptive_budget(int(budget), int(self.initial_spp), int(self.iterations))
+            except UsageError as exc:
+                raise EvaluateConfigError(f"--sampling: {exc}") from None
 
 
 #: Fields whose change makes cached rows of a report folder incomparable.

@@ -368,7 +368,9 @@ def build_report(ev: Evaluation) -> Path:
             f"<li>★ marks the best value of each row; “(n/N)” marks a mean over fewer rows than the others (not ranked).</li></ul>")
     figs = "".join(f'<figure><img class="plot" alt="{_e(n)}" src="{_b64(d)}"><figcaption>figures/{_e(n)}'
                    f'</figcaption></figure>' for n, d in plots)
-    body = (head + summary_tables(ev, methods) + _equal_time_notes(ev)
+    from lbf.evaluate.sampling import SAMPLING_CSS, sampling_section
+
+    body = (head + sampling_section(ev) + summary_tables(ev, methods) + _equal_time_notes(ev)
             + "<h2 id='figures'>Figures</h2><div style='display:flex;flex-wrap:wrap;gap:1em'>" + figs + "</div>"
             + _failures(ev)
             + "<h2 id='images'>Image comparisons</h2><p>Click a button, or hover a comparison and press 1..9,"
@@ -376,7 +378,7 @@ def build_report(ev: Evaluation) -> Path:
             + '<pre id="selftest" data-done="0"></pre>')
     config_json = json.dumps(config_to_dict(cfg)).replace("</", "<\\/")  # cannot close the script tag
     page = ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>lbf evaluation</title>"
-            f"<script>{ERROR_HOOK}</script><style>{CSS}</style></head><body>{body}"
+            f"<script>{ERROR_HOOK}</script><style>{CSS}{SAMPLING_CSS}</style></head><body>{body}"
             f"<script>{JS}</script><script>{SELFTEST_JS}</script>"
             f"<script type='application/json' id='lbf-config'>{config_json}</script>"
             "</body></html>")

@@ -78,6 +78,10 @@ class _FilterDenoiser:
         return run_tiled(buffers, self.denoise_untiled, self.tile, self.halo, align=TILE_ALIGN,
                          progress=self.progress, desc=self.name)
 
+    #: The error estimate runs on buffers this many times coarser (lbf.sampling.downsample_buffers);
+    #: None: lbf.sampling.auto_estimate_scale of the image size (1 up to 127 px, 2 from 128, 4 from 256).
+    estimate_scale: int | None = None
+
     def error_estimate(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W) float32 relative expected squared error of the output: the dual-buffer estimate.
 
@@ -88,9 +92,25 @@ class _FilterDenoiser:
         lbf.sampling smooths the map so a single noisy estimate does not starve its neighbours.
         Returned relative: mean over RGB of (f0 - f1)^2 / 4 / (out^2 + eps), out = (f0 + f1) / 2
         standing in for the full output (saves a third filter pass).
-        """
-        from dataclasses import replace as _replace
 
+        With ``estimate_scale`` s > 1 (default: by image size, 2 from 128 px, 4 from 256 px) the
+        whole estimate runs on the s x s block-merged buffers (exact merged statistics, each coarse
+        pixel holding its block's samples) with the window radius divided by s (the same footprint
+        in the image), and each coarse value is repeated over its block: about s^4 times cheaper in
+        the filter, s^2 in the feature preparation and the network.
+        """
+        from lbf.sampling import auto_estimate_scale, downsample_buffers, upsample_map
+
+        s = auto_estimate_scale(buffers.height, buffers.width) if self.estimate_scale is None \
+            else int(self.estimate_scale)
+        if s <= 1:
+            return self._dual_buffer_estimate(buffers, self.config)
+        coarse = downsample_buffers(buffers, s)
+        cfg = replace(self.config, radius=max(1, -(-int(self.config.radius) // s)))
+        return upsample_map(self._dual_buffer_estimate(coarse, cfg), s, (buffers.height, buffers.width))
+
+    def _dual_buffer_estimate(self, buffers: PixelBuffers, config: Any) -> np.ndarray:
+        """The dual-buffer estimate of ``error_estimate`` on ``buffers`` with filter ``config``."""
         from lbf.features import prepare_inputs
         from lbf.features.spikes import remove_output_spikes
         from lbf.filter.fast import apply_filter
@@ -101,9 +121,9 @@ class _FilterDenoiser:
         c = buffers[ch.COLOR]
         halves = []
         for half in (c.half0, c.half1):
-            hin = _replace(inputs, color=np.ascontiguousarray(half, np.float32),
-                           color_var=np.ascontiguousarray(2.0 * inputs.color_var, np.float32))
-            halves.append(np.asarray(remove_output_spikes(apply_filter(hin, theta, self.config)), np.float64))
+            hin = replace(inputs, color=np.ascontiguousarray(half, np.float32),
+                          color_var=np.ascontiguousarray(2.0 * inputs.color_var, np.float32))
+            halves.append(np.asarray(remove_output_spikes(apply_filter(hin, theta, config)), np.float64))
         return relative_error((halves[0] - halves[1]) ** 2 / 4.0, (halves[0] + halves[1]) / 2.0)
 
 
@@ -113,9 +133,13 @@ class LBFDenoiser(_FilterDenoiser):
     name = "lbf"
 
     def __init__(self, *, model: str | os.PathLike | None = None, tile: int = 512, progress: bool = False,
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, estimate_scale: int | None = None) -> None:
         if int(tile) < 0:
             raise ValueError(f"tile {tile} is negative")
+        if estimate_scale is not None:
+            if int(estimate_scale) < 1:
+                raise ValueError(f"estimate_scale {estimate_scale} must be >= 1")
+            self.estimate_scale = int(estimate_scale)
         path = default_model_path() if model is None else Path(model)
         self.model = ThetaModel(path, threads=threads)
         self.config = self.model.filter_config
