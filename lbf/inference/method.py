@@ -11,6 +11,7 @@ result equals the untiled one (lbf.inference.tiling).
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,27 @@ def pipeline_halo(config: Any) -> int:
 
     extra = config.nlm_patch_radius if config.variant == "nlm" else 0
     return int(PREPROCESS_HALO) + int(config.radius) + int(extra) + SPIKE_HALO
+
+
+#: Up to this many pixels the kernels run on one thread: a small image's work is shorter than the cost of
+#: waking and joining the thread pool per kernel call, which on a loaded machine dominates (bench_adaptive.py).
+SINGLE_THREAD_PIXELS = 128 * 128
+
+
+@contextmanager
+def _single_thread_if_small(npix: int):
+    """Run the enclosed numba kernels on one thread when ``npix`` <= SINGLE_THREAD_PIXELS."""
+    if npix > SINGLE_THREAD_PIXELS:
+        yield
+        return
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 class _FilterDenoiser:
@@ -107,7 +129,9 @@ class _FilterDenoiser:
             return self._dual_buffer_estimate(buffers, self.config)
         coarse = downsample_buffers(buffers, s)
         cfg = replace(self.config, radius=max(1, -(-int(self.config.radius) // s)))
-        return upsample_map(self._dual_buffer_estimate(coarse, cfg), s, (buffers.height, buffers.width))
+        with _single_thread_if_small(coarse.height * coarse.width):
+            est = self._dual_buffer_estimate(coarse, cfg)
+        return upsample_map(est, s, (buffers.height, buffers.width))
 
     def _dual_buffer_estimate(self, buffers: PixelBuffers, config: Any) -> np.ndarray:
         """The dual-buffer estimate of ``error_estimate`` on ``buffers`` with filter ``config``."""
