@@ -362,10 +362,10 @@ def build_report(ev: Evaluation) -> Path:
             f"<li><b>time</b>: wall time of the method's denoise call on this machine (input already in memory,"
             f" after a warm-up run{'' if cfg.warmup else ' — disabled for this report'}); render time comes from"
             f" the dataset manifest.</li>"
-            f"<li><b>equal_time</b>: the noisy input at the largest spp level of the dataset that the"
-            f" {_e(cfg.equal_time_peer)} time would buy at the manifest's render cost per sample"
-            f" (not re-rendered; the spp used is in each row).</li>"
-            f"<li>★ marks the best value of each row; “(n/N)” marks a mean over fewer rows than the others (not ranked).</li></ul>")
+            + (f"<li><b>equal_time</b>: the noisy input at the largest spp level of the dataset that the"
+               f" {_e(cfg.equal_time_peer)} time would buy at the manifest's render cost per sample"
+               f" (not re-rendered; the spp used is in each row).</li>" if cfg.equal_time else "")
+            + f"<li>★ marks the best value of each row; “(n/N)” marks a mean over fewer rows than the others (not ranked).</li></ul>")
     figs = "".join(f'<figure><img class="plot" alt="{_e(n)}" src="{_b64(d)}"><figcaption>figures/{_e(n)}'
                    f'</figcaption></figure>' for n, d in plots)
     from lbf.evaluate.sampling import SAMPLING_CSS, sampling_section
