@@ -156,9 +156,11 @@ def build_sampling_dataset(root: str | Path, scenes: list[SourceScene], strategi
             exr.write_reference(ref_path, render_reference(scene, int(ref_spp), seed + 1, progress=False, **kw))
             ref_spp_used = int(ref_spp)
         t_ref = time.perf_counter() - t0
-        # warm-up of both render paths: kernel compilation stays out of the timings
+        # warm-up of both render paths and of every estimate: compilation stays out of the timings
         render_buffers(scene, 2, seed + 99, **kw)
-        render_adaptive(scene, 4, seed + 99, strategy=UNIFORM, initial_spp=2, **kw)
+        warm = render_adaptive(scene, 4, seed + 99, strategy=UNIFORM, initial_spp=2, **kw).buffers
+        for m in estimators.values():
+            m.error_estimate(warm)
         info: dict[str, Any] = {"family": src.family, "budgets": {}}
         files: dict[str, dict[int, tuple[Any, float]]] = {s: {} for s in strategies}
         for b in sorted(int(v) for v in budgets):

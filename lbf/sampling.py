@@ -163,10 +163,19 @@ def auto_estimate_scale(height: int, width: int) -> int:
 
 
 def upsample_map(coarse: np.ndarray, factor: int, shape: tuple[int, int]) -> np.ndarray:
-    """(hc, wc) map -> (H, W): each coarse value repeated over its factor x factor block, cropped."""
+    """(hc, wc) map of factor x factor blocks -> (H, W) float32, bilinear between block centres.
+
+    A full-resolution pixel (y, x) sits at coarse coordinate ((y + 0.5) / factor - 0.5, same for x);
+    beyond the outermost centres the edge value is kept. Bilinear rather than repeating each block:
+    block steps in the map moved samples across block edges (docs/benchmarks.md, issue 11).
+    """
+    from scipy.ndimage import map_coordinates
+
     f = int(factor)
-    up = np.repeat(np.repeat(np.asarray(coarse), f, axis=0), f, axis=1)
-    return np.ascontiguousarray(up[:shape[0], :shape[1]])
+    ys = (np.arange(int(shape[0])) + 0.5) / f - 0.5
+    xs = (np.arange(int(shape[1])) + 0.5) / f - 0.5
+    yy, xx = np.meshgrid(ys, xs, indexing="ij")
+    return map_coordinates(np.asarray(coarse, np.float64), [yy, xx], order=1, mode="nearest").astype(np.float32)
 
 
 def strategy_weights(strategy: str, buffers: PixelBuffers, method: Any = None, *, smooth_radius: int = 2,

@@ -128,7 +128,15 @@ def test_downsample_pads_odd_sizes_and_upsample_crops(tiny_buffers):
     np.testing.assert_allclose(c.color[1, 0], (b.color[4:7, 0:4].sum((0, 1)) + b.color[6, 0:4].sum(0)) / 16,
                                rtol=1e-5)
     up = sampling.upsample_map(np.arange(6.0).reshape(2, 3), 4, (7, 10))
-    assert up.shape == (7, 10) and up[6, 9] == 5 and up[3, 3] == 0 and up[4, 4] == 4
+    # (6, 9) sits at coarse (1.125, 1.875): past the last row centre (edge row kept), 7/8 of the way to column 2
+    assert up.shape == (7, 10) and up[0, 0] == 0 and up[6, 9] == pytest.approx(4.875)
+
+
+def test_upsample_is_bilinear_between_block_centres():
+    up = sampling.upsample_map(np.array([[0.0, 1.0], [2.0, 3.0]]), 2, (4, 4))
+    # pixel (1, 1) sits at coarse (0.25, 0.25): 0.75*0.25*1 + 0.25*0.75*2 + 0.25*0.25*3 = 0.75
+    assert up[1, 1] == pytest.approx(0.75) and up[0, 0] == 0 and up[3, 3] == 3
+    assert up[0, 1] == pytest.approx(0.25) and up[1, 0] == pytest.approx(0.5)  # rows: edge value kept
 
 
 def test_auto_estimate_scale_keeps_64_pixels():
@@ -147,6 +155,6 @@ def test_lbf_coarse_estimate_is_the_upsampled_estimate_of_the_merged_buffers(tin
     m.estimate_scale = 2
     e = m.error_estimate(bufs)
     assert e.shape == (32, 32) and np.isfinite(e).all() and e.max() > 0
-    assert (e[0::2, 0::2] == e[1::2, 1::2]).all()  # one value per 2x2 block
     coarse = m._dual_buffer_estimate(sampling.downsample_buffers(bufs, 2), replace(m.config, radius=14))
-    np.testing.assert_array_equal(e[::2, ::2], coarse)
+    assert coarse.shape == (16, 16)
+    np.testing.assert_array_equal(e, sampling.upsample_map(coarse, 2, (32, 32)))

@@ -118,7 +118,7 @@ class _FilterDenoiser:
         With ``estimate_scale`` s > 1 (default: by image size, 2 from 128 px, 4 from 256 px) the
         whole estimate runs on the s x s block-merged buffers (exact merged statistics, each coarse
         pixel holding its block's samples) with the window radius divided by s (the same footprint
-        in the image), and each coarse value is repeated over its block: about s^4 times cheaper in
+        in the image), and the coarse map is interpolated bilinearly back: about s^4 times cheaper in
         the filter, s^2 in the feature preparation and the network.
         """
         from lbf.sampling import auto_estimate_scale, downsample_buffers, upsample_map
