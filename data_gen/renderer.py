@@ -151,19 +151,25 @@ class _PassRunner:
         import drjit as dr
 
         counts = np.asarray(counts, np.int64)
-        count = int(counts.sum())
+        count, npx = int(counts.sum()), len(pixels)
         if self._independent is None:
             self._independent = mi.load_dict({"type": "independent"})
+        # Dr.Jit bakes the wavefront size and the number of slots into the kernel: padded to a few
+        # sizes, the kernel compiled for one round serves the next (else each round compiles anew,
+        # seconds each). Padding samples go to a spare slot; lane i's random numbers do not depend on
+        # the wavefront size, so the real samples are the same as without padding.
+        size, slots = wavefront_bucket(count), wavefront_bucket(npx + 1)
         sampler = self._independent.clone()
         sampler.set_sample_count(1)
         sampler.set_samples_per_wavefront(1)
-        sampler.seed(seed, count)
-        block_np = np.repeat(np.arange(len(pixels), dtype=np.uint32), counts)
-        block = mi.UInt32(block_np)
-        idx = mi.UInt32(np.asarray(pixels, np.uint32)[block_np])
-        s1, s2, _ = self._trace_wavefront(sampler, idx, block, len(pixels), count, record_features,
-                                          time_value, False)
+        sampler.seed(seed, size)
+        block_np = np.repeat(np.arange(npx, dtype=np.uint32), counts)
+        idx_np = np.asarray(pixels, np.uint32)[block_np]
+        block = mi.UInt32(np.concatenate([block_np, np.full(size - count, npx, np.uint32)]))
+        idx = mi.UInt32(np.concatenate([idx_np, np.full(size - count, idx_np[0] if count else 0, np.uint32)]))
+        s1, s2, _ = self._trace_wavefront(sampler, idx, block, slots, size, record_features, time_value, False)
         n = counts[:, None].astype(np.float64)
+        s1, s2 = s1[:npx], s2[:npx]
         return s1 / n, np.maximum(s2 - s1 * s1 / n, 0.0)
 
     def _trace_wavefront(self, sampler, idx, block, npx: int, count: int, record_features: bool,
@@ -220,6 +226,15 @@ class _PassRunner:
         if keep_samples:
             samples = np.stack([np.asarray(o, dtype=np.float32) for o in out], axis=1).reshape(npx, -1, len(out))
         return s[:, 0].T, s[:, 1].T, samples
+
+
+def wavefront_bucket(n: int, limit: int = MAX_SAMPLES_PER_PASS) -> int:
+    """The padded size of an n-lane adaptive wavefront: the first of 1024, 2048, 3072, ... (each step
+    about x 2^(1/4), rounded up to a multiple of 1024) that is >= n, at most max(n, limit)."""
+    b = 1024
+    while b < n:
+        b = max(b + 1024, math.ceil(b * 2 ** 0.25 / 1024) * 1024)
+    return min(b, max(int(n), int(limit)))
 
 
 def feature_arrays(stats: dict[str, np.ndarray], h: int, w: int) -> dict[str, np.ndarray]:

@@ -122,3 +122,25 @@ def test_error_estimates_rank_the_true_error(mi):
         true = smooth_error(relmse_map(m.denoise(bufs), ref), 2)
         rho[name] = spearman(smooth_error(m.error_estimate(bufs), 2), true)
     assert all(r > 0.3 for r in rho.values()), rho
+
+
+def test_padded_wavefronts_trace_the_same_samples(mi):
+    """trace_pixels pads the wavefront to a bucket size; the real samples equal an unpadded trace."""
+    from lbf.datagen.renderer import _PassRunner, wavefront_bucket
+
+    assert [wavefront_bucket(n) for n in (1, 1024, 1025, 2049, 5000)] == [1024, 1024, 2048, 3072, 5120]
+    assert wavefront_bucket(3_000_000, limit=1 << 21) == 3_000_000  # one huge pixel set is never cut
+    runner = _PassRunner(_cornell(mi, 16), 4, 8, 0)
+    pixels = np.array([3, 17, 40, 41, 200])
+    counts = np.array([2, 4, 2, 6, 2])
+    mean, m2 = runner.trace_pixels(pixels, counts, 11, True, None)
+    # the same wavefront without padding, through the shared tracer
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.set_sample_count(1)
+    sampler.set_samples_per_wavefront(1)
+    sampler.seed(11, int(counts.sum()))
+    block = np.repeat(np.arange(5, dtype=np.uint32), counts)
+    s1, s2, _ = runner._trace_wavefront(sampler, mi.UInt32(pixels.astype(np.uint32)[block]), mi.UInt32(block), 5,
+                                        int(counts.sum()), True, None, False)
+    np.testing.assert_allclose(mean, s1 / counts[:, None], rtol=1e-6, atol=1e-9)
+    assert np.abs(mean).sum() > 0 and mean.shape == (5, s1.shape[1]) and m2.shape == mean.shape
