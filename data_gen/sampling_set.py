@@ -47,6 +47,12 @@ def xml_scenes(paths: tuple[str, ...], res: tuple[int, ...] | None) -> list[Sour
     """The user's Mitsuba XML scenes (``res`` = (W, H) overrides the film)."""
     from lbf.datagen.render_cli import RenderConfig, load_scene
 
+    from lbf.errors import UsageError
+
+    stems = [Path(p).stem for p in paths]
+    twice = sorted({s for s in stems if stems.count(s) > 1})
+    if twice:
+        raise UsageError(f"--xml: two scene files named {', '.join(twice)} (scenes are told apart by file name)")
     out = []
     for p in paths:
         path = Path(p)

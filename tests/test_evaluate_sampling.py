@@ -67,3 +67,11 @@ def test_sampling_report_has_a_row_per_strategy_and_denoiser_and_the_maps(mitsub
             assert f"alt='{s} {d}'" in page  # the denoised image beside the map
     assert len(re.findall(r"<img alt='sampling map", page)) == len(strategies)
     assert np.isfinite([float(r["ratio_equal_time"]) for r in rows]).all()
+
+
+def test_two_xml_files_with_one_name_are_refused(tmp_path):
+    from lbf.datagen.sampling_set import xml_scenes
+    from lbf.errors import UsageError
+
+    with pytest.raises(UsageError, match="two scene files named scene"):
+        xml_scenes((str(tmp_path / "a" / "scene.xml"), str(tmp_path / "b" / "scene.xml")), None)
