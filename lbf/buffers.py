@@ -14,6 +14,10 @@ import numpy as np
 from lbf import channels as ch
 
 
+#: Every ``"feature.stat"`` key of a full set of buffers (channels.stat_key), in feature then STATS order.
+ALL_STAT_KEYS: tuple[str, ...] = tuple(ch.stat_key(f, s) for f in ch.PRIMARY_FEATURES for s in ch.STATS)
+
+
 class BufferError(LbfError, ValueError):
     """A buffer (in memory or on disk) is malformed; the message names file and channel."""
 
@@ -24,20 +28,25 @@ class FeatureStats:
 
     Each array is float32 of shape (H, W, C), C the feature's component count.
     ``var`` is the variance of the pixel mean (>= 0); ``half0``/``half1`` are
-    the means of the first and second spp/2 samples.
+    the means of the first and second spp/2 samples. In buffers read in part
+    (``PixelBuffers.loaded``) a statistic that was not read is None.
     """
 
-    mean: np.ndarray
-    var: np.ndarray
-    half0: np.ndarray
-    half1: np.ndarray
+    mean: np.ndarray | None
+    var: np.ndarray | None
+    half0: np.ndarray | None
+    half1: np.ndarray | None
 
     def stat(self, name: str) -> np.ndarray:
-        """The array of statistic ``name`` (one of channels.STATS)."""
-        return getattr(self, name)
+        """The array of statistic ``name`` (one of channels.STATS); BufferError if it was not read."""
+        value = getattr(self, name)
+        if value is None:
+            raise BufferError(f"statistic {name!r} was not read (buffers read in part)")
+        return value
 
     def crop(self, y0: int, y1: int, x0: int, x1: int) -> "FeatureStats":
-        return FeatureStats(*(np.ascontiguousarray(self.stat(s)[y0:y1, x0:x1]) for s in ch.STATS))
+        return FeatureStats(*(None if getattr(self, s) is None else np.ascontiguousarray(getattr(self, s)[y0:y1, x0:x1])
+                              for s in ch.STATS))
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,11 @@ class PixelBuffers:
     adaptively sampled render: even integers >= 2; each half buffer holds half of
     a pixel's samples and ``var`` is the variance of the mean with that pixel's n.
     ``attributes`` holds header metadata (seed, scene id, renderer, version...).
+    ``loaded`` (optional) marks buffers read in part, for a method that declares what
+    it reads (lbf.methods.method_reads): the set of ``"feature.stat"`` keys
+    (channels.stat_key) that hold data; ``color.mean`` is always among them. A
+    feature with none of its statistics loaded is absent from ``features``, a
+    statistic not loaded is None. None (the default): every statistic is present.
     """
 
     features: dict[str, FeatureStats]
@@ -81,11 +95,15 @@ class PixelBuffers:
     attributes: dict[str, Any] = field(default_factory=dict)
     samples: SampleRecords | None = None
     spp_map: np.ndarray | None = None
+    loaded: frozenset[str] | None = None
 
     def __post_init__(self) -> None:
         validate_buffers(self)
 
     def __getitem__(self, feature: str) -> FeatureStats:
+        if feature not in self.features and self.loaded is not None and feature in ch.PRIMARY_FEATURES:
+            raise BufferError(f"{self.attributes.get('path', 'buffers')}: feature {feature!r} was not read "
+                              f"(read in part: {', '.join(sorted(self.loaded))})")
         return self.features[feature]
 
     @property
@@ -187,15 +205,32 @@ def validate_buffers(buffers: PixelBuffers, where: str | None = None) -> None:
     where = where or str(buffers.attributes.get("path", "buffers"))
     if buffers.spp_map is None:
         validate_spp(buffers.spp, where)
-    missing = [f for f in ch.PRIMARY_FEATURES if f not in buffers.features]
+    loaded = buffers.loaded
+    if loaded is not None:
+        unknown = sorted(k for k in loaded if k not in ALL_STAT_KEYS)
+        if unknown or ch.stat_key(ch.COLOR, ch.MEAN) not in loaded:
+            raise BufferError(f"{where}: loaded statistics {sorted(loaded)} must be 'feature.stat' keys "
+                              f"including {ch.stat_key(ch.COLOR, ch.MEAN)}" + (f" (unknown: {unknown})" if unknown else ""))
+    wanted = [f for f in ch.PRIMARY_FEATURES
+              if loaded is None or any(ch.stat_key(f, s) in loaded for s in ch.STATS)]
+    missing = [f for f in wanted if f not in buffers.features]
     if missing:
         raise BufferError(f"{where}: missing features {', '.join(missing)}")
-    h, w = buffers.features[ch.COLOR].mean.shape[:2]
-    for feat, comps in ch.PRIMARY_FEATURES.items():
+    extra = [f for f in buffers.features if f not in wanted]
+    if extra:
+        raise BufferError(f"{where}: features {', '.join(extra)} are not among the loaded statistics")
+    h, w = buffers.features[ch.COLOR].stat(ch.MEAN).shape[:2]
+    for feat in wanted:
+        comps = ch.PRIMARY_FEATURES[feat]
+        fs = buffers.features[feat]
         for stat in ch.STATS:
-            arr = buffers.features[feat].stat(stat)
+            arr = getattr(fs, stat)
+            if loaded is not None and ch.stat_key(feat, stat) not in loaded:
+                if arr is not None:
+                    raise BufferError(f"{where}: {feat}.{stat} holds data but is not among the loaded statistics")
+                continue
             _check_array(arr, f"{feat}.{stat}", (h, w, len(comps)), where)
-        if (buffers.features[feat].var < 0).any():
+        if fs.var is not None and (fs.var < 0).any():
             raise BufferError(f"{where}: {feat}.var has negative values")
     if buffers.spp_map is not None:
         validate_spp_map(buffers.spp_map, (h, w), where)
@@ -210,22 +245,30 @@ def validate_buffers(buffers: PixelBuffers, where: str | None = None) -> None:
 
 
 def buffers_from_arrays(arrays: dict[str, np.ndarray], spp: int | float, attributes: dict[str, Any] | None = None,
-                        samples: np.ndarray | None = None, spp_map: np.ndarray | None = None) -> PixelBuffers:
+                        samples: np.ndarray | None = None, spp_map: np.ndarray | None = None,
+                        loaded: frozenset[str] | None = None) -> PixelBuffers:
     """Build PixelBuffers from ``{'color.mean': (H,W,3), ...}`` arrays (cast to float32).
 
     ``spp_map``: optional (H, W) per-pixel counts; then ``spp`` is ignored and set to their mean.
+    ``loaded``: build buffers in part (see PixelBuffers.loaded): only these keys are needed.
     """
     feats = {}
     for feat in ch.PRIMARY_FEATURES:
+        keys = [ch.stat_key(feat, stat) for stat in ch.STATS]
+        if loaded is not None and not any(k in loaded for k in keys):
+            continue
         stats = []
-        for stat in ch.STATS:
-            key = f"{feat}.{stat}"
+        for key in keys:
+            if loaded is not None and key not in loaded:
+                stats.append(None)
+                continue
             if key not in arrays:
                 raise BufferError(f"{(attributes or {}).get('path', 'buffers')}: missing {key}")
             stats.append(np.ascontiguousarray(arrays[key], dtype=np.float32))
         feats[feat] = FeatureStats(*stats)
     recs = None if samples is None else SampleRecords(np.ascontiguousarray(samples, dtype=np.float32))
+    loaded = None if loaded is None else frozenset(loaded)
     if spp_map is not None:
         spp_map = np.ascontiguousarray(spp_map, dtype=np.float32)
-        return PixelBuffers(feats, mean_spp(spp_map), dict(attributes or {}), recs, spp_map)
-    return PixelBuffers(feats, int(spp), dict(attributes or {}), recs)
+        return PixelBuffers(feats, mean_spp(spp_map), dict(attributes or {}), recs, spp_map, loaded)
+    return PixelBuffers(feats, int(spp), dict(attributes or {}), recs, loaded=loaded)

@@ -105,6 +105,11 @@ def channel_name(feature: str, stat: str, component: str) -> str:
     return f"{feature}.{stat}.{component}"
 
 
+def stat_key(feature: str, stat: str) -> str:
+    """Key of one statistic of one feature, e.g. ``'color.mean'`` (PixelBuffers.loaded, method reads)."""
+    return f"{feature}.{stat}"
+
+
 def feature_channels(feature: str, stat: str) -> list[str]:
     """All EXR channel names of ``feature``'s statistic ``stat``, in component order."""
     if feature not in PRIMARY_FEATURES:

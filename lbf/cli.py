@@ -74,6 +74,15 @@ def _option(argv: list[str], flag: str, default: str) -> str:
     return default
 
 
+def _runs_no_kernel(name: str, argv: list[str]) -> bool:
+    """True for `lbf denoise --method M` with a method that compiles no numba kernel (numba stays unimported)."""
+    if name != "denoise":
+        return False
+    from lbf.methods import NO_KERNEL_METHODS
+
+    return _option(argv, "--method", "lbf") in NO_KERNEL_METHODS
+
+
 def _dist_version(dist: str) -> str:
     from importlib import metadata
 
@@ -121,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     def entry(rest_argv):
         if name in NEEDS:
             check_extras(*NEEDS[name])
-        if name not in _COMPILES or any(a in ("-h", "--help") for a in rest_argv):
+        if name not in _COMPILES or any(a in ("-h", "--help") for a in rest_argv) or _runs_no_kernel(name, rest_argv):
             return getattr(importlib.import_module(module), func)(rest_argv)
         from numba.core import event
 

@@ -18,16 +18,18 @@ import contextlib
 import hashlib
 import io
 import os
+import struct
 import sys
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
 from lbf import __version__
 from lbf import channels as ch
-from lbf.buffers import (BufferError, PixelBuffers, Reference, SampleRecords, buffers_from_arrays, mean_spp,
+from lbf.buffers import (ALL_STAT_KEYS, BufferError, PixelBuffers, Reference, SampleRecords, buffers_from_arrays, mean_spp,
                          validate_spp)
 from lbf.errors import DiskFullError, is_disk_full, one_line
 from lbf.fsutil import atomic_path, atomic_paths
@@ -62,16 +64,32 @@ def _header_value(v: Any) -> Any:
     return str(v)
 
 
-def _write_exr(path: str | os.PathLike, planes: dict[str, np.ndarray], attributes: dict[str, Any]) -> None:
+#: EXR compressions the writers accept (name -> OpenEXR constant). See docs/format.md, "Compression".
+COMPRESSIONS: dict[str, str] = {"none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION", "zips": "ZIPS_COMPRESSION",
+                                "zip": "ZIP_COMPRESSION", "piz": "PIZ_COMPRESSION"}
+#: What lbf writes unless told otherwise: uncompressed. Per-pixel statistics of a few noisy samples hardly
+#: compress (ZIP saves ~8 %) and decoding ZIP dominated `lbf denoise`'s start-up; uncompressed files are
+#: also read channel by channel (only what a method needs) without decoding the rest.
+DEFAULT_COMPRESSION = "none"
+
+
+def _compression(name: str) -> Any:
+    if name not in COMPRESSIONS:
+        raise ValueError(f"EXR compression {name!r}; expected one of {', '.join(COMPRESSIONS)}")
+    return getattr(_openexr(), COMPRESSIONS[name])
+
+
+def _write_exr(path: str | os.PathLike, planes: dict[str, np.ndarray], attributes: dict[str, Any],
+               compression: str = DEFAULT_COMPRESSION) -> None:
     with atomic_path(path) as tmp:
-        _write_exr_to(tmp, path, planes, attributes)
+        _write_exr_to(tmp, path, planes, attributes, compression)
 
 
 def _write_exr_to(tmp: Path, target: str | os.PathLike, planes: dict[str, np.ndarray],
-                  attributes: dict[str, Any]) -> None:
+                  attributes: dict[str, Any], compression: str = DEFAULT_COMPRESSION) -> None:
     """Write the EXR to ``tmp``; errors name ``target`` (a full disk: DiskFullError)."""
     OpenEXR = _openexr()
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header = {"compression": _compression(compression), "type": OpenEXR.scanlineimage}
     for k, v in attributes.items():
         if k in _EXR_STANDARD_KEYS or v is None or k == "path":
             continue
@@ -125,7 +143,19 @@ def _flush_c_stdio() -> None:
         pass
 
 
-def _read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+_MAGIC = b"\x76\x2f\x31\x01"
+#: EXR pixel types (chlist) -> numpy dtypes of the stored bytes (little endian).
+_PIXEL_DTYPES = {0: np.dtype("<u4"), 1: np.dtype("<f2"), 2: np.dtype("<f4")}
+#: Version-field flags the plain reader leaves to the library: tiled, deep data, multi-part.
+_NOT_PLAIN_FLAGS = 0x200 | 0x800 | 0x1000
+#: How much of a file's start is searched for the end of the header (ours take a few kB).
+_HEADER_BYTES = 1 << 16
+#: Scanlines are read in blocks of about this many bytes (bounded memory on top of the result).
+_BLOCK_BYTES = 16 << 20
+
+
+def _check_file(path: str | os.PathLike) -> Path:
+    """``path`` as a Path, after checking it is a regular file starting with the OpenEXR magic number."""
     path = Path(path)
     if not path.exists():
         raise BufferError(f"{path}: no such file")
@@ -133,19 +163,196 @@ def _read_exr(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str,
         raise BufferError(f"{path}: not a regular file")
     with open(path, "rb") as f:
         magic = f.read(4)
-    if magic != b"\x76\x2f\x31\x01":
+    if magic != _MAGIC:
         raise BufferError(f"{path}: not an OpenEXR file")
-    OpenEXR = _openexr()
+    return path
+
+
+def _truncated(path: Path, why: object) -> BufferError:
+    return BufferError(f"{path}: unreadable or truncated OpenEXR file ({why})")
+
+
+def _read_attrs(path: Path) -> tuple[dict[str, Any], list[str]]:
+    """Our header attributes (plus ``path``) and the channel names, from the header alone (library)."""
     try:
         with _quiet_native_output():
-            exr = OpenEXR.File(str(path), separate_channels=True)
-            header = dict(exr.header())
-            planes = {name: np.asarray(c.pixels) for name, c in exr.channels().items()}
-    except (RuntimeError, ValueError, OSError) as exc:  # the bindings raise RuntimeError for truncated data
-        raise BufferError(f"{path}: unreadable or truncated OpenEXR file ({exc})") from None
+            header = dict(_openexr().File(str(path), header_only=True).header())
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise _truncated(path, exc) from None
+    names = [c.name for c in header.get("channels", [])]
     attrs = {k: v for k, v in header.items() if k not in _EXR_STANDARD_KEYS}
     attrs["path"] = str(path)
-    return planes, attrs
+    return attrs, names
+
+
+@dataclass(frozen=True)
+class _PlainLayout:
+    """Where an uncompressed, single-part scanline EXR keeps its pixels.
+
+    Such a file stores, after the header and a table of one 64-bit offset per scanline, one chunk
+    per scanline: its y (int32), its byte count (int32), then each channel's ``width`` values in
+    the header's channel order. That is enough to read any subset of channels with plain file
+    reads; every other file (compressed, tiled, multi-part, sub-sampled) is left to libOpenEXR.
+    """
+
+    height: int
+    width: int
+    y0: int
+    channels: dict[str, tuple[np.dtype, int]]  # name -> (stored dtype, byte offset in a scanline's data)
+    row_bytes: int                            # bytes of one scanline's data, all channels
+    first_chunk: int                          # file offset of scanline y0's chunk
+
+
+def _cstring(buf: bytes, pos: int) -> tuple[str, int]:
+    end = buf.index(b"\0", pos)
+    return buf[pos:end].decode("latin-1"), end + 1
+
+
+def _plain_layout(path: Path) -> _PlainLayout | None:
+    """The layout of an uncompressed scanline file with contiguous chunks; None for anything else."""
+    with open(path, "rb") as f:
+        head = f.read(_HEADER_BYTES)
+        try:
+            (version,) = struct.unpack_from("<i", head, 4)
+            if version & 0xFF != 2 or version & _NOT_PLAIN_FLAGS:
+                return None
+            pos, values = 8, {}
+            while True:
+                name, pos = _cstring(head, pos)
+                if not name:
+                    break
+                _, pos = _cstring(head, pos)
+                (size,) = struct.unpack_from("<i", head, pos)
+                values[name] = head[pos + 4:pos + 4 + size]
+                if pos + 4 + size > len(head):
+                    return None
+                pos += 4 + size
+            if values.get("compression") != b"\0":
+                return None
+            x0, y0, x1, y1 = struct.unpack("<4i", values["dataWindow"])
+            chlist, q, channels, offset = values["channels"], 0, {}, 0
+            width, height = x1 - x0 + 1, y1 - y0 + 1
+            while chlist[q:q + 1] != b"\0":
+                cname, q = _cstring(chlist, q)
+                ptype, _, xs, ys = struct.unpack_from("<iB3xii", chlist, q)
+                q += 16
+                if ptype not in _PIXEL_DTYPES or xs != 1 or ys != 1:
+                    return None
+                channels[cname] = (_PIXEL_DTYPES[ptype], offset)
+                offset += _PIXEL_DTYPES[ptype].itemsize * width
+        except (struct.error, ValueError, KeyError, IndexError):
+            return None  # let the library word the problem
+        if width <= 0 or height <= 0:
+            return None
+        f.seek(pos)
+        table = np.fromfile(f, "<u8", count=height)
+    if table.size != height:
+        raise _truncated(path, "offset table cut short")
+    stride = 8 + offset
+    if height > 1 and not (np.diff(table.astype(np.int64)) == stride).all():
+        return None  # chunks in another order: the library knows how
+    if int(table[0]) + height * stride > path.stat().st_size:
+        raise _truncated(path, f"{height} scanlines need {int(table[0]) + height * stride} bytes, "
+                               f"the file has {path.stat().st_size}")
+    return _PlainLayout(height, width, y0, channels, offset, int(table[0]))
+
+
+def _read_plain(path: Path, layout: _PlainLayout, groups: dict[str, list[str]]) -> dict[str, np.ndarray]:
+    """Read channel groups straight into (H, W, C) float32 arrays, a block of scanlines at a time."""
+    h, w = layout.height, layout.width
+    out = {key: np.empty((h, w, len(names)), np.float32) for key, names in groups.items()}
+    stride = 8 + layout.row_bytes
+    rows = max(1, min(h, _BLOCK_BYTES // stride))
+    buf = np.empty((rows, stride), np.uint8)
+    expect = np.arange(rows, dtype=np.int32)
+    with open(path, "rb") as f:
+        f.seek(layout.first_chunk)
+        for y in range(0, h, rows):
+            n = min(rows, h - y)
+            block = buf[:n]
+            if f.readinto(memoryview(block).cast("B")) != n * stride:
+                raise _truncated(path, f"scanline {layout.y0 + y} cut short")
+            lead = block[:, :8].copy().view("<i4")
+            if (lead[:, 0] != layout.y0 + y + expect[:n]).any() or (lead[:, 1] != layout.row_bytes).any():
+                raise _truncated(path, f"corrupt scanline chunk near line {layout.y0 + y}")
+            for key, names in groups.items():
+                dst = out[key]
+                for j, name in enumerate(names):
+                    dtype, off = layout.channels[name]
+                    dst[y:y + n, :, j] = block[:, 8 + off:8 + off + w * dtype.itemsize].view(dtype)
+    return out
+
+
+def _read_library(path: Path, groups: dict[str, list[str]]) -> dict[str, np.ndarray]:
+    """Read channel groups through libOpenEXR (compressed files, files written before lbf wrote them plain)."""
+    try:
+        with _quiet_native_output():
+            exr = _openexr().File(str(path), separate_channels=True)
+            planes = {name: np.asarray(c.pixels) for name, c in exr.channels().items()}
+            del exr
+    except (RuntimeError, ValueError, OSError) as exc:  # the bindings raise RuntimeError for truncated data
+        raise _truncated(path, exc) from None
+    wanted = {n for names in groups.values() for n in names}
+    for name in [n for n in planes if n not in wanted]:
+        del planes[name]
+    out = {}
+    for key, names in groups.items():
+        arrs = []
+        for n in names:
+            if planes[n].dtype not in (np.float32, np.float16):
+                raise BufferError(f"{path}: channel {n} has dtype {planes[n].dtype}, expected float32 or float16")
+            arrs.append(planes.pop(n).astype(np.float32, copy=False))
+        if len({a.shape for a in arrs}) != 1:
+            raise BufferError(f"{path}: channels {', '.join(names)} differ in shape")
+        out[key] = np.stack(arrs, axis=-1)  # planes are freed group by group: peak ~1x the data read
+    return out
+
+
+def _read_groups(path: str | os.PathLike, groups: dict[str, list[str]], kind: str | None = None,
+                 nonfinite: dict[str, int] | None = None, require: dict[str, list[str]] | None = None,
+                 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Read groups of channels of an EXR as ``{key: (H, W, len(names)) float32}`` and its attributes.
+
+    Only the channels named are read (an uncompressed file: only their bytes). Groups whose channels
+    are all present are returned; ``require`` (default: ``groups``) must be present or BufferError names
+    every missing channel. ``kind``: the expected ``lbf_kind``. NaN/Inf raise BufferError unless a
+    ``nonfinite`` dict is given: then they are replaced (see _replace_nonfinite) and counted per channel.
+    """
+    path = _check_file(path)
+    attrs, present = _read_attrs(path)
+    if kind is not None:
+        _check_kind(attrs, kind, path)
+    have = set(present)
+    missing = [n for names in (groups if require is None else require).values() for n in names if n not in have]
+    if missing:
+        raise BufferError(f"{path}: missing channels {', '.join(missing)}")
+    groups = {k: list(v) for k, v in groups.items() if all(n in have for n in v)}
+    layout = _plain_layout(path)
+    if layout is not None:
+        for names in groups.values():
+            for n in names:
+                if layout.channels[n][0].kind == "u":
+                    raise BufferError(f"{path}: channel {n} has dtype uint32, expected float32 or float16")
+        arrays = _read_plain(path, layout, groups)
+    else:
+        arrays = _read_library(path, groups)
+    for key, names in groups.items():
+        _check_finite(arrays[key], names, path, nonfinite)
+    return arrays, attrs
+
+
+def _check_finite(a: np.ndarray, names: list[str], path: Path, nonfinite: dict[str, int] | None) -> None:
+    """NaN/Inf in (H, W, C) ``a`` (channels ``names``): BufferError, or replaced in place and counted."""
+    if np.isfinite(a).all():
+        return
+    for j, n in enumerate(names):
+        plane = a[..., j]
+        if np.isfinite(plane).all():
+            continue
+        if nonfinite is None:
+            bad = int(plane.size - np.count_nonzero(np.isfinite(plane)))
+            raise BufferError(f"{path}: channel {n} holds {bad} NaN/Inf values")
+        nonfinite[n] = nonfinite.get(n, 0) + _replace_nonfinite(plane)
 
 
 def _replace_nonfinite(a: np.ndarray) -> int:
@@ -158,35 +365,6 @@ def _replace_nonfinite(a: np.ndarray) -> int:
         a[np.isposinf(a)] = hi
         a[np.isneginf(a)] = lo
     return bad
-
-
-def _gather(planes: dict[str, np.ndarray], names: list[str], path: Path | str,
-            nonfinite: dict[str, int] | None = None) -> np.ndarray:
-    """Stack channels ``names`` into (H, W, len(names)) float32.
-
-    NaN/Inf raise BufferError, unless a ``nonfinite`` dict is given: then they are
-    replaced (see _replace_nonfinite) and ``nonfinite[channel]`` counts them.
-    """
-    missing = [n for n in names if n not in planes]
-    if missing:
-        raise BufferError(f"{path}: missing channels {', '.join(missing)}")
-    arrs = []
-    for n in names:
-        a = planes[n]
-        if a.dtype not in (np.float32, np.float16):
-            raise BufferError(f"{path}: channel {n} has dtype {a.dtype}, expected float32 or float16")
-        a = a.astype(np.float32, copy=False)
-        if not np.isfinite(a).all():
-            if nonfinite is None:
-                bad = int(a.size - np.count_nonzero(np.isfinite(a)))
-                raise BufferError(f"{path}: channel {n} holds {bad} NaN/Inf values")
-            a = np.array(a, dtype=np.float32)  # own copy: never edit the reader's buffer
-            nonfinite[n] = nonfinite.get(n, 0) + _replace_nonfinite(a)
-        arrs.append(a)
-    shapes = {a.shape for a in arrs}
-    if len(shapes) != 1:
-        raise BufferError(f"{path}: channels {', '.join(names)} differ in shape")
-    return np.stack(arrs, axis=-1)
 
 
 def _check_kind(attrs: dict[str, Any], kind: str, path: Path | str) -> None:
@@ -208,14 +386,18 @@ def samples_digest(samples: SampleRecords) -> str:
     return hashlib.sha256(np.ascontiguousarray(samples.data, np.float32).data).hexdigest()[:16]
 
 
-def write_buffers(path: str | os.PathLike, buffers: PixelBuffers, write_samples: bool = True) -> None:
+def write_buffers(path: str | os.PathLike, buffers: PixelBuffers, write_samples: bool = True,
+                  compression: str = DEFAULT_COMPRESSION) -> None:
     """Write noisy buffers to ``path``, and their per-sample records (if any) to the sidecar.
 
     Both files go to temporaries first; the sidecar is renamed into place before the
     EXR, and the EXR's ``samples_digest`` must match the sidecar's, so a reader never
     uses records of another render. Without records, ``has_samples`` is 0 and an
     old sidecar at that path is removed (it belonged to the file this one replaces).
+    ``compression``: one of COMPRESSIONS (default uncompressed, see docs/format.md).
     """
+    if buffers.loaded is not None:
+        raise BufferError(f"{path}: buffers read in part ({', '.join(sorted(buffers.loaded))}) cannot be written")
     planes = {}
     for feat, comps in ch.PRIMARY_FEATURES.items():
         for stat in ch.STATS:
@@ -231,7 +413,7 @@ def write_buffers(path: str | os.PathLike, buffers: PixelBuffers, write_samples:
     with_samples = buffers.samples is not None and write_samples
     attrs["has_samples"] = int(with_samples)
     if not with_samples:
-        _write_exr(path, planes, attrs)
+        _write_exr(path, planes, attrs, compression)
         samples_path(path).unlink(missing_ok=True)
         return
     digest = samples_digest(buffers.samples)
@@ -239,35 +421,55 @@ def write_buffers(path: str | os.PathLike, buffers: PixelBuffers, write_samples:
     side = samples_path(path)
     with atomic_paths([side, path]) as (tmp_side, tmp_exr):
         _write_samples_to(tmp_side, side, buffers.samples, digest)
-        _write_exr_to(tmp_exr, path, planes, attrs)
+        _write_exr_to(tmp_exr, path, planes, attrs, compression)
 
 
-def read_buffers(path: str | os.PathLike, load_samples: bool = False) -> PixelBuffers:
-    """Read and validate a noisy buffer file; with ``load_samples`` also its sidecar (required then)."""
-    return _read_buffers(path, load_samples, None)
+def read_buffers(path: str | os.PathLike, load_samples: bool = False,
+                 stats: Iterable[str] | None = None) -> PixelBuffers:
+    """Read and validate a noisy buffer file; with ``load_samples`` also its sidecar (required then).
+
+    ``stats``: read only these ``"feature.stat"`` keys (channels.stat_key; ``color.mean`` is always
+    read) and return buffers in part (PixelBuffers.loaded). Every channel must still be in the file;
+    only the channels read are checked for NaN/Inf and negative variances. None: everything.
+    """
+    return _read_buffers(path, load_samples, None, stats)
 
 
-def read_buffers_sanitized(path: str | os.PathLike, load_samples: bool = False) -> tuple[PixelBuffers, dict[str, int]]:
+def read_buffers_sanitized(path: str | os.PathLike, load_samples: bool = False,
+                           stats: Iterable[str] | None = None) -> tuple[PixelBuffers, dict[str, int]]:
     """Like read_buffers, but tolerate NaN/Inf: NaN -> 0, +/-Inf -> the channel's finite max/min.
 
     Returns (buffers, counts): counts maps each channel that held non-finite values
     (``'samples'`` for the per-sample sidecar) to how many were replaced; empty when clean.
     """
     counts: dict[str, int] = {}
-    return _read_buffers(path, load_samples, counts), counts
+    return _read_buffers(path, load_samples, counts, stats), counts
 
 
-def _read_buffers(path: str | os.PathLike, load_samples: bool, nonfinite: dict[str, int] | None) -> PixelBuffers:
-    planes, attrs = _read_exr(path)
-    _check_kind(attrs, KIND_BUFFERS, path)
-    missing = [n for n in ch.buffer_channels() if n not in planes]
-    if missing:  # name every missing channel at once, not the first group only
-        raise BufferError(f"{path}: missing channels {', '.join(missing)}")
+def _read_buffers(path: str | os.PathLike, load_samples: bool, nonfinite: dict[str, int] | None,
+                  stats: Iterable[str] | None = None) -> PixelBuffers:
+    loaded = None
+    keys = list(ALL_STAT_KEYS)
+    if stats is not None:
+        loaded = frozenset(stats) | {ch.stat_key(ch.COLOR, ch.MEAN)}
+        unknown = sorted(k for k in loaded if k not in ALL_STAT_KEYS)
+        if unknown:
+            raise ValueError(f"unknown buffer statistics {', '.join(unknown)}; known: {', '.join(ALL_STAT_KEYS)}")
+        keys = [k for k in ALL_STAT_KEYS if k in loaded]
+    groups = {k: ch.feature_channels(*k.split(".")) for k in keys}
+    # every channel must be in the file whatever is read (a malformed file is refused by every method);
+    # the per-pixel count channel is read whenever the file has one (adaptive renders)
+    arrays, attrs = _read_groups(path, {**groups, ch.SPP_CHANNEL: [ch.SPP_CHANNEL]}, KIND_BUFFERS, nonfinite,
+                                 require={k: ch.feature_channels(*k.split(".")) for k in ALL_STAT_KEYS})
     if "spp" not in attrs:
         raise BufferError(f"{path}: header has no 'spp' attribute")
     spp_map = None
-    if ch.SPP_CHANNEL in planes:  # adaptively sampled: per-pixel counts, header spp = their mean
-        spp_map = _gather(planes, [ch.SPP_CHANNEL], path)[..., 0]
+    if ch.SPP_CHANNEL in arrays:  # adaptively sampled: per-pixel counts, header spp = their mean
+        if nonfinite:  # NaN/Inf in the count channel are never sanitized
+            bad = nonfinite.pop(ch.SPP_CHANNEL, 0)
+            if bad:
+                raise BufferError(f"{path}: channel {ch.SPP_CHANNEL} holds {bad} NaN/Inf values")
+        spp_map = arrays.pop(ch.SPP_CHANNEL)[..., 0]
         try:
             header_spp = float(attrs["spp"])
         except (TypeError, ValueError):
@@ -277,15 +479,9 @@ def _read_buffers(path: str | os.PathLike, load_samples: bool, nonfinite: dict[s
             raise BufferError(f"{path}: header spp {header_spp:g} is not the mean {spp:g} of channel {ch.SPP_CHANNEL}")
     else:
         spp = validate_spp(attrs["spp"], str(path))
-    arrays = {}
-    for feat in ch.PRIMARY_FEATURES:
-        for stat in ch.STATS:
-            names = ch.feature_channels(feat, stat)
-            arrays[f"{feat}.{stat}"] = _gather(planes, names, path, nonfinite)
-            for n in names:  # free each plane once stacked: peak memory ~1x the file, not 2x (4K inputs)
-                planes.pop(n)
-    for feat in ch.PRIMARY_FEATURES:
-        if (arrays[f"{feat}.{ch.VAR}"] < 0).any():
+    for key in keys:
+        feat, stat = key.split(".")
+        if stat == ch.VAR and (arrays[key] < 0).any():
             raise BufferError(f"{path}: channel group {feat}.var has negative values")
     samples = None
     if load_samples:
@@ -294,11 +490,11 @@ def _read_buffers(path: str | os.PathLike, load_samples: bool, nonfinite: dict[s
                               "to record them)")
         if spp_map is not None and not (spp_map == spp_map.flat[0]).all():
             raise BufferError(f"{path}: per-sample records need the same sample count in every pixel")
-        samples = read_samples_file(samples_path(path), expect_hw=arrays[f"{ch.COLOR}.{ch.MEAN}"].shape[:2],
+        samples = read_samples_file(samples_path(path), expect_hw=arrays[ch.stat_key(ch.COLOR, ch.MEAN)].shape[:2],
                                     expect_spp=int(spp), nonfinite=nonfinite,
                                     expect_digest=attrs.get("samples_digest")).data
     try:
-        return buffers_from_arrays(arrays, spp, attrs, samples, spp_map)
+        return buffers_from_arrays(arrays, spp, attrs, samples, spp_map, loaded)
     except BufferError as exc:
         raise BufferError(f"{path}: {exc}") from None
 
@@ -360,47 +556,49 @@ def read_samples_file(path: str | os.PathLike, expect_hw: tuple[int, int] | None
 
 # ---------------------------------------------------------------- references
 
-def write_reference(path: str | os.PathLike, ref: Reference) -> None:
+def write_reference(path: str | os.PathLike, ref: Reference, compression: str = DEFAULT_COMPRESSION) -> None:
     planes = {}
     for stat, arr in ((ch.MEAN, ref.mean), (ch.VAR, ref.var)):
         for i, name in enumerate(ch.feature_channels(ch.COLOR, stat)):
             planes[name] = arr[..., i]
     attrs = dict(ref.attributes)
     attrs.update(lbf_kind=KIND_REFERENCE, spp=int(ref.spp), lbf_version=__version__)
-    _write_exr(path, planes, attrs)
+    _write_exr(path, planes, attrs, compression)
 
 
 def read_reference(path: str | os.PathLike) -> Reference:
     """Read and validate a reference file (colour mean and its variance)."""
-    planes, attrs = _read_exr(path)
-    _check_kind(attrs, KIND_REFERENCE, path)
-    mean = _gather(planes, ch.feature_channels(ch.COLOR, ch.MEAN), path)
-    var = _gather(planes, ch.feature_channels(ch.COLOR, ch.VAR), path)
+    groups = {stat: ch.feature_channels(ch.COLOR, stat) for stat in (ch.MEAN, ch.VAR)}
+    arrays, attrs = _read_groups(path, groups, KIND_REFERENCE)
     try:
         spp = int(attrs.get("spp", 0))
     except (TypeError, ValueError):
         raise BufferError(f"{path}: header spp {attrs.get('spp')!r} is not an integer") from None
-    return Reference(mean, var, spp, attrs)
+    return Reference(arrays[ch.MEAN], arrays[ch.VAR], spp, attrs)
 
 
 # ---------------------------------------------------------------- plain RGB
 
-def write_rgb(path: str | os.PathLike, image: np.ndarray, attributes: dict[str, Any] | None = None) -> None:
+def write_rgb(path: str | os.PathLike, image: np.ndarray, attributes: dict[str, Any] | None = None,
+              compression: str = DEFAULT_COMPRESSION) -> None:
     """Write an (H, W, 3) float32 image as an RGB EXR (temporary file + rename)."""
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3:
         raise BufferError(f"{path}: image has shape {image.shape}, expected HxWx3")
     attrs = dict(attributes or {})
     attrs.update(lbf_kind=KIND_RGB, lbf_version=__version__)
-    _write_exr(path, {c: image[..., i] for i, c in enumerate(ch.RGB)}, attrs)
+    _write_exr(path, {c: image[..., i] for i, c in enumerate(ch.RGB)}, attrs, compression)
 
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
     """Read an RGB EXR (channels R, G, B, or an lbf reference's colour mean) as (H, W, 3) float32."""
-    planes, attrs = _read_exr(path)
-    if all(c in planes for c in ch.RGB):
-        return _gather(planes, list(ch.RGB), path)
-    return _gather(planes, ch.feature_channels(ch.COLOR, ch.MEAN), path)
+    rgb, mean = list(ch.RGB), ch.feature_channels(ch.COLOR, ch.MEAN)
+    arrays, _ = _read_groups(path, {"rgb": rgb, "mean": mean}, require={})
+    if "rgb" in arrays:
+        return arrays["rgb"]
+    if "mean" in arrays:
+        return arrays["mean"]
+    raise BufferError(f"{path}: missing channels {', '.join(mean)}")
 
 
 def read_image_size(path: str | os.PathLike) -> tuple[int, int]:
@@ -421,5 +619,5 @@ def _data_window(path: Path):
 
 
 def read_header(path: str | os.PathLike) -> dict[str, Any]:
-    """Our header attributes of an EXR file (reads the whole file; cheap at our sizes)."""
-    return _read_exr(path)[1]
+    """Our header attributes of an EXR file (plus ``path``), from the header alone."""
+    return _read_attrs(_check_file(path))[0]

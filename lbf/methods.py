@@ -2,7 +2,10 @@
 
 A method is a class with a ``name``, a ``needs_samples`` flag (per-sample
 records must be loaded, RPF) and ``denoise(buffers: PixelBuffers) -> (H, W, 3) float32``.
-Classes are imported lazily, so ``lbf denoise --method nlm`` never imports torch.
+It may declare ``reads``: the ``"feature.stat"`` keys (channels.stat_key) its ``denoise``
+uses; ``lbf denoise`` then reads only those channels (buffers in part, PixelBuffers.loaded).
+Without it every statistic is read. Classes are imported lazily, so ``lbf denoise --method
+nlm`` never imports torch.
 """
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from lbf import channels as ch
 from lbf.buffers import PixelBuffers
 
 
@@ -49,6 +53,7 @@ class NoisyInput:
 
     name = "noisy"
     needs_samples = False
+    reads = (ch.stat_key(ch.COLOR, ch.MEAN),)
 
     def denoise(self, buffers: PixelBuffers) -> np.ndarray:
         return buffers.color.copy()
@@ -79,6 +84,16 @@ def method_class(name: str) -> type:
         raise KeyError(f"unknown method {name!r}; known: {', '.join(METHODS)}")
     module, cls = METHODS[name].split(":")
     return getattr(importlib.import_module(module), cls)
+
+
+def method_reads(method: object) -> tuple[str, ...] | None:
+    """The ``"feature.stat"`` keys a method (class or instance) declares it reads; None: all of them."""
+    reads = getattr(method, "reads", None)
+    return None if reads is None else tuple(reads)
+
+
+#: Methods whose ``denoise`` runs no numba kernel (the CLI then never imports numba).
+NO_KERNEL_METHODS: tuple[str, ...] = ("noisy", "oidn")
 
 
 def create_method(name: str, **options: Any) -> Denoiser:

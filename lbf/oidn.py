@@ -51,6 +51,8 @@ class OIDNDenoiser:
 
     name = "oidn"
     needs_samples = False
+    #: colour, albedo (texture 1) and normal means: all OIDN is given
+    reads = tuple(ch.stat_key(f, ch.MEAN) for f in (ch.COLOR, ch.TEXTURE1, ch.NORMAL))
 
     def __init__(self, **options: object) -> None:
         self.params = replace(OIDNParams(), **options)  # TypeError names an unknown option

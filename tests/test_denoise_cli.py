@@ -203,10 +203,11 @@ def test_nan_inf_refused_then_sanitized(tmp_path, capsys):
     inp = write_input(tmp_path / "in.exr", h=12, w=10)
     bad = tmp_path / "bad.exr"
     rewrite_planes(inp, bad, poison={"color.mean.G": [(1, 1, np.nan), (2, 3, np.inf)],
-                                     "world.mean.X": [(0, 0, -np.inf)]})
+                                     "color.mean.B": [(0, 0, -np.inf)], "world.mean.X": [(0, 0, -np.inf)]})
     out = tmp_path / "o.exr"
     assert run_cli(bad, "-o", out, "--method", "noisy") == 2
     err = capsys.readouterr().err
+    # noisy reads only the colour mean: the NaN/Inf of world.mean.X do not concern it
     assert "3 NaN/Inf values in 2 channel(s)" in err and "color.mean.G (2)" in err and "--sanitize" in err
     assert not out.exists()
     assert run_cli(bad, "-o", out, "--method", "noisy", "--sanitize") == 0
@@ -217,11 +218,12 @@ def test_nan_inf_refused_then_sanitized(tmp_path, capsys):
     g = clean[..., 1].copy()
     g[1, 1], g[2, 3] = 0.0, -1.0
     assert img[2, 3, 1] == g.max()  # +Inf -> the channel's largest finite value
+    assert img[0, 0, 2] == clean[..., 2].ravel()[1:].min()  # -Inf -> the smallest finite value
     mask = np.ones(img.shape[:2], bool)
-    mask[1, 1] = mask[2, 3] = False
+    mask[1, 1] = mask[2, 3] = mask[0, 0] = False
     np.testing.assert_array_equal(img[mask], clean[mask])
     bufs, counts = exr.read_buffers_sanitized(bad)
-    assert counts == {"color.mean.G": 2, "world.mean.X": 1}
+    assert counts == {"color.mean.G": 2, "color.mean.B": 1, "world.mean.X": 1}
     assert bufs[ch.WORLD].mean[0, 0, 0] == exr.read_buffers(inp)[ch.WORLD].mean[..., 0].ravel()[1:].min()
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from lbf import exr
 from lbf.errors import LbfError, UsageError
 from lbf.fsutil import check_outputs
-from lbf.methods import METHODS, method_class
+from lbf.methods import METHODS, NO_KERNEL_METHODS, method_class, method_reads
 
 PROG = "lbf denoise"
 #: Methods that are tiled and take --tile.
@@ -29,6 +29,10 @@ bounded. Other methods: cbf (the same filter with fixed parameters), the classic
 baselines nfor, rdfc, gem, nlm, sure, lwr, rpf, amld (needs the 'amld' extra,
 scikit-image) and rhf (rpf and rhf need the .samples.npz sidecar), oidn (Intel
 Open Image Denoise) and noisy (the input colour unchanged).
+
+Only the channels the method uses are read and checked for NaN/Inf (noisy: the
+colour mean; oidn: colour, albedo and normal means; lbf and cbf: all but the
+screen positions); every channel must be in the file.
 
 Negative colour values (which no renderer of radiance produces) are accepted
 with one warning on stderr; the methods treat them as they come (oidn clamps
@@ -58,7 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tile", type=int, default=512, metavar="N",
                    help="tile size in pixels for lbf/cbf, 0 = untiled (default: 512; a halo is added around each)")
     p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="onnxruntime threads for the network (default: all cores)")
+                   help="threads for the numba kernels and the onnxruntime network (default: all cores; "
+                        "oidn always uses all cores)")
     p.add_argument("--sanitize", action="store_true",
                    help="replace NaN by 0 and +/-Inf by the channel's largest/smallest finite value "
                         "(default: refuse inputs holding them)")
@@ -89,6 +94,13 @@ def _method_options(name: str, args: argparse.Namespace) -> dict:
     return opts
 
 
+def _limit_numba_threads(threads: int) -> None:
+    """At most ``threads`` numba threads (never more than numba's pool holds)."""
+    import numba
+
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
 def _nonfinite_summary(counts: dict[str, int]) -> str:
     total = sum(counts.values())
     shown = ", ".join(f"{k} ({v})" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])[:6])
@@ -106,9 +118,12 @@ def run(args: argparse.Namespace) -> str:
     _check_paths(inp, out, args.force, extra)
     options = _method_options(args.method, args)
     t0 = time.perf_counter()
+    if args.threads is not None and args.method not in NO_KERNEL_METHODS:
+        _limit_numba_threads(args.threads)
     method = cls(**options)  # load and validate the model before reading a large input
     tm = time.perf_counter()
-    buffers, counts = exr.read_buffers_sanitized(inp, load_samples=bool(cls.needs_samples))
+    buffers, counts = exr.read_buffers_sanitized(inp, load_samples=bool(cls.needs_samples),
+                                                 stats=method_reads(cls))
     if counts and not args.sanitize:
         raise UsageError(f"{inp}: {_nonfinite_summary(counts)}; pass --sanitize to replace them")
     notes = [f"sanitized {_nonfinite_summary(counts)}"] if counts else []
@@ -127,9 +142,11 @@ def run(args: argparse.Namespace) -> str:
     if args.method == "lbf":
         attrs["lbf_model"] = Path(method.model.path).name
         attrs["lbf_model_train_sha256"] = method.model.info.train_config_sha256
+    described = f"{inp} ({buffers.width}x{buffers.height}, {buffers.spp} spp)"
+    del buffers  # the input is not needed any more: free it before the output is encoded
     exr.write_rgb(out, image, attrs)
     t3 = time.perf_counter()
-    return "; ".join([f"{inp} ({buffers.width}x{buffers.height}, {buffers.spp} spp) -> {out} with {args.method}: "
+    return "; ".join([f"{described} -> {out} with {args.method}: "
                       f"setup {tm - t0:.2f} s, read {t1 - tm:.2f} s, denoise {t2 - t1:.2f} s, write {t3 - t2:.2f} s"] + notes)
 
 

@@ -51,6 +51,9 @@ class _FilterDenoiser:
     """Shared tiled pipeline; subclasses provide ``config`` and ``theta_for(inputs)``."""
 
     needs_samples = False
+    #: preprocessing uses every statistic of the colour and the five secondary-feature groups, not the
+    #: screen positions (lbf.features.prepare_inputs); error_estimate also needs only these
+    reads = tuple(ch.stat_key(f, s) for f in (ch.COLOR, *ch.SECONDARY_GROUPS) for s in ch.STATS)
     config: Any
     tile: int
     progress: bool

@@ -127,6 +127,9 @@ class ThetaModel:
         if threads:
             opts.intra_op_num_threads = int(threads)
         opts.log_severity_level = 3  # keep onnxruntime's warnings off the user's terminal
+        # no busy-waiting workers between runs: the numba filter runs right after each tile's network on
+        # the same cores, and spinning onnxruntime threads would take CPU from it
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self._session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own types for unreadable/invalid files
