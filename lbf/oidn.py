@@ -7,7 +7,9 @@ auxiliary buffers are noisy too (they are pixel means of a few samples), so
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +32,27 @@ def _pad(image: np.ndarray | None, widths) -> np.ndarray | None:
     if image is None:
         return None
     return np.ascontiguousarray(np.pad(image, widths, mode="symmetric"), dtype=np.float32)
+
+
+def import_pyoidn() -> Any:
+    """``import pyoidn`` without letting it import torch (unless torch is loaded already).
+
+    pyoidn tries ``import torch`` at import time only to accept torch tensors, which lbf never
+    passes; that import costs seconds and `lbf denoise` never loads torch. So while pyoidn is
+    first imported, ``torch`` is marked unavailable in ``sys.modules`` (pyoidn then works on NumPy
+    arrays only, in this process) and the mark is removed right after.
+    """
+    if "pyoidn" in sys.modules or "torch" in sys.modules:
+        import pyoidn
+
+        return pyoidn
+    sys.modules["torch"] = None  # type: ignore[assignment]  # `import torch` raises ImportError meanwhile
+    try:
+        import pyoidn
+    finally:
+        if sys.modules.get("torch", 0) is None:
+            del sys.modules["torch"]
+    return pyoidn
 
 
 @dataclass(frozen=True)
@@ -56,9 +79,7 @@ class OIDNDenoiser:
 
     def __init__(self, **options: object) -> None:
         self.params = replace(OIDNParams(), **options)  # TypeError names an unknown option
-        import pyoidn  # imported here: a missing wheel is a failure of this method only
-
-        self._pyoidn = pyoidn
+        self._pyoidn = import_pyoidn()  # imported here: a missing wheel is a failure of this method only
 
     def denoise(self, buffers: PixelBuffers) -> np.ndarray:
         color = np.ascontiguousarray(np.maximum(buffers.color, 0.0), dtype=np.float32)

@@ -237,13 +237,17 @@ sys.exit(rc)
 """
 
 
-def test_noisy_cli_imports_no_numba(tmp_path):
-    bufs, _ = synthetic_buffers(12, 10, 4, seed=0)
+@pytest.mark.parametrize("name", ["noisy", "oidn"])
+def test_noisy_and_oidn_cli_import_no_numba_nor_torch(tmp_path, name):
+    if name == "oidn":
+        pytest.importorskip("pyoidn")
+    bufs, _ = synthetic_buffers(24, 20, 4, seed=0)
     inp = tmp_path / "in.exr"
     exr.write_buffers(inp, bufs)
-    args = ["denoise", str(inp), "-o", str(tmp_path / "o.exr"), "--method", "noisy", "-q"]
+    args = ["denoise", str(inp), "-o", str(tmp_path / "o.exr"), "--method", name, "-q"]
     res = subprocess.run([sys.executable, "-c", _IMPORTS_SCRIPT, *args], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=str(REPO)), cwd=tmp_path, timeout=120)
     assert res.returncode == 0, res.stderr
-    assert "LOADED=\n" in res.stdout
-    np.testing.assert_array_equal(exr.read_rgb(tmp_path / "o.exr"), bufs.color)
+    assert "LOADED=\n" in res.stdout  # pyoidn's own `import torch` was kept out too
+    want = create_method(name).denoise(exr.read_buffers(inp))  # in this process (torch may be loaded here)
+    np.testing.assert_array_equal(exr.read_rgb(tmp_path / "o.exr"), want)

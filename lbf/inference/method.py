@@ -78,8 +78,9 @@ class _FilterDenoiser:
 
     def denoise(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W, 3) float32 denoised colour, tiled when the image exceeds ``tile``."""
+        # tiles are views: prepare_inputs copies each statistic into its own planar stacks anyway
         return run_tiled(buffers, self.denoise_untiled, self.tile, self.halo, align=TILE_ALIGN,
-                         progress=self.progress, desc=self.name)
+                         progress=self.progress, desc=self.name, views=True)
 
     def error_estimate(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W) float32 relative expected squared error of the output: the dual-buffer estimate.

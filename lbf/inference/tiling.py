@@ -9,12 +9,13 @@ anything aligned to a block grid anchored at (0, 0) sees the same grid.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Iterator
 
 import numpy as np
 
-from lbf.buffers import PixelBuffers
+from lbf import channels as ch
+from lbf.buffers import FeatureStats, PixelBuffers, mean_spp
 
 
 @dataclass(frozen=True)
@@ -65,12 +66,25 @@ def tile_grid(height: int, width: int, tile: int, halo: int, align: int = 1) -> 
     return out
 
 
+def crop_view(buffers: PixelBuffers, y0: int, y1: int, x0: int, x1: int) -> PixelBuffers:
+    """Like ``buffers.crop`` but every array is a view into ``buffers`` (no copy; not C-contiguous).
+
+    For tile functions that copy what they use anyway: a tile then costs no second copy of its input.
+    """
+    feats = {k: FeatureStats(*(None if getattr(v, s) is None else getattr(v, s)[y0:y1, x0:x1] for s in ch.STATS))
+             for k, v in buffers.features.items()}
+    spp_map = None if buffers.spp_map is None else buffers.spp_map[y0:y1, x0:x1]
+    return replace(buffers, features=feats, spp_map=spp_map, spp=buffers.spp if spp_map is None else mean_spp(spp_map),
+                   samples=None if buffers.samples is None else buffers.samples.crop(y0, y1, x0, x1))
+
+
 def run_tiled(buffers: PixelBuffers, fn: Callable[[PixelBuffers], np.ndarray], tile: int, halo: int,
-              align: int = 1, progress: bool = False, desc: str = "tiles") -> np.ndarray:
+              align: int = 1, progress: bool = False, desc: str = "tiles", views: bool = False) -> np.ndarray:
     """Apply ``fn`` tile by tile and stitch the cores: (H, W, 3) float32.
 
     One tile (tile <= 0, or an image no larger than one tile) calls ``fn(buffers)``
-    directly. ``progress`` shows a tqdm bar over tiles on stderr.
+    directly. ``progress`` shows a tqdm bar over tiles on stderr. ``views``: hand ``fn``
+    crops that are views (crop_view) instead of contiguous copies.
     """
     h, w = buffers.height, buffers.width
     grid = tile_grid(h, w, tile, halo, align)
@@ -78,7 +92,7 @@ def run_tiled(buffers: PixelBuffers, fn: Callable[[PixelBuffers], np.ndarray], t
         return _check_output(fn(buffers), (h, w))
     out = np.empty((h, w, 3), np.float32)
     for t in _progress(grid, progress, desc):
-        crop = buffers.crop(t.py0, t.py1, t.px0, t.px1)
+        crop = crop_view(buffers, t.py0, t.py1, t.px0, t.px1) if views else buffers.crop(t.py0, t.py1, t.px0, t.px1)
         res = _check_output(fn(crop), (t.py1 - t.py0, t.px1 - t.px0))
         out[t.y0:t.y1, t.x0:t.x1] = res[t.core_in_padded]
         del crop, res
