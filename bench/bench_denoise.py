@@ -85,13 +85,14 @@ _WRAPPER = ("import sys; from lbf.cli import main; rc = main(sys.argv[1:]); "
 _HWM = re.compile(r"VmHWM:\s+(\d+) kB")
 
 
-def run_denoise(inp: Path, out: Path, method: str, extra: list[str], log: Path) -> dict:
-    """One `lbf denoise` process: wall time, the CLI's setup/read/denoise/write split, peak RSS."""
+def run_denoise(inp: Path, out: Path, method: str, extra: list[str], log: Path, repo: Path = REPO) -> dict:
+    """One `lbf denoise` process of checkout ``repo``: wall time, the CLI's setup/read/denoise/write split, peak RSS."""
     args = ["denoise", str(inp), "-o", str(out), "--method", method, "--force", *extra]
-    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env = dict(os.environ, PYTHONPATH=str(repo))
+    python = sys.executable if repo == REPO else str(repo / ".venv" / "bin" / "python")
     with open(log, "w") as err:
         t0 = time.perf_counter()
-        rc = subprocess.run([sys.executable, "-c", _WRAPPER, *args], stdout=subprocess.DEVNULL, stderr=err,
+        rc = subprocess.run([python, "-c", _WRAPPER, *args], stdout=subprocess.DEVNULL, stderr=err,
                             env=env).returncode
         wall = time.perf_counter() - t0
     text = log.read_text()
@@ -115,28 +116,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tile", type=int, default=512, help="--tile for lbf/cbf (default 512)")
     p.add_argument("--workdir", default=None, help="where inputs/outputs go (default: a temporary folder)")
     p.add_argument("--record", default=None, help="append the result as one JSON line to this file")
+    p.add_argument("--input", default=None, help="an existing noisy buffer file to use (default: write one)")
+    p.add_argument("--repo", default=None,
+                   help="run the `lbf denoise` of this checkout (its .venv/bin/python; default: this tree)")
     args = p.parse_args(argv)
+    repo = Path(args.repo).resolve() if args.repo else REPO
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench_denoise_"))
     work.mkdir(parents=True, exist_ok=True)
-    inp = work / f"input_{args.height}x{args.width}_spp{args.spp}.exr"
+    inp = Path(args.input) if args.input else work / f"input_{args.height}x{args.width}_spp{args.spp}.exr"
     t0 = time.perf_counter()
-    make_input(inp, args.height, args.width, args.spp, args.seed)
-    print(f"input {inp} ({inp.stat().st_size / 2**20:.0f} MiB) written in {time.perf_counter() - t0:.1f} s", flush=True)
+    if not args.input:
+        make_input(inp, args.height, args.width, args.spp, args.seed)
+    print(f"input {inp} ({inp.stat().st_size / 2**20:.0f} MiB) ready in {time.perf_counter() - t0:.1f} s; "
+          f"code under test: {repo}", flush=True)
     model = Path(args.model) if args.model else default_model(work / "bench_model.onnx", args.seed)
     results = []
     for method in args.methods:
         extra = ["--tile", str(args.tile)] if method in ("lbf", "cbf") else []
         if method == "lbf":
             extra += ["--model", str(model)]
-        r = run_denoise(inp, work / f"out_{method}.exr", method, extra, work / f"{method}.log")
+        r = run_denoise(inp, work / f"out_{method}.exr", method, extra, work / f"{method}.log", repo)
         results.append(r)
         print(f"{method:>5}: wall {r['wall_s']:8.2f} s  (setup {r.get('setup_s', float('nan')):.2f}, "
               f"read {r.get('read_s', float('nan')):.2f}, "
               f"denoise {r.get('denoise_s', float('nan')):.2f}, write {r.get('write_s', float('nan')):.2f})  "
               f"peak RSS {r['peak_rss_mb']:.1f} MiB", flush=True)
     by = {r["method"]: r for r in results}
-    summary = {"height": args.height, "width": args.width, "spp": args.spp, "tile": args.tile,
+    summary = {"height": args.height, "width": args.width, "spp": args.spp, "tile": args.tile, "repo": str(repo),
                "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0], "results": results}
     if "lbf" in by and "oidn" in by:
         summary["ratio_wall_lbf_over_oidn"] = by["lbf"]["wall_s"] / by["oidn"]["wall_s"]
