@@ -257,24 +257,37 @@ def _plain_layout(path: Path) -> _PlainLayout | None:
     return _PlainLayout(height, width, y0, channels, offset, int(table[0]))
 
 
-def _read_plain(path: Path, layout: _PlainLayout, groups: dict[str, list[str]]) -> dict[str, np.ndarray]:
-    """Read channel groups straight into (H, W, C) float32 arrays, a block of scanlines at a time."""
-    h, w = layout.height, layout.width
+def reads_in_part(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a file lbf reads channel by channel and row by row (uncompressed scanline)."""
+    try:
+        return _plain_layout(_check_file(path)) is not None
+    except BufferError:
+        return False
+
+
+def _read_plain(path: Path, layout: _PlainLayout, groups: dict[str, list[str]],
+                rows: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
+    """Read channel groups straight into (H, W, C) float32 arrays, a block of scanlines at a time.
+
+    ``rows``: only image rows [r0, r1) (0 = the first row of the data window).
+    """
+    r0, r1 = (0, layout.height) if rows is None else rows
+    h, w = r1 - r0, layout.width
     out = {key: np.empty((h, w, len(names)), np.float32) for key, names in groups.items()}
     stride = 8 + layout.row_bytes
-    rows = max(1, min(h, _BLOCK_BYTES // stride))
-    buf = np.empty((rows, stride), np.uint8)
-    expect = np.arange(rows, dtype=np.int32)
+    block_rows = max(1, min(h, _BLOCK_BYTES // stride))
+    buf = np.empty((block_rows, stride), np.uint8)
+    expect = np.arange(block_rows, dtype=np.int32)
     with open(path, "rb") as f:
-        f.seek(layout.first_chunk)
-        for y in range(0, h, rows):
-            n = min(rows, h - y)
+        f.seek(layout.first_chunk + r0 * stride)
+        for y in range(0, h, block_rows):
+            n = min(block_rows, h - y)
             block = buf[:n]
             if f.readinto(memoryview(block).cast("B")) != n * stride:
-                raise _truncated(path, f"scanline {layout.y0 + y} cut short")
+                raise _truncated(path, f"scanline {layout.y0 + r0 + y} cut short")
             lead = block[:, :8].copy().view("<i4")
-            if (lead[:, 0] != layout.y0 + y + expect[:n]).any() or (lead[:, 1] != layout.row_bytes).any():
-                raise _truncated(path, f"corrupt scanline chunk near line {layout.y0 + y}")
+            if (lead[:, 0] != layout.y0 + r0 + y + expect[:n]).any() or (lead[:, 1] != layout.row_bytes).any():
+                raise _truncated(path, f"corrupt scanline chunk near line {layout.y0 + r0 + y}")
             for key, names in groups.items():
                 dst = out[key]
                 for j, name in enumerate(names):
@@ -310,13 +323,14 @@ def _read_library(path: Path, groups: dict[str, list[str]]) -> dict[str, np.ndar
 
 def _read_groups(path: str | os.PathLike, groups: dict[str, list[str]], kind: str | None = None,
                  nonfinite: dict[str, int] | None = None, require: dict[str, list[str]] | None = None,
-                 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+                 rows: tuple[int, int] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read groups of channels of an EXR as ``{key: (H, W, len(names)) float32}`` and its attributes.
 
     Only the channels named are read (an uncompressed file: only their bytes). Groups whose channels
     are all present are returned; ``require`` (default: ``groups``) must be present or BufferError names
     every missing channel. ``kind``: the expected ``lbf_kind``. NaN/Inf raise BufferError unless a
     ``nonfinite`` dict is given: then they are replaced (see _replace_nonfinite) and counted per channel.
+    ``rows``: only image rows [r0, r1) (cheap for uncompressed files; others are read whole and cut).
     """
     path = _check_file(path)
     attrs, present = _read_attrs(path)
@@ -333,9 +347,13 @@ def _read_groups(path: str | os.PathLike, groups: dict[str, list[str]], kind: st
             for n in names:
                 if layout.channels[n][0].kind == "u":
                     raise BufferError(f"{path}: channel {n} has dtype uint32, expected float32 or float16")
-        arrays = _read_plain(path, layout, groups)
+        if rows is not None and not 0 <= rows[0] < rows[1] <= layout.height:
+            raise ValueError(f"{path}: rows {rows} outside the image's {layout.height}")
+        arrays = _read_plain(path, layout, groups, rows)
     else:
         arrays = _read_library(path, groups)
+        if rows is not None:
+            arrays = {k: np.ascontiguousarray(a[rows[0]:rows[1]]) for k, a in arrays.items()}
     for key, names in groups.items():
         _check_finite(arrays[key], names, path, nonfinite)
     return arrays, attrs
@@ -425,29 +443,33 @@ def write_buffers(path: str | os.PathLike, buffers: PixelBuffers, write_samples:
 
 
 def read_buffers(path: str | os.PathLike, load_samples: bool = False,
-                 stats: Iterable[str] | None = None) -> PixelBuffers:
+                 stats: Iterable[str] | None = None, rows: tuple[int, int] | None = None) -> PixelBuffers:
     """Read and validate a noisy buffer file; with ``load_samples`` also its sidecar (required then).
 
     ``stats``: read only these ``"feature.stat"`` keys (channels.stat_key; ``color.mean`` is always
     read) and return buffers in part (PixelBuffers.loaded). Every channel must still be in the file;
     only the channels read are checked for NaN/Inf and negative variances. None: everything.
+    ``rows``: only image rows [r0, r1) (a band of the image, as ``crop`` would cut it; adaptive buffers
+    get the band's mean count as ``spp``); cheap for uncompressed files. No per-sample records then.
     """
-    return _read_buffers(path, load_samples, None, stats)
+    return _read_buffers(path, load_samples, None, stats, rows)
 
 
-def read_buffers_sanitized(path: str | os.PathLike, load_samples: bool = False,
-                           stats: Iterable[str] | None = None) -> tuple[PixelBuffers, dict[str, int]]:
+def read_buffers_sanitized(path: str | os.PathLike, load_samples: bool = False, stats: Iterable[str] | None = None,
+                           rows: tuple[int, int] | None = None) -> tuple[PixelBuffers, dict[str, int]]:
     """Like read_buffers, but tolerate NaN/Inf: NaN -> 0, +/-Inf -> the channel's finite max/min.
 
     Returns (buffers, counts): counts maps each channel that held non-finite values
     (``'samples'`` for the per-sample sidecar) to how many were replaced; empty when clean.
     """
     counts: dict[str, int] = {}
-    return _read_buffers(path, load_samples, counts, stats), counts
+    return _read_buffers(path, load_samples, counts, stats, rows), counts
 
 
 def _read_buffers(path: str | os.PathLike, load_samples: bool, nonfinite: dict[str, int] | None,
-                  stats: Iterable[str] | None = None) -> PixelBuffers:
+                  stats: Iterable[str] | None = None, rows: tuple[int, int] | None = None) -> PixelBuffers:
+    if rows is not None and load_samples:
+        raise ValueError("per-sample records are read for the whole image only (rows=None)")
     loaded = None
     keys = list(ALL_STAT_KEYS)
     if stats is not None:
@@ -460,7 +482,7 @@ def _read_buffers(path: str | os.PathLike, load_samples: bool, nonfinite: dict[s
     # every channel must be in the file whatever is read (a malformed file is refused by every method);
     # the per-pixel count channel is read whenever the file has one (adaptive renders)
     arrays, attrs = _read_groups(path, {**groups, ch.SPP_CHANNEL: [ch.SPP_CHANNEL]}, KIND_BUFFERS, nonfinite,
-                                 require={k: ch.feature_channels(*k.split(".")) for k in ALL_STAT_KEYS})
+                                 require={k: ch.feature_channels(*k.split(".")) for k in ALL_STAT_KEYS}, rows=rows)
     if "spp" not in attrs:
         raise BufferError(f"{path}: header has no 'spp' attribute")
     spp_map = None
@@ -475,7 +497,8 @@ def _read_buffers(path: str | os.PathLike, load_samples: bool, nonfinite: dict[s
         except (TypeError, ValueError):
             raise BufferError(f"{path}: header spp {attrs['spp']!r} is not a number") from None
         spp = mean_spp(spp_map)
-        if not np.isclose(header_spp, float(spp), rtol=1e-5, atol=0):  # EXR float attributes are 32-bit
+        whole = rows is None or (rows[0] == 0 and rows[1] >= read_image_size(path)[0])
+        if whole and not np.isclose(header_spp, float(spp), rtol=1e-5, atol=0):  # EXR float attributes are 32-bit
             raise BufferError(f"{path}: header spp {header_spp:g} is not the mean {spp:g} of channel {ch.SPP_CHANNEL}")
     else:
         spp = validate_spp(attrs["spp"], str(path))

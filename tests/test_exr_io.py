@@ -32,7 +32,7 @@ def _write_with_library(path: Path, header: dict, planes: dict, compression: str
     """A file as libOpenEXR writes it with ``compression`` (lbf before this change wrote ZIP)."""
     import OpenEXR
 
-    OpenEXR.File(dict(header, compression=getattr(OpenEXR, compression)), planes).write(str(path))
+    OpenEXR.File(dict(header, compression=getattr(OpenEXR, compression)), dict(planes)).write(str(path))
 
 
 def _assert_same(a, b, keys=ALL_STAT_KEYS) -> None:
@@ -251,3 +251,75 @@ def test_noisy_and_oidn_cli_import_no_numba_nor_torch(tmp_path, name):
     assert "LOADED=\n" in res.stdout  # pyoidn's own `import torch` was kept out too
     want = create_method(name).denoise(exr.read_buffers(inp))  # in this process (torch may be loaded here)
     np.testing.assert_array_equal(exr.read_rgb(tmp_path / "o.exr"), want)
+
+
+def test_rows_read_equals_crop_of_full_read(tmp_path, bufs):
+    p = tmp_path / "b.exr"
+    exr.write_buffers(p, bufs)
+    full = exr.read_buffers(p)
+    for r0, r1 in ((0, 13), (0, 1), (4, 11), (12, 13)):
+        band = exr.read_buffers(p, stats=method_reads(method_class("lbf")), rows=(r0, r1))
+        _assert_same(band, full.crop(r0, r1, 0, full.width), sorted(band.loaded))
+    zipped = tmp_path / "z.exr"
+    exr.write_buffers(zipped, bufs, compression="zip")
+    assert exr.reads_in_part(p) and not exr.reads_in_part(zipped)
+    _assert_same(exr.read_buffers(zipped, rows=(3, 8)), full.crop(3, 8, 0, full.width))
+    with pytest.raises(ValueError, match="rows"):
+        exr.read_buffers(p, rows=(5, 14))
+
+
+def _adaptive(bufs, rng):
+    counts = (2 * rng.integers(1, 5, size=(bufs.height, bufs.width))).astype(np.float32)
+    return dataclasses.replace(bufs, spp_map=counts, spp=float(counts.mean()) if counts.mean() % 1 else int(counts.mean()))
+
+
+@pytest.mark.parametrize("case", ["uniform", "adaptive", "nan"])
+def test_cli_banded_read_gives_the_same_image(tmp_path, monkeypatch, capsys, rng, case):
+    """A large uncompressed file is denoised one band of rows at a time: same pixels and header as whole."""
+    pytest.importorskip("lbf.features")
+    from lbf.cli import main as lbf_main
+    from lbf.inference import cli
+
+    bufs, _ = synthetic_buffers(150, 40, 4, seed=2)
+    if case == "adaptive":
+        bufs = _adaptive(bufs, rng)
+    p = tmp_path / "in.exr"
+    exr.write_buffers(p, bufs)
+    extra = []
+    if case == "nan":  # NaN/Inf need whole channels: the command falls back to the whole read
+        header, planes = _planes(p)
+        planes["color.var.R"][100, 3] = np.nan
+        _write_with_library(p, header, planes, "NO_COMPRESSION")
+        extra = ["--sanitize"]
+    outs = {}
+    for banded in (False, True):
+        monkeypatch.setattr(cli, "BANDED_MIN_PIXELS", 0 if banded else 1 << 40)
+        out = tmp_path / f"o_{banded}.exr"
+        assert lbf_main(["denoise", str(p), "-o", str(out), "--method", "cbf", "--tile", "64", *extra]) == 0
+        err = capsys.readouterr().err
+        assert ("read in bands" in err) == (banded and case != "nan"), err
+        outs[banded] = out
+    np.testing.assert_array_equal(exr.read_rgb(outs[True]), exr.read_rgb(outs[False]))
+    assert exr.read_header(outs[True])["spp"] == exr.read_header(outs[False])["spp"]
+
+
+def test_cli_banded_read_keeps_bad_input_errors(tmp_path, monkeypatch, capsys):
+    from lbf.cli import main as lbf_main
+    from lbf.inference import cli
+
+    monkeypatch.setattr(cli, "BANDED_MIN_PIXELS", 0)
+    bufs, _ = synthetic_buffers(150, 40, 4, seed=2)
+    p = tmp_path / "in.exr"
+    exr.write_buffers(p, bufs)
+    header, planes = _planes(p)
+    planes["world.mean.Y"][140, 3] = np.inf
+    _write_with_library(p, header, planes, "NO_COMPRESSION")
+    assert lbf_main(["denoise", str(p), "-o", str(tmp_path / "o.exr"), "--method", "cbf", "--tile", "64"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "1 NaN/Inf values in 1 channel(s): world.mean.Y (1)" in err and len(err.splitlines()) == 1
+    planes["world.mean.Y"][140, 3] = 0.5
+    planes["normal.var.Z"][145, 0] = -1.0
+    _write_with_library(p, header, planes, "NO_COMPRESSION")
+    assert lbf_main(["denoise", str(p), "-o", str(tmp_path / "o.exr"), "--method", "cbf", "--tile", "64"]) == 2
+    assert "normal.var has negative values" in capsys.readouterr().err
+    assert not (tmp_path / "o.exr").exists()

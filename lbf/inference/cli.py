@@ -4,11 +4,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from lbf import channels as ch
 from lbf import exr
+from lbf.buffers import BufferError, mean_spp
 from lbf.errors import LbfError, UsageError
 from lbf.fsutil import check_outputs
 from lbf.methods import METHODS, NO_KERNEL_METHODS, method_class, method_reads
@@ -122,32 +126,98 @@ def run(args: argparse.Namespace) -> str:
         _limit_numba_threads(args.threads)
     method = cls(**options)  # load and validate the model before reading a large input
     tm = time.perf_counter()
-    buffers, counts = exr.read_buffers_sanitized(inp, load_samples=bool(cls.needs_samples),
-                                                 stats=method_reads(cls))
+    reads = method_reads(cls)
+    bands = _band_rows(cls, args, inp, method)
+    if bands:  # a large uncompressed file: checked band by band, then denoised reading one band at a time
+        info, counts = _scan_bands(inp, reads, bands)
+        buffers = None
+        if counts:  # NaN/Inf: the replacement values need whole channels, so read it whole after all
+            bands = 0
+    if not bands:
+        buffers, counts = exr.read_buffers_sanitized(inp, load_samples=bool(cls.needs_samples), stats=reads)
+        info = _InputInfo.of(buffers)
     if counts and not args.sanitize:
         raise UsageError(f"{inp}: {_nonfinite_summary(counts)}; pass --sanitize to replace them")
     notes = [f"sanitized {_nonfinite_summary(counts)}"] if counts else []
-    negative = int(np.count_nonzero(buffers.color < 0))
-    if negative:
-        print(f"{PROG}: warning: {inp}: {negative} colour values are negative (min {float(buffers.color.min()):.3g}); "
+    if info.negative:
+        print(f"{PROG}: warning: {inp}: {info.negative} colour values are negative (min {info.color_min:.3g}); "
               "radiance should be >= 0, results may be off", file=sys.stderr)
     t1 = time.perf_counter()
-    image = method.denoise(buffers)
+    if bands:
+        image = method.denoise_rows(info.height, info.width, lambda y0, y1: exr.read_buffers(inp, stats=reads,
+                                                                                             rows=(y0, y1)))
+    else:
+        image = method.denoise(buffers)
+        del buffers  # the input is not needed any more: free it before the output is checked and encoded
     t2 = time.perf_counter()
     bad = int(image.size - np.count_nonzero(np.isfinite(image)))
     if bad:
         raise DenoiseOutputError(f"{inp}: method {args.method} produced {bad} NaN/Inf output values "
-                                 f"(input colour up to {float(np.abs(buffers.color).max()):.3g}); nothing written")
-    attrs = {"lbf_method": args.method, "source": inp.name, "spp": buffers.spp}
+                                 f"(input colour up to {info.color_absmax:.3g}); nothing written")
+    attrs = {"lbf_method": args.method, "source": inp.name, "spp": info.spp}
     if args.method == "lbf":
         attrs["lbf_model"] = Path(method.model.path).name
         attrs["lbf_model_train_sha256"] = method.model.info.train_config_sha256
-    described = f"{inp} ({buffers.width}x{buffers.height}, {buffers.spp} spp)"
-    del buffers  # the input is not needed any more: free it before the output is encoded
     exr.write_rgb(out, image, attrs)
     t3 = time.perf_counter()
-    return "; ".join([f"{described} -> {out} with {args.method}: "
-                      f"setup {tm - t0:.2f} s, read {t1 - tm:.2f} s, denoise {t2 - t1:.2f} s, write {t3 - t2:.2f} s"] + notes)
+    return "; ".join([f"{inp} ({info.width}x{info.height}, {info.spp} spp) -> {out} with {args.method}: "
+                      f"setup {tm - t0:.2f} s, read {t1 - tm:.2f} s, denoise {t2 - t1:.2f} s, write {t3 - t2:.2f} s"]
+                     + (["read in bands"] if bands else []) + notes)
+
+
+@dataclass(frozen=True)
+class _InputInfo:
+    """What the command reports about its input: size, spp, and the colour's range."""
+
+    height: int
+    width: int
+    spp: int | float
+    negative: int
+    color_min: float
+    color_absmax: float
+
+    @staticmethod
+    def of(buffers: Any) -> "_InputInfo":
+        c = buffers.color
+        return _InputInfo(buffers.height, buffers.width, buffers.spp, int(np.count_nonzero(c < 0)),
+                          float(c.min()), float(np.abs(c).max()))
+
+
+#: Images of at least this many pixels are denoised reading one band of rows at a time (tiled methods,
+#: uncompressed files): the input then never sits in memory whole (4K: 2 GB of statistics).
+BANDED_MIN_PIXELS = 1 << 22
+
+
+def _band_rows(cls: type, args: argparse.Namespace, inp: Path, method: Any) -> int:
+    """Rows per band for the banded read (0: read the file whole)."""
+    if args.method not in TILED_METHODS or args.tile <= 0 or cls.needs_samples or not exr.reads_in_part(inp):
+        return 0
+    h, w = exr.read_image_size(inp)
+    return 256 if h * w >= BANDED_MIN_PIXELS and h > method.tile else 0
+
+
+def _scan_bands(inp: Path, reads: tuple[str, ...] | None, band: int) -> tuple[_InputInfo, dict[str, int]]:
+    """Read and check the whole file a band at a time, keeping only counts: (info, NaN/Inf per channel)."""
+    h, w = exr.read_image_size(inp)
+    counts: dict[str, int] = {}
+    negative, cmin, cabs, spp_sum, spp = 0, np.inf, 0.0, 0.0, None
+    for y0 in range(0, h, band):
+        b, c = exr.read_buffers_sanitized(inp, stats=reads, rows=(y0, min(h, y0 + band)))
+        for k, v in c.items():
+            counts[k] = counts.get(k, 0) + v
+        col = b.color
+        negative += int(np.count_nonzero(col < 0))
+        cmin, cabs = min(cmin, float(col.min())), max(cabs, float(np.abs(col).max()))
+        if b.spp_map is not None:
+            spp_sum += float(np.asarray(b.spp_map, np.float64).sum())
+        else:
+            spp = b.spp
+    if spp is None:  # adaptive: the mean count of the whole image, as the header must say
+        spp = mean_spp(np.array([spp_sum / (h * w)]))
+        header = exr.read_header(inp)["spp"]
+        if not np.isclose(float(header), float(spp), rtol=1e-5, atol=0):
+            raise BufferError(f"{inp}: header spp {float(header):g} is not the mean {spp:g} of channel {ch.SPP_CHANNEL}")
+    return _InputInfo(h, w, spp, negative, cmin, cabs), counts
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,14 +13,14 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers
 from lbf.inference.onnx_model import COLUMN_ALIGN, ModelError, ThetaModel
-from lbf.inference.tiling import run_tiled
+from lbf.inference.tiling import run_tiled, run_tiled_bands
 
 #: Where the trained default model is installed (package data).
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default.onnx"
@@ -81,6 +81,15 @@ class _FilterDenoiser:
         # tiles are views: prepare_inputs copies each statistic into its own planar stacks anyway
         return run_tiled(buffers, self.denoise_untiled, self.tile, self.halo, align=TILE_ALIGN,
                          progress=self.progress, desc=self.name, views=True)
+
+    def denoise_rows(self, height: int, width: int, rows: Callable[[int, int], PixelBuffers]) -> np.ndarray:
+        """Like denoise, for an image read a band of rows at a time: ``rows(y0, y1)`` -> PixelBuffers.
+
+        Only the band the current row of tiles needs is in memory (lbf denoise on large files);
+        the result equals ``denoise`` of the whole image.
+        """
+        return run_tiled_bands(height, width, rows, self.denoise_untiled, self.tile, self.halo, align=TILE_ALIGN,
+                               progress=self.progress, desc=self.name)
 
     def error_estimate(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W) float32 relative expected squared error of the output: the dual-buffer estimate.

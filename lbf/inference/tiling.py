@@ -90,9 +90,42 @@ def run_tiled(buffers: PixelBuffers, fn: Callable[[PixelBuffers], np.ndarray], t
     grid = tile_grid(h, w, tile, halo, align)
     if len(grid) == 1:
         return _check_output(fn(buffers), (h, w))
+    cut = crop_view if views else (lambda b, y0, y1, x0, x1: b.crop(y0, y1, x0, x1))
+    return _stitch(grid, h, w, lambda t: cut(buffers, t.py0, t.py1, t.px0, t.px1), fn, progress, desc)
+
+
+def run_tiled_bands(height: int, width: int, rows: Callable[[int, int], PixelBuffers],
+                    fn: Callable[[PixelBuffers], np.ndarray], tile: int, halo: int, align: int = 1,
+                    progress: bool = False, desc: str = "tiles") -> np.ndarray:
+    """Like run_tiled, for an image that is never in memory whole: ``rows(y0, y1)`` gives rows [y0, y1).
+
+    Tiles are visited row by row; the band of rows the current row of tiles needs (its halo
+    included) is fetched once and dropped before the next, and ``fn`` gets views into it. Each tile
+    sees the same numbers as a crop of the whole image, so the result equals run_tiled's.
+    """
+    grid = tile_grid(height, width, tile, halo, align)
+    band: dict[tuple[int, int], PixelBuffers] = {}
+
+    def tile_input(t: Tile) -> PixelBuffers:
+        key = (t.py0, t.py1)
+        if key not in band:
+            band.clear()  # the previous band is released before the next is read
+            band[key] = rows(t.py0, t.py1)
+        b = band[key]
+        if b.height != t.py1 - t.py0 or b.width != width:
+            raise ValueError(f"rows({t.py0}, {t.py1}) gave {b.height}x{b.width}, expected {t.py1 - t.py0}x{width}")
+        return crop_view(b, 0, t.py1 - t.py0, t.px0, t.px1)
+
+    out = _stitch(grid, height, width, tile_input, fn, progress, desc)
+    band.clear()
+    return out
+
+
+def _stitch(grid: list[Tile], h: int, w: int, tile_input: Callable[[Tile], PixelBuffers],
+            fn: Callable[[PixelBuffers], np.ndarray], progress: bool, desc: str) -> np.ndarray:
     out = np.empty((h, w, 3), np.float32)
     for t in _progress(grid, progress, desc):
-        crop = crop_view(buffers, t.py0, t.py1, t.px0, t.px1) if views else buffers.crop(t.py0, t.py1, t.px0, t.px1)
+        crop = tile_input(t)
         res = _check_output(fn(crop), (t.py1 - t.py0, t.px1 - t.px0))
         out[t.y0:t.y1, t.x0:t.x1] = res[t.core_in_padded]
         del crop, res
