@@ -54,15 +54,21 @@ def run_once(lbf: str, inp: Path, out: Path, method: str, extra: list[str]) -> t
 
 
 def oidn_inprocess(path: Path, repeats: int) -> list[float]:
-    """Seconds of pyoidn.denoise on the file's colour, albedo and normal means (arrays read beforehand)."""
-    import pyoidn
+    """Seconds of pyoidn.denoise on the file's colour, albedo and normal means (arrays read beforehand).
+
+    The first entry is the first call (OIDN device and filter set-up included), then ``repeats`` warm calls.
+    """
+    from lbf.oidn import import_pyoidn
+
+    pyoidn = import_pyoidn()
 
     b = exr.read_buffers(path, stats=[ch.stat_key(f, ch.MEAN) for f in (ch.COLOR, ch.TEXTURE1, ch.NORMAL)])
     color = np.ascontiguousarray(np.maximum(b.color, 0), np.float32)
     albedo = np.ascontiguousarray(np.clip(b[ch.TEXTURE1].mean, 0, 1), np.float32)
     normal = np.ascontiguousarray(np.clip(b[ch.NORMAL].mean, -1, 1), np.float32)
+    t0 = time.perf_counter()
     pyoidn.denoise(color, albedo, normal, hdr=True, quality="high")  # device and filter set-up, once
-    times = []
+    times = [time.perf_counter() - t0]
     for _ in range(repeats):
         t0 = time.perf_counter()
         pyoidn.denoise(color, albedo, normal, hdr=True, quality="high")
@@ -128,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.oidn_inprocess:
         t = oidn_inprocess(next(iter(inputs.values())), args.repeats)
         summary["oidn_inprocess_s"] = [round(x, 3) for x in t]
-        print(f"in-process pyoidn.denoise: {', '.join(f'{x:.2f}' for x in t)} s (load {os.getloadavg()[0]:.1f})")
+        print(f"in-process pyoidn.denoise: first call {t[0]:.2f} s, then {', '.join(f'{x:.2f}' for x in t[1:])} s "
+              f"(load {os.getloadavg()[0]:.1f})")
     print(f"load average (1/5/15 min) at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())} "
           f"on {os.cpu_count()} cores")
     if args.record:
