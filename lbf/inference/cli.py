@@ -131,7 +131,7 @@ def run(args: argparse.Namespace) -> str:
     if bands:  # a large uncompressed file: checked band by band, then denoised reading one band at a time
         info, counts = _scan_bands(inp, reads, bands)
         buffers = None
-        if counts:  # NaN/Inf: the replacement values need whole channels, so read it whole after all
+        if counts and args.sanitize:  # the replacement values need whole channels: read it whole after all
             bands = 0
     if not bands:
         buffers, counts = exr.read_buffers_sanitized(inp, load_samples=bool(cls.needs_samples), stats=reads)
