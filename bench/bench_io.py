@@ -10,7 +10,9 @@ pixel. With ``--oidn-inprocess`` the bench also times an in-process ``pyoidn.den
 the same colour/albedo/normal (hdr, quality high), the floor `--method oidn` is measured
 against. Example:
 
-    nice .venv/bin/python bench/bench_io.py --baseline /work/main/.venv/bin/lbf --methods noisy oidn --repeats 3
+    nice .venv/bin/python bench/bench_io.py --baseline $MAIN/.venv/bin/lbf --methods noisy oidn --repeats 3
+
+($MAIN: a checkout of main with its own venv.)
 """
 from __future__ import annotations
 
