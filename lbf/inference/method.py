@@ -14,14 +14,14 @@ import os
 from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers
 from lbf.inference.onnx_model import COLUMN_ALIGN, ModelError, ThetaModel
-from lbf.inference.tiling import run_tiled
+from lbf.inference.tiling import run_tiled, run_tiled_bands
 
 #: Where the trained default model is installed (package data).
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default.onnx"
@@ -73,6 +73,9 @@ class _FilterDenoiser:
     """Shared tiled pipeline; subclasses provide ``config`` and ``theta_for(inputs)``."""
 
     needs_samples = False
+    #: preprocessing uses every statistic of the colour and the five secondary-feature groups, not the
+    #: screen positions (lbf.features.prepare_inputs); error_estimate also needs only these
+    reads = tuple(ch.stat_key(f, s) for f in (ch.COLOR, *ch.SECONDARY_GROUPS) for s in ch.STATS)
     config: Any
     tile: int
     progress: bool
@@ -97,8 +100,18 @@ class _FilterDenoiser:
 
     def denoise(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W, 3) float32 denoised colour, tiled when the image exceeds ``tile``."""
+        # tiles are views: prepare_inputs copies each statistic into its own planar stacks anyway
         return run_tiled(buffers, self.denoise_untiled, self.tile, self.halo, align=TILE_ALIGN,
-                         progress=self.progress, desc=self.name)
+                         progress=self.progress, desc=self.name, views=True)
+
+    def denoise_rows(self, height: int, width: int, rows: Callable[[int, int], PixelBuffers]) -> np.ndarray:
+        """Like denoise, for an image read a band of rows at a time: ``rows(y0, y1)`` -> PixelBuffers.
+
+        Only the band the current row of tiles needs is in memory (lbf denoise on large files);
+        the result equals ``denoise`` of the whole image.
+        """
+        return run_tiled_bands(height, width, rows, self.denoise_untiled, self.tile, self.halo, align=TILE_ALIGN,
+                               progress=self.progress, desc=self.name)
 
     #: The error estimate runs on buffers this many times coarser (lbf.sampling.downsample_buffers);
     #: None: lbf.sampling.auto_estimate_scale of the image size (1 up to 127 px, 2 from 128, 4 from 256).
