@@ -1,0 +1,83 @@
+"""The oracle-θ ceiling (lbf.train.oracle): per-pixel θ fitted to the reference through the filter."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from lbf.filter.config import FilterConfig  # noqa: E402
+from lbf.train import oracle  # noqa: E402
+
+
+@pytest.fixture
+def tiny_inputs(tiny_buffers):
+    """(FilterInputs, reference) of a 16x16 crop of the 32x32 synthetic scene at 8 spp."""
+    from lbf.features import prepare_inputs
+
+    buffers, ref = tiny_buffers
+    return prepare_inputs(buffers).crop(8, 24, 8, 24), np.ascontiguousarray(ref.mean[8:24, 8:24])
+
+
+def _fixed_theta_loss(inputs, reference, ys, xs, fcfg, theta):
+    """relMSE (eps 0.01) of the filter with one θ (K,) at pixels (ys, xs), exactly (θ not floored)."""
+    import torch
+
+    from lbf.filter.torch_filter import filter_pixels, image_tensors
+
+    img = image_tensors(inputs, torch.float32)
+    th = torch.from_numpy(np.broadcast_to(theta, (ys.shape[0], theta.shape[0])).copy())
+    with torch.no_grad():
+        pred = filter_pixels(img, torch.from_numpy(ys), torch.from_numpy(xs), th, fcfg).numpy()
+    return oracle._relmse(pred, reference[ys, xs], 0.01)
+
+
+@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+def test_oracle_loss_decreases_and_ends_below_the_fixed_theta(tiny_inputs, variant):
+    inputs, ref = tiny_inputs
+    fcfg = FilterConfig(radius=4, variant=variant)
+    ys, xs = oracle.score_pixels(4, 16, 16, 1)
+    start = oracle.fixed_theta(variant)
+    fit = oracle.fit_theta(inputs, ref, ys, xs, fcfg, start, oracle.FitSettings(iterations=20, lr=0.3,
+                                                                                 chunk_pixels=40))
+    fixed = _fixed_theta_loss(inputs, ref, ys, xs, fcfg, start)
+    assert fit.history[-1] < fit.history[0]                  # Adam's path goes down
+    assert fit.loss.mean() < 0.8 * fixed                      # and ends well below one θ for all pixels
+    assert np.all(fit.loss <= fit.loss_start + 1e-12)         # no pixel ends above where it started
+    # the reported output is the filter at the kept θ, and its loss is the reported loss
+    assert math.isclose(oracle._relmse(fit.output, ref[ys, xs], 0.01), float(fit.loss.mean()), rel_tol=1e-4)
+    assert fit.theta.shape == (ys.shape[0], fcfg.num_theta) and np.all(fit.theta > 0)
+
+
+def test_oracle_theta_stays_in_the_networks_range(tiny_inputs):
+    """θ = softplus(min(z, 10)) as lbf.model outputs it: never above softplus(10), never 0."""
+    inputs, ref = tiny_inputs
+    ys, xs = oracle.score_pixels(4, 16, 16, 4)
+    fit = oracle.fit_theta(inputs, ref, ys, xs, FilterConfig(radius=2), np.full(6, 9.9, np.float32),
+                           oracle.FitSettings(iterations=5, lr=2.0))
+    assert np.all(fit.theta > 0) and np.all(fit.theta <= math.log1p(math.exp(10.0)) + 1e-4)
+
+
+def test_score_pixels_is_the_strided_grid_inside_the_border():
+    ys, xs = oracle.score_pixels(2, 9, 8, 3)
+    assert ys.tolist() == [2, 2, 5, 5] and xs.tolist() == [2, 5, 2, 5]
+    with pytest.raises(oracle.UsageError, match="border"):
+        oracle.score_pixels(4, 8, 8, 1)
+
+
+def test_summary_table_gives_the_geometric_mean_of_ratios_to_oidn():
+    rows = [{"scene": s, "spp": 4, "method": m, "relmse_b": v}
+            for s, m, v in [("a", "oidn", 0.01), ("a", "lbf", 0.02), ("b", "oidn", 0.04), ("b", "lbf", 0.02)]]
+    text = oracle.summary_markdown(rows, "relmse_b", methods=("lbf", "oidn"))
+    # ratios 2 and 0.5: geometric mean 1
+    assert "| geo-mean ratio to oidn | 1.000 (2) | 1.000 (2) |" in text
+    assert "| a | 0.0200 | 0.0100 |" in text
+
+
+def test_config_refuses_bad_values():
+    with pytest.raises(oracle.UsageError, match="--stride"):
+        oracle.OracleConfig(stride=0).validate()
+    with pytest.raises(oracle.UsageError, match="--variants"):
+        oracle.OracleConfig(variants=("box",)).validate()
