@@ -22,7 +22,7 @@ def variance_spikes_off():
     import lbf.features as feats
 
     saved = feats.remove_variance_spikes_planar
-    feats.remove_variance_spikes_planar = lambda color_var: (color_var, None)
+    feats.remove_variance_spikes_planar = lambda raw_var, color_var: (color_var, None)
     try:
         yield
     finally:

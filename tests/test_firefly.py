@@ -64,11 +64,12 @@ def test_a_surviving_firefly_is_not_spread_over_its_neighbours(rng):
     assert abs(float(out[y, x, 0]) / BACKGROUND - 1.0) < 0.05
 
 
-def test_variance_spikes_are_replaced_by_their_3x3_median(rng):
-    var = (0.01 + 0.001 * rng.random((3, 40, 44))).astype(np.float32)
-    var[:, 20, 21] = [100.0, 0.01, 0.01]      # a spike in one channel replaces all three
-    out, mask = remove_variance_spikes_planar(var)
+def test_variance_spikes_are_replaced_by_the_median_of_the_raw_variance(rng):
+    raw = (0.01 + 0.001 * rng.random((3, 40, 44))).astype(np.float32)
+    raw[:, 20, 21] = [100.0, 0.01, 0.01]
+    given = raw * 2.0                         # stands for the variance after the colour-mean test
+    out, mask = remove_variance_spikes_planar(raw, given)
     assert mask.sum() == 1 and mask[20, 21]
-    np.testing.assert_allclose(out[:, 20, 21], np.median(var[:, 19:22, 20:23], axis=(1, 2)), rtol=1e-6)
+    np.testing.assert_allclose(out[:, 20, 21], np.median(raw[:, 19:22, 20:23], axis=(1, 2)), rtol=1e-6)
     keep = ~mask
-    np.testing.assert_array_equal(out[:, keep], var[:, keep])
+    np.testing.assert_array_equal(out[:, keep], given[:, keep])   # elsewhere the given variance is kept

@@ -26,13 +26,12 @@ from lbf.filter_inputs import FilterInputs
 __all__ = ["PREPROCESS_HALO", "prepare_inputs", "remove_output_spikes", "robust_variance"]
 
 #: Pixels of context preprocessing reads around a pixel: the variance-spike
-#: test (its 27-pixel window on the colour variance after the colour-spike
-#: test, itself reaching 27) dominates the colour-spike window (27), the feature
-#: chain (robust variance 10 + prefilter 10 + 7x7 statistics 3 = 23) and the
-#: MAD estimate (5).
+#: test (its 27-pixel window on the robust variance, itself a 10-pixel box)
+#: dominates the colour-spike window (27), the feature chain (robust variance
+#: 10 + prefilter 10 + 7x7 statistics 3 = 23) and the MAD estimate (5).
 PREPROCESS_HALO: int = max(
     COLOR_SPIKE_RADIUS,
-    2 * COLOR_SPIKE_RADIUS,  # variance spikes: a 27-px window test on the colour-spike-tested variance
+    COLOR_SPIKE_RADIUS + VARIANCE_BOX_RADIUS,  # variance spikes: window test on the robust variance
     VARIANCE_BOX_RADIUS + 1,  # colour variance, median-replaced at spikes
     VARIANCE_BOX_RADIUS + PREFILTER_REACH + SECONDARY_REACH,
     MAD_REACH,
@@ -62,7 +61,7 @@ def prepare_inputs(buffers: PixelBuffers) -> FilterInputs:
     var = robust_variance_planar(_stack_planar(buffers, ch.VAR), _stack_planar(buffers, ch.HALF0),
                                  _stack_planar(buffers, ch.HALF1))
     color, color_var, _ = remove_color_spikes_planar(mean[:3], var[:3])
-    color_var, _ = remove_variance_spikes_planar(color_var)
+    color_var, _ = remove_variance_spikes_planar(var[:3], color_var)
     raw = np.ascontiguousarray(mean[3:])
     feats, feat_var = nlm_prefilter_planar(raw, np.ascontiguousarray(var[3:]), _GSTART)
     # the sampling-rate feature is per pixel (1/n of each pixel's own count; constant when uniform)

@@ -140,24 +140,26 @@ def remove_color_spikes_planar(color: np.ndarray, color_var: np.ndarray, radius:
     return _replace_flagged(color, mask), _replace_flagged(color_var, mask), mask
 
 
-def remove_variance_spikes_planar(color_var: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,
+def remove_variance_spikes_planar(raw_var: np.ndarray, color_var: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,
                                   sigmas: float = COLOR_SPIKE_SIGMAS) -> tuple[np.ndarray, np.ndarray]:
     """Pre-filter spike removal on the colour *variance* (the LBF authors' rule), planar (3, H, W) float32.
 
-    Runs after remove_color_spikes_planar, on its variance. A firefly whose mean survives the
-    colour-mean test (beside a bright highlight or another firefly, which inflate the window's sigma)
-    keeps a variance orders of magnitude above its neighbours'; the bilateral colour term divides by
-    the neighbour's variance, so such a pixel looks close to every centre and is spread over the
-    window. A pixel whose variance is a spike by the colour test's rule (``sigmas`` x the population
-    std of the (2r+1)^2 window without the centre, in any channel) gets every channel of the variance
-    replaced by its 3x3 median; the colour mean is kept (the post-filter spike test removes the
-    then isolated firefly). Testing the variance after the colour-mean test matters: the spikes that
-    test removed no longer inflate the variance window's sigma. Returns (variance copy, mask (H, W) bool).
+    A firefly whose mean survives the colour-mean test (e.g. beside a bright highlight that inflates
+    the window's sigma) keeps a variance orders of magnitude above its neighbours'; the bilateral
+    colour term divides by the neighbour's variance, so such a pixel looks close to every centre and
+    is spread over the window. Pixels whose ``raw_var`` (the robust variance before the colour-mean
+    test) is a spike by the colour test's rule (``sigmas`` x the population std of the (2r+1)^2 window
+    without the centre) get every channel of ``color_var`` replaced by the 3x3 median of ``raw_var``
+    (what remove_color_spikes_planar puts at a colour spike). Returns (color_var copy, mask (H, W) bool).
+    Testing ``color_var`` instead (after the colour-mean test) catches more fireflies and helps more on
+    glass caustics, but was worse at 4 spp on the held-out glass and indirect scenes and needs a
+    54-px halo (docs/benchmarks.md, issue 12 section).
     """
-    mask = _color_spike_mask_planar(color_var, radius, sigmas)
-    if not mask.any():
-        return color_var.copy(), mask
-    return _replace_flagged(color_var, mask), mask
+    mask = _color_spike_mask_planar(raw_var, radius, sigmas)
+    out = color_var.copy()
+    if mask.any():
+        out[:, mask] = _replace_flagged(raw_var, mask)[:, mask]
+    return out, mask
 
 
 def remove_output_spikes(image: np.ndarray, sigmas: float = OUTPUT_SPIKE_SIGMAS) -> np.ndarray:
