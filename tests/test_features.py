@@ -285,7 +285,7 @@ def test_prepare_inputs_shapes_and_contract(tiny_buffers):
 def test_tiles_with_the_halo_match_the_full_image():
     bufs, _ = synthetic_buffers(100, 96, 4, seed=7)
     full = prepare_inputs(bufs)
-    y0, y1, x0, x1 = 38, 62, 38, 58  # the halo (37) fits on every side
+    y0, y1, x0, x1 = 38, 62, 38, 58  # the halo (36) fits on every side
     hl = PREPROCESS_HALO
     tile = prepare_inputs(bufs.crop(y0 - hl, y1 + hl, x0 - hl, x1 + hl))
     inner = tile.crop(hl, hl + y1 - y0, hl, hl + x1 - x0)

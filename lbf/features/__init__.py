@@ -18,20 +18,20 @@ from lbf.buffers import PixelBuffers
 from lbf.features._kernels import stack_planar, to_hwc
 from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
 from lbf.features.secondary import MAD_REACH, SECONDARY_REACH, secondary_planar
-from lbf.features.spikes import (COLOR_SPIKE_RADIUS, remove_color_spikes_planar, remove_output_spikes,
-                                 remove_variance_spikes_planar)
+from lbf.features.spikes import (COLOR_SPIKE_RADIUS, VARIANCE_SPIKE_RADIUS, remove_color_spikes_planar,
+                                 remove_output_spikes, remove_variance_spikes_planar)
 from lbf.features.variance import VARIANCE_BOX_RADIUS, robust_variance, robust_variance_planar
 from lbf.filter_inputs import FilterInputs
 
 __all__ = ["PREPROCESS_HALO", "prepare_inputs", "remove_output_spikes", "robust_variance"]
 
 #: Pixels of context preprocessing reads around a pixel: the variance-spike
-#: test (its 27-pixel window on the robust variance, itself a 10-pixel box)
+#: test (its 26-pixel window on the robust variance, itself a 10-pixel box)
 #: dominates the colour-spike window (27), the feature chain (robust variance
 #: 10 + prefilter 10 + 7x7 statistics 3 = 23) and the MAD estimate (5).
 PREPROCESS_HALO: int = max(
     COLOR_SPIKE_RADIUS,
-    COLOR_SPIKE_RADIUS + VARIANCE_BOX_RADIUS,  # variance spikes: window test on the robust variance
+    VARIANCE_SPIKE_RADIUS + VARIANCE_BOX_RADIUS,  # variance spikes: window test on the robust variance
     VARIANCE_BOX_RADIUS + 1,  # colour variance, median-replaced at spikes
     VARIANCE_BOX_RADIUS + PREFILTER_REACH + SECONDARY_REACH,
     MAD_REACH,

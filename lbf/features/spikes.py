@@ -18,6 +18,10 @@ from lbf.features._kernels import _OPTS, box_sum, median3x3_at, to_hwc, to_plana
 COLOR_SPIKE_RADIUS = 27
 #: A colour channel this many sigmas away from its window mean marks a spike.
 COLOR_SPIKE_SIGMAS = 10.0
+#: Half width of the variance-spike window (53x53): one less than the colour test's, so that the
+#: preprocessing halo (this + the robust variance's box radius 10 = 36) plus the filter window (27) and
+#: the output spike test (1) stays within one 64-px tile-alignment block (lbf.inference.method.TILE_ALIGN).
+VARIANCE_SPIKE_RADIUS = COLOR_SPIKE_RADIUS - 1
 #: Post-filter threshold (sigmas of the 8 neighbours).
 OUTPUT_SPIKE_SIGMAS = 2.0
 # Deviations below this fraction of |mean| are float rounding, not spikes
@@ -140,7 +144,7 @@ def remove_color_spikes_planar(color: np.ndarray, color_var: np.ndarray, radius:
     return _replace_flagged(color, mask), _replace_flagged(color_var, mask), mask
 
 
-def remove_variance_spikes_planar(raw_var: np.ndarray, color_var: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,
+def remove_variance_spikes_planar(raw_var: np.ndarray, color_var: np.ndarray, radius: int = VARIANCE_SPIKE_RADIUS,
                                   sigmas: float = COLOR_SPIKE_SIGMAS) -> tuple[np.ndarray, np.ndarray]:
     """Pre-filter spike removal on the colour *variance* (the LBF authors' rule), planar (3, H, W) float32.
 
@@ -149,7 +153,7 @@ def remove_variance_spikes_planar(raw_var: np.ndarray, color_var: np.ndarray, ra
     colour term divides by the neighbour's variance, so such a pixel looks close to every centre and
     is spread over the window. Pixels whose ``raw_var`` (the robust variance before the colour-mean
     test) is a spike by the colour test's rule (``sigmas`` x the population std of the (2r+1)^2 window
-    without the centre) get every channel of ``color_var`` replaced by the 3x3 median of ``raw_var``
+    without the centre; r = VARIANCE_SPIKE_RADIUS = 26) get every channel of ``color_var`` replaced by the 3x3 median of ``raw_var``
     (what remove_color_spikes_planar puts at a colour spike). Returns (color_var copy, mask (H, W) bool).
     Testing ``color_var`` instead (after the colour-mean test) catches more fireflies and helps more on
     glass caustics, but was worse at 4 spp on the held-out glass and indirect scenes and needs a
