@@ -5,7 +5,7 @@ noisy (glass and indirect at 2048 spp) the fit also follows the reference's nois
 against an independent reference of the same scene (same scene seed, other sampler seed) removes that
 optimism. Writes OUT/<scene_id>/reference.exr; never touches the dataset.
 
-    nice .venv/bin/python bench/render_second_reference.py --data /work/data/test --out OUT --spp 2048
+    nice .venv/bin/python bench/render_second_reference.py --data data/test --out OUT --spp 2048
 """
 from __future__ import annotations
 
