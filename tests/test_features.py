@@ -133,13 +133,13 @@ def test_prefilter_matches_direct_definition(rng):
 
 
 def test_prefilter_work_split_does_not_change_results(rng):
-    from lbf.features.prefilter import _nlm
+    from lbf.features.prefilter import nlm_prefilter_planar
 
     m = rng.random((4, 37, 45)).astype(np.float32)
     v = (0.01 + 0.1 * rng.random((4, 37, 45))).astype(np.float32)
     gstart = np.array([0, 3, 4], np.int64)
-    whole = _nlm(m, v, gstart, 5, 3, 2, 64, 64)
-    split = _nlm(m, v, gstart, 5, 3, 2, 7, 11)  # many small tiles, edges everywhere
+    whole = nlm_prefilter_planar(m, v, gstart, strip=64, block=64)
+    split = nlm_prefilter_planar(m, v, gstart, strip=7, block=11)  # many small tiles, edges everywhere
     np.testing.assert_array_equal(split[0], whole[0])
     np.testing.assert_array_equal(split[1], whole[1])
 
@@ -213,14 +213,18 @@ def test_mad_of_a_two_pixel_checker_shows_block_alignment():
 
 
 def test_mad_sorting_network_matches_the_sorting_path(rng):
+    from lbf._parallel import run
     from lbf.features.secondary import _NET16, _mad16, _mad_small
 
     a = rng.standard_normal((2, 13, 17)).astype(np.float32)
-    np.testing.assert_allclose(_mad16(a, _NET16), _mad_small(a), rtol=1e-6, atol=1e-7)
+    net, small = np.zeros_like(a), np.zeros_like(a)
+    run(_mad16, 2 * 13, a, _NET16, net)
+    run(_mad_small, 13, a, small)
+    np.testing.assert_allclose(net, small, rtol=1e-6, atol=1e-7)
     # by hand at (6, 6): block rows/cols 2..9, cells start at even offsets from 2
     cells = [abs(a[0, y, x] - a[0, y, x + 1] - a[0, y + 1, x] + a[0, y + 1, x + 1]) / 2
              for y in range(2, 10, 2) for x in range(2, 10, 2)]
-    assert _mad16(a, _NET16)[0, 6, 6] == pytest.approx(np.median(cells) / 0.6745, rel=1e-5)
+    assert net[0, 6, 6] == pytest.approx(np.median(cells) / 0.6745, rel=1e-5)
 
 
 def test_mad_of_constant_is_zero():

@@ -12,23 +12,24 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from lbf._parallel import run
+
 # fastmath without contraction, reassociation or approximate reciprocals: the
 # loops are elementwise and vectorise anyway, and a pixel's value must not
 # depend on whether it lands in a SIMD body or a scalar remainder (tiling).
 _OPTS = dict(fastmath={"nnan", "ninf", "nsz"}, cache=True, nogil=True)
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _box_sum3(a: np.ndarray, r: int) -> np.ndarray:
-    """(C, H, W) truncated (2r+1)^2 window sums, one parallel item per (channel, row).
+@nb.njit(**_OPTS)
+def _box_sum3(start: int, stop: int, a: np.ndarray, r: int, out: np.ndarray) -> None:
+    """(C, H, W) truncated (2r+1)^2 window sums into out, items (channel, row) [start, stop).
 
     Vertical sum of the 2r+1 rows in order, then horizontal sum over a
     zero-margined row buffer in order: a fixed, position-independent sequence
     of additions per pixel (adding the margin's exact zeros changes nothing).
     """
     nc, h, w = a.shape
-    out = np.empty_like(a)
-    for item in nb.prange(nc * h):
+    for item in range(start, stop):
         c = item // h
         y = item % h
         row = np.zeros(w + 2 * r, a.dtype)
@@ -43,7 +44,6 @@ def _box_sum3(a: np.ndarray, r: int) -> np.ndarray:
         for k in range(1, 2 * r + 1):
             for x in range(w):
                 dst[x] += row[x + k]
-    return out
 
 
 def window_counts(n: int, r: int) -> np.ndarray:
@@ -56,7 +56,10 @@ def box_sum(a: np.ndarray, r: int) -> np.ndarray:
     """Truncated (2r+1)^2 box sums of a (C, H, W) or (H, W) array, same dtype."""
     if a.ndim == 2:
         return box_sum(a[None], r)[0]
-    return _box_sum3(np.ascontiguousarray(a), int(r))
+    a = np.ascontiguousarray(a)
+    out = np.empty_like(a)
+    run(_box_sum3, a.shape[0] * a.shape[1], a, int(r), out)
+    return out
 
 
 def box_mean(a: np.ndarray, r: int) -> np.ndarray:
@@ -93,46 +96,44 @@ def median3x3_at(a: np.ndarray, c: int, y: int, x: int, vals: np.ndarray) -> flo
     return _median(vals, n)
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _to_planar(a: np.ndarray) -> np.ndarray:
+@nb.njit(**_OPTS)
+def _to_planar(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
     h, w, nc = a.shape
-    out = np.empty((nc, h, w), a.dtype)
-    for y in nb.prange(h):
+    for y in range(start, stop):
         for x in range(w):
             for c in range(nc):
                 out[c, y, x] = a[y, x, c]
-    return out
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _to_hwc(a: np.ndarray) -> np.ndarray:
+@nb.njit(**_OPTS)
+def _to_hwc(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
     nc, h, w = a.shape
-    out = np.empty((h, w, nc), a.dtype)
-    for y in nb.prange(h):
+    for y in range(start, stop):
         for x in range(w):
             for c in range(nc):
                 out[y, x, c] = a[c, y, x]
-    return out
 
 
 def to_planar(img: np.ndarray, dtype=np.float32) -> np.ndarray:
     """(H, W, C) -> contiguous (C, H, W) of ``dtype`` (numpy's strided transpose is ~10x slower)."""
-    return _to_planar(np.ascontiguousarray(img, dtype=dtype))
+    a = np.ascontiguousarray(img, dtype=dtype)
+    out = np.empty((a.shape[2], a.shape[0], a.shape[1]), a.dtype)
+    run(_to_planar, a.shape[0], a, out)
+    return out
 
 
 def to_hwc(a: np.ndarray, dtype=np.float32) -> np.ndarray:
     """(C, H, W) -> contiguous (H, W, C) of ``dtype``."""
-    return _to_hwc(np.ascontiguousarray(a, dtype=dtype))
+    a = np.ascontiguousarray(a, dtype=dtype)
+    out = np.empty((a.shape[1], a.shape[2], a.shape[0]), a.dtype)
+    run(_to_hwc, a.shape[1], a, out)
+    return out
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _stack_planar(arrays) -> np.ndarray:
-    h, w = arrays[0].shape[0], arrays[0].shape[1]
-    nc = 0
-    for a in arrays:
-        nc += a.shape[2]
-    out = np.empty((nc, h, w), np.float32)
-    for y in nb.prange(h):
+@nb.njit(**_OPTS)
+def _stack_planar(start: int, stop: int, arrays, out: np.ndarray) -> None:
+    w = arrays[0].shape[1]
+    for y in range(start, stop):
         c0 = 0
         for a in arrays:
             k = a.shape[2]
@@ -140,9 +141,12 @@ def _stack_planar(arrays) -> np.ndarray:
                 for c in range(k):
                     out[c0 + c, y, x] = a[y, x, c]
             c0 += k
-    return out
 
 
 def stack_planar(arrays: tuple[np.ndarray, ...]) -> np.ndarray:
     """Tuple of (H, W, C_i) float32 arrays -> (sum C_i, H, W) float32, channels concatenated in order."""
-    return _stack_planar(tuple(np.ascontiguousarray(a, dtype=np.float32) for a in arrays))
+    arrays = tuple(np.ascontiguousarray(a, dtype=np.float32) for a in arrays)
+    h, w = arrays[0].shape[:2]
+    out = np.empty((sum(a.shape[2] for a in arrays), h, w), np.float32)
+    run(_stack_planar, h, arrays, out)
+    return out

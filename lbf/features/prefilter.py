@@ -22,6 +22,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from lbf._parallel import run
 from lbf.features._kernels import _OPTS, to_hwc, to_planar
 
 NLM_SEARCH_RADIUS = 5   # 11x11 search window
@@ -69,10 +70,10 @@ def _exp_neg(d: np.float32) -> np.float32:
     return p * p
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _nlm(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: int,
-         strip: int, block: int) -> tuple[np.ndarray, np.ndarray]:
-    """Planar (C, H, W) NL-means; see the module docstring.
+@nb.njit(**_OPTS)
+def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: int,
+         strip: int, block: int, om: np.ndarray, ov: np.ndarray) -> None:
+    """Planar (C, H, W) NL-means of work items [start, stop) into om, ov; see the module docstring.
 
     The final weight is symmetric, W(i, o) = W(i + o, -o) (pixel pairs, patch
     and weight windows are all symmetric), so only half of the offsets are
@@ -83,13 +84,11 @@ def _nlm(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: in
     """
     nc, h, w = m.shape
     ng = gstart.shape[0] - 1
-    om = np.empty_like(m)
-    ov = np.empty_like(v)
     nsy = (h + strip - 1) // strip
     nsx = (w + block - 1) // block
     rows_max = strip + R + 2 * (B + P)
     M = R + B + P
-    for item in nb.prange(nsy * nsx):
+    for item in range(start, stop):
         y0 = (item // nsx) * strip
         y1 = min(h, y0 + strip)
         sh = y1 - y0
@@ -253,7 +252,6 @@ def _nlm(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: in
                     for x in range(bw):
                         om[c, y0 + yy, x0 + x] = acc_m[c, yy, x] / wsum[g, yy, x]
                         ov[c, y0 + yy, x0 + x] = acc_v[c, yy, x] / wsum[g, yy, x]
-    return om, ov
 
 
 def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -270,6 +268,17 @@ def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...
     return to_hwc(om), to_hwc(ov)
 
 
-def nlm_prefilter_planar(m: np.ndarray, v: np.ndarray, gstart: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Planar (C, H, W) float32 version; gstart (G+1,) int64 first channel of each group."""
-    return _nlm(m, v, gstart, NLM_SEARCH_RADIUS, NLM_PATCH_RADIUS, NLM_WEIGHT_RADIUS, _STRIP, _BLOCK)
+def nlm_prefilter_planar(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, *, strip: int = _STRIP,
+                         block: int = _BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """Planar (C, H, W) float32 version; gstart (G+1,) int64 first channel of each group.
+
+    Work items are tiles of ``strip`` x ``block`` output pixels (the result does not depend on them)."""
+    m = np.ascontiguousarray(m, dtype=np.float32)
+    v = np.ascontiguousarray(v, dtype=np.float32)
+    gstart = np.ascontiguousarray(gstart, dtype=np.int64)
+    om = np.empty_like(m)
+    ov = np.empty_like(v)
+    h, w = m.shape[1:]
+    items = -(-h // strip) * -(-w // block)
+    run(_nlm, items, m, v, gstart, NLM_SEARCH_RADIUS, NLM_PATCH_RADIUS, NLM_WEIGHT_RADIUS, strip, block, om, ov)
+    return om, ov

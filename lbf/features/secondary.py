@@ -8,6 +8,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from lbf._parallel import run
 from lbf.features._kernels import _OPTS, _median, to_hwc, to_planar
 
 MAD_BLOCK = 8           # MAD block side (16 Haar cells of 2x2)
@@ -37,14 +38,13 @@ def _batcher_network(n: int) -> np.ndarray:
 _NET16 = _batcher_network(16)
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _mad16(a: np.ndarray, net: np.ndarray) -> np.ndarray:
-    """_mad_raw for blocks of 16 cells: cells gathered per row, sorted by a comparator network
-    (elementwise min/max across the pixels of a row, so it vectorises)."""
+@nb.njit(**_OPTS)
+def _mad16(start: int, stop: int, a: np.ndarray, net: np.ndarray, out: np.ndarray) -> None:
+    """_mad_raw for blocks of 16 cells, items (channel, row) [start, stop) of out: cells gathered per row,
+    sorted by a comparator network (elementwise min/max across the pixels of a row, so it vectorises)."""
     nc, h, w = a.shape
-    out = np.zeros((nc, h, w), np.float32)
     half = MAD_BLOCK // 2
-    for item in nb.prange(nc * h):
+    for item in range(start, stop):
         c = item // h
         y = item % h
         by = min(max(y - half, 0), h - MAD_BLOCK)
@@ -87,20 +87,19 @@ def _mad16(a: np.ndarray, net: np.ndarray) -> np.ndarray:
         hi = buf[8]
         for x in range(w):
             dst[x] = np.float32(0.5) * (lo[x] + hi[x]) / np.float32(_MAD_SCALE)
-    return out
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _mad_small(a: np.ndarray) -> np.ndarray:
-    """_mad_raw for images narrower or shorter than a block (fewer than 16 cells)."""
+@nb.njit(**_OPTS)
+def _mad_small(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
+    """_mad_raw for images narrower or shorter than a block (fewer than 16 cells), rows [start, stop);
+    out starts zeroed."""
     nc, h, w = a.shape
-    out = np.zeros((nc, h, w), np.float32)
     bh = min(MAD_BLOCK, h) // 2 * 2
     bw = min(MAD_BLOCK, w) // 2 * 2
     ncell = (bh // 2) * (bw // 2)
     if ncell == 0:
-        return out
-    for y in nb.prange(h):
+        return
+    for y in range(start, stop):
         vals = np.empty(ncell, np.float32)
         by = min(max(y - MAD_BLOCK // 2, 0), h - bh)
         for x in range(w):
@@ -113,7 +112,6 @@ def _mad_small(a: np.ndarray) -> np.ndarray:
                         vals[n] = abs(hh)
                         n += 1
                 out[c, y, x] = _median(vals, n) / _MAD_SCALE
-    return out
 
 
 def _mad_raw(a: np.ndarray) -> np.ndarray:
@@ -123,18 +121,21 @@ def _mad_raw(a: np.ndarray) -> np.ndarray:
     borders; its 2x2 cells start at the block origin. HH = (a00 - a01 - a10 + a11) / 2.
     The median of the 16 cells is the mean of the 8th and 9th smallest.
     """
-    if a.shape[1] >= MAD_BLOCK and a.shape[2] >= MAD_BLOCK:
-        return _mad16(a, _NET16)
-    return _mad_small(a)
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    nc, h, w = a.shape
+    out = np.zeros((nc, h, w), np.float32)
+    if h >= MAD_BLOCK and w >= MAD_BLOCK:
+        run(_mad16, nc * h, a, _NET16, out)
+    else:
+        run(_mad_small, h, a, out)
+    return out
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
-    """(G, H, W): mean over the truncated 2x2 block [y, y+1] x [x, x+1], then truncated 3x3 max."""
+@nb.njit(**_OPTS)
+def _avg2(start: int, stop: int, a: np.ndarray, avg: np.ndarray) -> None:
+    """(G, H, W) rows [start, stop): mean over the truncated 2x2 block [y, y+1] x [x, x+1]."""
     ng, h, w = a.shape
-    avg = np.empty_like(a)
-    out = np.empty_like(a)
-    for y in nb.prange(h):
+    for y in range(start, stop):
         for g in range(ng):
             for x in range(w):
                 s = np.float32(0.0)
@@ -144,7 +145,13 @@ def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
                         s += a[g, yy, xx]
                         n += 1
                 avg[g, y, x] = s / n
-    for y in nb.prange(h):
+
+
+@nb.njit(**_OPTS)
+def _dilate3(start: int, stop: int, avg: np.ndarray, out: np.ndarray) -> None:
+    """(G, H, W) rows [start, stop): truncated 3x3 max."""
+    ng, h, w = avg.shape
+    for y in range(start, stop):
         for g in range(ng):
             for x in range(w):
                 mx = avg[g, y, x]
@@ -152,11 +159,20 @@ def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
                     for xx in range(max(0, x - 1), min(w, x + 2)):
                         mx = max(mx, avg[g, yy, xx])
                 out[g, y, x] = mx
+
+
+def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
+    """(G, H, W) float32: mean over the truncated 2x2 block [y, y+1] x [x, x+1], then truncated 3x3 max."""
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    avg = np.empty_like(a)
+    out = np.empty_like(a)
+    run(_avg2, a.shape[1], a, avg)
+    run(_dilate3, a.shape[1], avg, out)
     return out
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _block_stats(a: np.ndarray, gstart: np.ndarray) -> np.ndarray:
+@nb.njit(**_OPTS)
+def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, out: np.ndarray) -> None:
     """(C, H, W) prefiltered means -> (4, G, H, W) float32 group-averaged local statistics.
 
     [0] mean over the truncated 7x7 window; [1] its unbiased (n-1) std, two-pass
@@ -168,8 +184,7 @@ def _block_stats(a: np.ndarray, gstart: np.ndarray) -> np.ndarray:
     nc, h, w = a.shape
     ng = gstart.shape[0] - 1
     R7 = BLOCK7_RADIUS
-    out = np.zeros((4, ng, h, w), np.float32)
-    for y in nb.prange(h):
+    for y in range(start, stop):
         pad = np.zeros(w + 2 * R7, np.float32)
         mu = np.empty(w, np.float32)
         acc = np.empty(w, np.float32)
@@ -245,16 +260,23 @@ def _block_stats(a: np.ndarray, gstart: np.ndarray) -> np.ndarray:
                     gx = acc[x] / np.float32(9.0)
                     gy = gy / np.float32(9.0)
                     dst[x] += np.float32(0.5) * (gx * gx + gy * gy) * inv_c
+
+
+def _block_stats_planar(a: np.ndarray, gstart: np.ndarray) -> np.ndarray:
+    """(C, H, W) prefiltered means -> (4, G, H, W) float32; see _block_stats."""
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    out = np.zeros((4, gstart.shape[0] - 1) + a.shape[1:], np.float32)
+    run(_block_stats, a.shape[1], a, np.ascontiguousarray(gstart, dtype=np.int64), out)
     return out
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _group_mean_planar(a: np.ndarray, gstart: np.ndarray, take_sqrt: bool) -> np.ndarray:
-    """(C, H, W) -> (G, H, W): mean over each group's channels (of sqrt(max(a, 0)) if take_sqrt)."""
+@nb.njit(**_OPTS)
+def _group_mean(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, take_sqrt: bool,
+                out: np.ndarray) -> None:
+    """Items (group, row) [start, stop) of out (G, H, W), zeroed: mean over each group's channels of
+    a (C, H, W) (of sqrt(max(a, 0)) if take_sqrt)."""
     nc, h, w = a.shape
-    ng = gstart.shape[0] - 1
-    out = np.zeros((ng, h, w), np.float32)
-    for item in nb.prange(ng * h):
+    for item in range(start, stop):
         g = item // h
         y = item % h
         inv_c = np.float32(1.0) / np.float32(gstart[g + 1] - gstart[g])
@@ -267,6 +289,14 @@ def _group_mean_planar(a: np.ndarray, gstart: np.ndarray, take_sqrt: bool) -> np
             else:
                 for x in range(w):
                     dst[x] += src[x] * inv_c
+
+
+def _group_mean_planar(a: np.ndarray, gstart: np.ndarray, take_sqrt: bool) -> np.ndarray:
+    """(C, H, W) -> (G, H, W) float32: mean over each group's channels (of sqrt(max(a, 0)) if take_sqrt)."""
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    ng = gstart.shape[0] - 1
+    out = np.zeros((ng,) + a.shape[1:], np.float32)
+    run(_group_mean, ng * a.shape[1], a, np.ascontiguousarray(gstart, dtype=np.int64), bool(take_sqrt), out)
     return out
 
 
@@ -286,7 +316,7 @@ def secondary_planar(raw: np.ndarray, m: np.ndarray, v: np.ndarray, spp: float |
     out[0:5] = _avg2_dilate3(_group_mean_planar(_mad_raw(raw), gstart, False))
     out[5:10] = _group_mean_planar(m, gstart, False)
     out[10:15] = _group_mean_planar(v, gstart, True)
-    block = _block_stats(m, gstart)
+    block = _block_stats_planar(m, gstart)
     out[15:20] = block[0]
     out[20:25] = block[1]
     out[25:30] = block[2]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from lbf._parallel import run
 from lbf.features._kernels import _OPTS, box_sum, median3x3_at, to_hwc, to_planar, window_counts
 
 #: Half width of the pre-filter colour-spike window (55x55, centre excluded).
@@ -33,12 +34,13 @@ _planar = to_planar
 _hwc = to_hwc
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _flag_window(c: np.ndarray, s: np.ndarray, q: np.ndarray, cnt: np.ndarray, k: float) -> np.ndarray:
-    """(H, W) bool: any channel |c - mu| > k * sigma + tol; mu/sigma from window sums s, q minus the centre."""
+@nb.njit(**_OPTS)
+def _flag_window_rows(start: int, stop: int, c: np.ndarray, s: np.ndarray, q: np.ndarray, cnt: np.ndarray,
+                      k: float, flag: np.ndarray) -> None:
+    """Rows [start, stop) of flag (H, W) bool, zeroed: any channel |c - mu| > k * sigma + tol; mu/sigma
+    from window sums s, q minus the centre."""
     nc, h, w = c.shape
-    flag = np.zeros((h, w), np.bool_)
-    for y in nb.prange(h):
+    for y in range(start, stop):
         for x in range(w):
             n = cnt[y, x] - 1.0
             if n < 1.0:
@@ -52,29 +54,42 @@ def _flag_window(c: np.ndarray, s: np.ndarray, q: np.ndarray, cnt: np.ndarray, k
                 if dev > k * sigma + _REL_TOL * abs(mu):
                     flag[y, x] = True
                     break
+
+
+def _flag_window(c: np.ndarray, s: np.ndarray, q: np.ndarray, cnt: np.ndarray, k: float) -> np.ndarray:
+    """(H, W) bool: any channel |c - mu| > k * sigma + tol; mu/sigma from window sums s, q minus the centre."""
+    flag = np.zeros(c.shape[1:], np.bool_)
+    run(_flag_window_rows, c.shape[1], c, s, q, cnt, float(k), flag)
     return flag
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _replace_flagged(a: np.ndarray, flag: np.ndarray) -> np.ndarray:
-    """Copy of planar a with every channel of flagged pixels replaced by its truncated 3x3 median of a."""
+@nb.njit(**_OPTS)
+def _replace_flagged_rows(start: int, stop: int, a: np.ndarray, flag: np.ndarray, out: np.ndarray) -> None:
+    """Rows [start, stop) of out, a copy of planar a: every channel of flagged pixels replaced by its
+    truncated 3x3 median of a."""
     nc, h, w = a.shape
-    out = a.copy()
-    for y in nb.prange(h):
+    for y in range(start, stop):
         vals = np.empty(9, a.dtype)
         for x in range(w):
             if flag[y, x]:
                 for ch in range(nc):
                     out[ch, y, x] = median3x3_at(a, ch, y, x, vals)
+
+
+def _replace_flagged(a: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    """Copy of planar a with every channel of flagged pixels replaced by its truncated 3x3 median of a."""
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    out = a.copy()
+    run(_replace_flagged_rows, a.shape[1], a, np.ascontiguousarray(flag), out)
     return out
 
 
-@nb.njit(parallel=True, **_OPTS)
-def _flag_neighbours(c: np.ndarray, k: float) -> np.ndarray:
-    """(H, W) bool: any channel deviates from the mean of its (up to 8) in-image neighbours by > k sigma."""
+@nb.njit(**_OPTS)
+def _flag_neighbours_rows(start: int, stop: int, c: np.ndarray, k: float, flag: np.ndarray) -> None:
+    """Rows [start, stop) of flag (H, W) bool, zeroed: any channel deviates from the mean of its (up to 8)
+    in-image neighbours by > k sigma."""
     nc, h, w = c.shape
-    flag = np.zeros((h, w), np.bool_)
-    for y in nb.prange(h):
+    for y in range(start, stop):
         for x in range(w):
             for ch in range(nc):
                 s = 0.0
@@ -96,6 +111,12 @@ def _flag_neighbours(c: np.ndarray, k: float) -> np.ndarray:
                 if abs(c[ch, y, x] - mu) > k * sigma + _REL_TOL * abs(mu):
                     flag[y, x] = True
                     break
+
+
+def _flag_neighbours(c: np.ndarray, k: float) -> np.ndarray:
+    """(H, W) bool: any channel deviates from the mean of its (up to 8) in-image neighbours by > k sigma."""
+    flag = np.zeros(c.shape[1:], np.bool_)
+    run(_flag_neighbours_rows, c.shape[1], c, float(k), flag)
     return flag
 
 

@@ -4,7 +4,7 @@ Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every p
 
 - planar float32 copies of the inputs, and per centre pixel the products θ_k / max(floor, σ²_iq)
   (13 of them), so the inner loop is a handful of multiply-adds per neighbour;
-- the image is cut into TILE_H × TILE_W tiles (numba prange over tiles); for one tile the loop runs
+- the image is cut into TILE_H × TILE_W tiles (tiles shared by threads, lbf._parallel); for one tile the loop runs
   over the (2r+1)² offsets and, inside, over the tile's rows and columns, the column loop innermost
   and branch-free so LLVM vectorises it (AVX2/AVX-512) — the tile's data stays in L2 across offsets;
 - exp(−e) is a polynomial + exponent-bit construction (relative error < 2e-6 on [0, 30], float32 argument rounding) because
@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 from llvmlite import ir
-from numba import njit, prange, types
+from numba import njit, types
 from numba.extending import intrinsic
 
+from lbf._parallel import run
 from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
@@ -73,10 +74,12 @@ def exp_neg_array(e: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(parallel=True, fastmath=True, cache=True, error_model="numpy")
-def _filter_kernel(col, cvar, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad,
+@njit(fastmath=True, cache=True, nogil=True, error_model="numpy")
+def _filter_kernel(start, stop, col, cvar, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad,
                    radius, lam, nlm, patch_r, cutoff, tile_h, tile_w, out):
-    """col/cvar (3,H,W), feat/coef (13,H,W), theta0/theta_nlm (H,W), col_pad/var_pad (3,H+2pad,W+2pad)
+    """Tiles [start, stop) (row-major over the image's tile grid) into out.
+
+    col/cvar (3,H,W), feat/coef (13,H,W), theta0/theta_nlm (H,W), col_pad/var_pad (3,H+2pad,W+2pad)
     replicate-padded copies (nlm only), out (H,W,3). All float32."""
     nch = feat.shape[0]
     h, w = col.shape[1], col.shape[2]
@@ -85,7 +88,7 @@ def _filter_kernel(col, cvar, feat, coef, theta0, theta_nlm, col_pad, var_pad, p
     eps = np.float32(COLOR_VAR_EPS)
     zero = np.float32(0.0)
     npatch = np.float32((2 * patch_r + 1) * (2 * patch_r + 1) * 3)
-    for tile in prange(nty * ntx):
+    for tile in range(start, stop):
         y0 = (tile // ntx) * tile_h
         x0 = (tile % ntx) * tile_w
         y1 = min(h, y0 + tile_h)
@@ -245,9 +248,10 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         col_pad = var_pad = np.zeros((3, 1, 1), np.float32)
         theta_nlm = np.zeros((1, 1), np.float32)
     out = np.empty((h, w, 3), np.float32)
-    _filter_kernel(col, cvar, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad, config.radius,
+    tile_h, tile_w = int(tile[0]), int(tile[1])
+    run(_filter_kernel, -(-h // tile_h) * -(-w // tile_w), col, cvar, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad, config.radius,
                    np.float32(config.color_coefficient), nlm, config.nlm_patch_radius,
-                   np.float32(EXPONENT_CUTOFF), int(tile[0]), int(tile[1]), out)
+                   np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
     return out
 
 

@@ -1,0 +1,98 @@
+"""Run a serial numba kernel over a range of work items on a few Python threads.
+
+Why not numba's ``parallel=True`` / ``prange``: the parfor passes multiply a kernel's first-call
+compile time (the NL-means prefilter takes 12-14 s with them, 4 s without; docs/benchmarks.md,
+"First-call compile time"). Instead, every kernel is a plain serial ``nogil=True`` njit function
+``kernel(start, stop, *args)`` that processes work items ``[start, stop)`` (the tiles or rows its
+prange used to iterate) and writes its results into arrays the caller allocated. :func:`run`
+cuts the items into chunks and hands them to ``num_threads()`` threads (the calling thread is one
+of them); the kernels release the GIL, so the threads run in parallel.
+
+Each work item is computed by the same code whatever the chunking, and writes only its own
+outputs, so results do not depend on the thread count (bit for bit).
+"""
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
+
+_pool: ThreadPoolExecutor | None = None
+_pool_size = 0
+_lock = threading.Lock()
+_threads: int | None = None
+#: Chunks per thread: a few, so that uneven items (border tiles) still balance.
+_CHUNKS_PER_THREAD = 4
+
+
+def num_threads() -> int:
+    """Threads kernels run on: :func:`set_num_threads`'s value, else numba's setting (NUMBA_NUM_THREADS,
+    or ``numba.set_num_threads`` when numba's own thread pool is running), at least 1."""
+    if _threads is not None:
+        return _threads
+    import numba
+    from numba.np.ufunc import parallel
+
+    if parallel._is_initialized:  # its pool was started (and maybe resized): ask it
+        return max(1, int(numba.get_num_threads()))
+    return max(1, int(numba.config.NUMBA_NUM_THREADS))  # without starting numba's pool (~60 ms)
+
+
+def set_num_threads(n: int | None) -> None:
+    """Use ``n`` threads for lbf's kernels from now on (None: back to numba's setting)."""
+    global _threads
+    if n is not None and int(n) < 1:
+        raise ValueError(f"thread count must be >= 1, got {n}")
+    _threads = None if n is None else int(n)
+
+
+def _executor(workers: int) -> ThreadPoolExecutor:
+    global _pool, _pool_size
+    with _lock:
+        if _pool is None or _pool_size < workers:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lbf-kernel")
+            _pool_size = workers
+        return _pool
+
+
+def chunks(n: int, parts: int) -> list[tuple[int, int]]:
+    """``[0, n)`` cut into ``min(n, parts)`` contiguous ranges of near-equal length, in order."""
+    parts = max(1, min(n, parts))
+    return [(n * i // parts, n * (i + 1) // parts) for i in range(parts)] if n > 0 else []
+
+
+def run(kernel: Callable[..., None], n_items: int, *args, threads: int | None = None) -> None:
+    """Call ``kernel(start, stop, *args)`` for chunks covering items ``[0, n_items)``.
+
+    One thread (or one item): a single call ``kernel(0, n_items, *args)`` on this thread. Else the
+    chunks are shared by this thread and ``threads - 1`` pool threads, each taking the next chunk
+    when it is free. An exception in any chunk is raised here (after every started chunk ended).
+    """
+    n = int(n_items)
+    if n <= 0:
+        return
+    t = num_threads() if threads is None else max(1, int(threads))
+    t = min(t, n)
+    if t == 1:
+        kernel(0, n, *args)
+        return
+    todo = iter(chunks(n, t * _CHUNKS_PER_THREAD))  # next() on a list iterator is atomic under the GIL
+
+    def work() -> None:
+        for start, stop in todo:
+            kernel(start, stop, *args)
+
+    pool = _executor(t - 1)
+    futures = [pool.submit(work) for _ in range(t - 1)]
+    try:
+        work()
+    finally:
+        errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
+
+
+__all__ = ["run", "chunks", "num_threads", "set_num_threads"]
