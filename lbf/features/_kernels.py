@@ -17,7 +17,7 @@ from lbf._parallel import run
 # fastmath without contraction, reassociation or approximate reciprocals: the
 # loops are elementwise and vectorise anyway, and a pixel's value must not
 # depend on whether it lands in a SIMD body or a scalar remainder (tiling).
-_OPTS = dict(fastmath={"nnan", "ninf", "nsz"}, cache=True, nogil=True)
+_OPTS = dict(fastmath={"nnan", "ninf", "nsz"}, cache=True, nogil=True, error_model="numpy")
 
 
 @nb.njit(**_OPTS)
