@@ -69,12 +69,14 @@ _notified = False
 
 
 def notify_first_compile(method: str | None, stream: TextIO | None = None,
-                         say: Callable[[str], None] | None = None) -> object:
+                         say: Callable[[str], None] | None = None, helper: bool = True) -> object:
     """Print one line the first time this process compiles an lbf kernel (a cache miss).
 
     ``method`` picks the rough duration from COLD_SECONDS. A warm run (every kernel in the
-    cache) prints nothing: numba raises the compile event only after a cache miss. Returns the
-    registered listener (``numba.core.event.unregister("numba:compile", it)`` removes it).
+    cache) prints nothing: numba raises the compile event only after a cache miss. With
+    ``helper``, an empty cache for ``method`` (lbf, cbf), or that first miss, also starts
+    lbf._compile_helper: a second process compiling the pipeline's later kernels meanwhile. Returns the registered listener
+    (``numba.core.event.unregister("numba:compile", it)`` removes it).
     """
     from numba.core import event
 
@@ -93,6 +95,10 @@ def notify_first_compile(method: str | None, stream: TextIO | None = None,
             if _notified or not mod.startswith("lbf"):
                 return
             _notified = True
+            if helper:
+                from lbf._compile_helper import start
+
+                start(method)
             if say is not None:
                 say(message())
             else:
@@ -103,6 +109,11 @@ def notify_first_compile(method: str | None, stream: TextIO | None = None,
 
     listener = _Listener()
     event.register("numba:compile", listener)
+    if helper:
+        from lbf._compile_helper import cache_is_cold, start
+
+        if cache_is_cold(method):  # start it now rather than at the first compile, a second earlier
+            start(method)
     return listener
 
 

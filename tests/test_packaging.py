@@ -284,3 +284,62 @@ def test_cold_call_says_it_compiles_and_warm_call_does_not(tmp_path):
     assert "compiling" not in warm.stderr
     done = subprocess.run(LBF + ["warmup", "--methods", "nlm"], env=env, capture_output=True, text=True, check=True)
     assert "lbf warmup: nlm: already cached" in done.stderr
+
+
+def test_compile_helper_switch_and_stage_wait(monkeypatch):
+    """LBF_COMPILE_HELPER=0 never starts it; wait_for blocks exactly while the helper is inside a stage."""
+    import threading
+    import time
+
+    from lbf import _compile_helper as helper
+
+    monkeypatch.setenv("LBF_COMPILE_HELPER", "0")
+    assert helper.start("lbf") is None
+    monkeypatch.setenv("LBF_COMPILE_HELPER", "1")
+    assert helper.start("nlm") is None  # no helper part for this method
+    monkeypatch.setattr(helper, "_started", object())
+    monkeypatch.setattr(helper, "_running", True)
+    monkeypatch.setattr(helper, "_stages", {"filter": "start", "secondary": "done"})
+    t0 = time.perf_counter()
+    helper.wait_for("secondary")  # already done: no wait
+    helper.wait_for("output_spikes")  # not started by the helper: no wait
+    assert time.perf_counter() - t0 < 0.1
+
+    def finish():
+        time.sleep(0.3)
+        with helper._cond:
+            helper._stages["filter"] = "done"
+            helper._cond.notify_all()
+
+    threading.Thread(target=finish).start()
+    helper.wait_for("filter")
+    assert time.perf_counter() - t0 >= 0.25 and helper._stages["filter"] == "done"
+
+
+@pytest.mark.slow
+def test_compile_helper_compiles_the_kernels_the_pipeline_calls(tmp_path):
+    """On an empty cache the helper compiles its stages; a later lbf pipeline run then compiles none of them
+    (same argument types), only the early stages' kernels."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "LBF_COMPILE_HELPER": "0"}
+    out = subprocess.run([sys.executable, "-m", "lbf._compile_helper", "filter"], env=env, capture_output=True,
+                         text=True, check=True).stdout.split("\n")
+    stages = ["secondary", "filter", "output_spikes"]
+    assert [line for line in out if line] == [f"{w} {s}" for s in stages for w in ("start", "done")]
+    code = """
+from numba.core import event
+names = []
+class L(event.Listener):
+    def on_start(self, ev): names.append(ev.data["dispatcher"].py_func.__name__)
+    def on_end(self, ev): pass
+event.register("numba:compile", L())
+from lbf.methods import create_method
+from lbf.synthetic import synthetic_buffers
+b, _ = synthetic_buffers(24, 24, spp=4, seed=0)
+create_method("cbf").denoise(b)
+print(" ".join(names))
+"""
+    compiled = set(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                  check=True).stdout.split())
+    assert "_nlm" in compiled  # an early stage: not the helper's
+    helped = {"_block_stats", "_mad16", "_group_mean", "_avg2", "_dilate3", "_filter_kernel", "_flag_neighbours_rows"}
+    assert not compiled & helped

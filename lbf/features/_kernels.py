@@ -96,57 +96,43 @@ def median3x3_at(a: np.ndarray, c: int, y: int, x: int, vals: np.ndarray) -> flo
     return _median(vals, n)
 
 
-@nb.njit(**_OPTS)
-def _to_planar(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
-    h, w, nc = a.shape
-    for y in range(start, stop):
-        for x in range(w):
-            for c in range(nc):
-                out[c, y, x] = a[y, x, c]
-
-
-@nb.njit(**_OPTS)
-def _to_hwc(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
-    nc, h, w = a.shape
-    for y in range(start, stop):
-        for x in range(w):
-            for c in range(nc):
-                out[y, x, c] = a[c, y, x]
-
-
 def to_planar(img: np.ndarray, dtype=np.float32) -> np.ndarray:
-    """(H, W, C) -> contiguous (C, H, W) of ``dtype`` (numpy's strided transpose is ~10x slower)."""
-    a = np.ascontiguousarray(img, dtype=dtype)
-    out = np.empty((a.shape[2], a.shape[0], a.shape[1]), a.dtype)
-    run(_to_planar, a.shape[0], a, out)
+    """(H, W, C) -> contiguous (C, H, W) of ``dtype``.
+
+    Plain numpy copies, rows shared by threads (lbf._parallel; numpy releases the GIL while copying):
+    as fast as a numba kernel and nothing to compile on a first call."""
+    a = np.asarray(img)
+    out = np.empty((a.shape[2], a.shape[0], a.shape[1]), dtype)
+
+    def rows(start: int, stop: int) -> None:
+        out[:, start:stop] = a[start:stop].transpose(2, 0, 1)
+
+    run(rows, a.shape[0])
     return out
 
 
 def to_hwc(a: np.ndarray, dtype=np.float32) -> np.ndarray:
-    """(C, H, W) -> contiguous (H, W, C) of ``dtype``."""
-    a = np.ascontiguousarray(a, dtype=dtype)
-    out = np.empty((a.shape[1], a.shape[2], a.shape[0]), a.dtype)
-    run(_to_hwc, a.shape[1], a, out)
+    """(C, H, W) -> contiguous (H, W, C) of ``dtype`` (threaded numpy copies, as to_planar)."""
+    a = np.asarray(a)
+    out = np.empty((a.shape[1], a.shape[2], a.shape[0]), dtype)
+
+    def rows(start: int, stop: int) -> None:
+        out[start:stop] = a[:, start:stop].transpose(1, 2, 0)
+
+    run(rows, a.shape[1])
     return out
-
-
-@nb.njit(**_OPTS)
-def _stack_planar(start: int, stop: int, arrays, out: np.ndarray) -> None:
-    w = arrays[0].shape[1]
-    for y in range(start, stop):
-        c0 = 0
-        for a in arrays:
-            k = a.shape[2]
-            for x in range(w):
-                for c in range(k):
-                    out[c0 + c, y, x] = a[y, x, c]
-            c0 += k
 
 
 def stack_planar(arrays: tuple[np.ndarray, ...]) -> np.ndarray:
     """Tuple of (H, W, C_i) float32 arrays -> (sum C_i, H, W) float32, channels concatenated in order."""
-    arrays = tuple(np.ascontiguousarray(a, dtype=np.float32) for a in arrays)
+    arrays = tuple(np.asarray(a) for a in arrays)
     h, w = arrays[0].shape[:2]
-    out = np.empty((sum(a.shape[2] for a in arrays), h, w), np.float32)
-    run(_stack_planar, h, arrays, out)
+    starts = np.cumsum([0] + [a.shape[2] for a in arrays])
+    out = np.empty((int(starts[-1]), h, w), np.float32)
+
+    def rows(start: int, stop: int) -> None:
+        for a, c0, c1 in zip(arrays, starts[:-1], starts[1:]):
+            out[c0:c1, start:stop] = a[start:stop].transpose(2, 0, 1)
+
+    run(rows, h)
     return out

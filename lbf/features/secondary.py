@@ -8,6 +8,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from lbf._compile_helper import wait_for
 from lbf._parallel import run
 from lbf.features._kernels import _OPTS, _median, to_hwc, to_planar
 
@@ -313,6 +314,7 @@ def secondary_planar(raw: np.ndarray, m: np.ndarray, v: np.ndarray, spp: float |
     """
     h, w = m.shape[1:]
     out = np.empty((36, h, w), np.float32)
+    wait_for("secondary")  # a cold cache's compile helper may be compiling these kernels
     out[0:5] = _avg2_dilate3(_group_mean_planar(_mad_raw(raw), gstart, False))
     out[5:10] = _group_mean_planar(m, gstart, False)
     out[10:15] = _group_mean_planar(v, gstart, True)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from lbf._compile_helper import wait_for
 from lbf._parallel import run
 from lbf.features._kernels import _OPTS, box_sum, median3x3_at, to_hwc, to_planar, window_counts
 
@@ -172,6 +173,7 @@ def remove_output_spikes(image: np.ndarray, sigmas: float = OUTPUT_SPIKE_SIGMAS)
     img = np.asarray(image, dtype=np.float32)
     if img.ndim != 3:
         raise ValueError(f"expected an (H, W, C) image, got shape {img.shape}")
+    wait_for("output_spikes")  # a cold cache's compile helper may be compiling these kernels
     p = _planar(img)
     mask = _flag_neighbours(p, float(sigmas))
     return _hwc(_replace_flagged(p, mask))

@@ -24,6 +24,7 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
+from lbf._compile_helper import wait_for
 from lbf._parallel import run
 from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
@@ -219,6 +220,7 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     """
     h, w = inputs.height, inputs.width
     k = config.num_theta
+    wait_for("filter")  # a cold cache's compile helper may be compiling these kernels
     theta = np.asarray(theta)
     if theta.shape != (h, w, k):
         raise ValueError(f"theta has shape {theta.shape}, expected ({h}, {w}, {k}) for the {config.variant!r} variant")
