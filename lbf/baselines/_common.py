@@ -12,7 +12,7 @@ Stable API (other baselines import it):
 - ``normalized_world(buffers) -> (mean, var)``: world position scaled by 1/scene extent.
 - ``as_output(image) -> image``: float32 contiguous (H, W, 3), NaN/Inf replaced by 0.
 
-Images are float32 HWC numpy arrays; hot loops are numba (parallel over rows).
+Images are float32 HWC numpy arrays; hot loops are numba (rows shared by threads, lbf._parallel).
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 import numba as nb
 import numpy as np
 
+from lbf._parallel import run
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers
 
@@ -40,13 +41,12 @@ def resolve_params(cls: type[P], params: P | None, overrides: dict[str, Any]) ->
     return dataclasses.replace(base, **overrides) if overrides else base  # type: ignore[type-var]
 
 
-@nb.njit(parallel=True, cache=True)
-def _filter_rows(img: np.ndarray, taps: np.ndarray) -> np.ndarray:
-    """Along axis 1 of (H, W, C) float64: sum_k taps[k] img[y, x+k-r] / sum of in-image taps."""
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _filter_rows_items(row0: int, row1: int, img: np.ndarray, taps: np.ndarray, out: np.ndarray) -> None:
+    """Rows [row0, row1) of _filter_rows into out."""
     h, w, c = img.shape
     r = (taps.shape[0] - 1) // 2
-    out = np.empty_like(img)
-    for y in nb.prange(h):
+    for y in range(row0, row1):
         for x in range(w):
             k0 = max(0, r - x)
             k1 = min(taps.shape[0], w - x + r)
@@ -58,15 +58,20 @@ def _filter_rows(img: np.ndarray, taps: np.ndarray) -> np.ndarray:
                 for k in range(k0, k1):
                     acc += taps[k] * img[y, x + k - r, cc]
                 out[y, x, cc] = acc / norm
+
+
+def _filter_rows(img: np.ndarray, taps: np.ndarray) -> np.ndarray:
+    """Along axis 1 of (H, W, C) float64: sum_k taps[k] img[y, x+k-r] / sum of in-image taps."""
+    out = np.empty_like(img)
+    run(_filter_rows_items, img.shape[0], img, taps, out)
     return out
 
 
-@nb.njit(parallel=True, cache=True)
-def _box_rows(img: np.ndarray, r: int) -> np.ndarray:
-    """Running-sum box mean along axis 1 of (H, W, C) float64, in-image pixels only."""
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _box_rows_items(row0: int, row1: int, img: np.ndarray, r: int, out: np.ndarray) -> None:
+    """Rows [row0, row1) of _box_rows into out."""
     h, w, c = img.shape
-    out = np.empty_like(img)
-    for y in nb.prange(h):
+    for y in range(row0, row1):
         for cc in range(c):
             acc = 0.0
             for x in range(min(r, w - 1) + 1):
@@ -79,6 +84,12 @@ def _box_rows(img: np.ndarray, r: int) -> np.ndarray:
                     acc += img[y, x + r + 1, cc]
                 if x - r >= 0:
                     acc -= img[y, x - r, cc]
+
+
+def _box_rows(img: np.ndarray, r: int) -> np.ndarray:
+    """Running-sum box mean along axis 1 of (H, W, C) float64, in-image pixels only."""
+    out = np.empty_like(img)
+    run(_box_rows_items, img.shape[0], img, int(r), out)
     return out
 
 

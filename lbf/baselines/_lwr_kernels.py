@@ -9,9 +9,9 @@ O(band) whatever the image size.
 from __future__ import annotations
 
 import numpy as np
-from numba import prange
 
 from lbf._numba import njit
+from lbf._parallel import run
 
 NFEAT = 9  # dx, dy, depth proxy, normal (3), texture (3)
 HS = np.array([0.2, 0.4, 0.6, 0.8, 1.0])
@@ -307,17 +307,12 @@ def _slope(x: np.ndarray, y: np.ndarray) -> float:
     return sxy / sxx if sxx > 0 else 0.0
 
 
-@njit(parallel=True, cache=True)
-def lwr_pass1(r0: int, r1: int, radius: int, spp, color, cvar, world, wvar, feat, fvar):
-    """``spp``: (H, W) float64 per-pixel sample counts. Per pixel of rows [r0, r1): (h* (rows, W) before smoothing, basis (rows, W, 9, 9),
-    local rank (rows, W) int64, second derivatives (rows, W, 9))."""
+@njit(cache=True, nogil=True, error_model="numpy")
+def _pass1_items(start: int, stop: int, r0: int, radius: int, spp, color, cvar, world, wvar, feat, fvar,
+                 hstar, bases, ranks, hesses) -> None:
+    """Pixels [start, stop) (row-major from row r0) of lwr_pass1 into its output arrays."""
     w = color.shape[1]
-    rows = r1 - r0
-    hstar = np.empty((rows, w))
-    bases = np.empty((rows, w, NFEAT, NFEAT))
-    ranks = np.empty((rows, w), np.int64)
-    hesses = np.zeros((rows, w, NFEAT))
-    for idx in prange(rows * w):
+    for idx in range(start, stop):
         ry = idx // w
         x = idx % w
         y = r0 + ry
@@ -333,18 +328,27 @@ def lwr_pass1(r0: int, r1: int, radius: int, spp, color, cvar, world, wvar, feat
         bases[ry, x] = tb
         ranks[ry, x] = d
         hesses[ry, x, :d] = hess
+
+
+def lwr_pass1(r0: int, r1: int, radius: int, spp, color, cvar, world, wvar, feat, fvar):
+    """``spp``: (H, W) float64 per-pixel sample counts. Per pixel of rows [r0, r1): (h* (rows, W) before smoothing, basis (rows, W, 9, 9),
+    local rank (rows, W) int64, second derivatives (rows, W, 9)). Pixels shared by threads (lbf._parallel)."""
+    w = color.shape[1]
+    rows = r1 - r0
+    hstar = np.empty((rows, w))
+    bases = np.empty((rows, w, NFEAT, NFEAT))
+    ranks = np.empty((rows, w), np.int64)
+    hesses = np.zeros((rows, w, NFEAT))
+    run(_pass1_items, rows * w, r0, radius, spp, color, cvar, world, wvar, feat, fvar, hstar, bases, ranks, hesses)
     return hstar, bases, ranks, hesses
 
 
-@njit(parallel=True, cache=True)
-def lwr_pass2(r0: int, r1: int, off: int, radius: int, hstar, bases, ranks, hesses,
-              color, cvar, world, wvar, feat, fvar):
-    """Final fit of rows [r0, r1) with the smoothed h*; row y of the image is row y - off of the
-    pass-1 arrays. Returns colour (rows, W, 3) float32, clamped >= 0."""
+@njit(cache=True, nogil=True, error_model="numpy")
+def _pass2_items(start: int, stop: int, r0: int, off: int, radius: int, hstar, bases, ranks, hesses,
+                 color, cvar, world, wvar, feat, fvar, out) -> None:
+    """Pixels [start, stop) (row-major from row r0) of lwr_pass2 into out."""
     w = color.shape[1]
-    rows = r1 - r0
-    out = np.empty((rows, w, 3), np.float32)
-    for idx in prange(rows * w):
+    for idx in range(start, stop):
         ry = idx // w
         x = idx % w
         y = r0 + ry
@@ -355,4 +359,14 @@ def lwr_pass2(r0: int, r1: int, off: int, radius: int, hstar, bases, ranks, hess
         est, _, _ = _linear_fit(z, cols, vs, ic, hesses[k, x, :d].copy(), hstar[k, x], True)
         for c in range(3):
             out[ry, x, c] = max(est[c], 0.0)
+
+
+def lwr_pass2(r0: int, r1: int, off: int, radius: int, hstar, bases, ranks, hesses,
+              color, cvar, world, wvar, feat, fvar):
+    """Final fit of rows [r0, r1) with the smoothed h*; row y of the image is row y - off of the
+    pass-1 arrays. Returns colour (rows, W, 3) float32, clamped >= 0."""
+    w = color.shape[1]
+    rows = r1 - r0
+    out = np.empty((rows, w, 3), np.float32)
+    run(_pass2_items, rows * w, r0, off, radius, hstar, bases, ranks, hesses, color, cvar, world, wvar, feat, fvar, out)
     return out

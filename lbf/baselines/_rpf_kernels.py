@@ -16,9 +16,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import prange
 
 from lbf._numba import njit
+from lbf._parallel import run
 
 NBINS = 10
 P0, C0, F0 = 0, 2, 5  # first index of screen, colour and feature dimensions in a record
@@ -119,7 +119,6 @@ def _mi_batch(q: np.ndarray, n: int, a: int, bs: np.ndarray, nb: int, joints: np
         out[i] = max((acc + clogc[n]) / n, 0.0)
 
 
-@njit(parallel=True, cache=True)
 def rpf_iteration(t: int, box: int, count_div: float, sample_fraction: float, sigma2: float, seed: int,
                   rec, prev, out_wrc, out_alpha):
     """One RPF iteration: returns the filtered colours (H, W, S, 3) float64 (clamped per pixel).
@@ -127,15 +126,24 @@ def rpf_iteration(t: int, box: int, count_div: float, sample_fraction: float, si
     ``rec`` (H, W, S, ND) float32 packed records (original colours: statistics); ``prev``
     (H, W, S, 3) the previous iteration's colours (averaged). Writes the pixel's colour dependency
     on the random parameters W^r_c (mean over channels) into ``out_wrc`` (H, W) and the colour
-    weights alpha into ``out_alpha`` (H, W, 3).
+    weights alpha into ``out_alpha`` (H, W, 3). Rows shared by threads (lbf._parallel).
     """
+    h, w, s = rec.shape[:3]
+    out = np.empty((h, w, s, 3))
+    run(_iteration_rows, h, t, box, count_div, sample_fraction, sigma2, seed, rec, prev, out_wrc, out_alpha, out)
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _iteration_rows(row0: int, row1: int, t: int, box: int, count_div: float, sample_fraction: float, sigma2: float,
+                    seed: int, rec, prev, out_wrc, out_alpha, out) -> None:
+    """Rows [row0, row1) of rpf_iteration (see there) into out (H, W, S, 3), out_wrc and out_alpha."""
     h, w, s, nd = rec.shape
     nr = nd - R0
     half = box // 2
     sig_p = max(1.0, (box - 1) / 4.0)
     m_want = int(box * box * s / count_div * sample_fraction)
     cap = s + m_want
-    out = np.empty((h, w, s, 3))
     tf = 1.3 + 0.05 * t
     # rounding each coordinate of N(0, sig_p^2 I) gives independent discrete offsets; restricting them
     # to the box is the same as rejecting draws outside it. pmf[i]: P(offset = i - half).
@@ -148,7 +156,7 @@ def rpf_iteration(t: int, box: int, count_div: float, sample_fraction: float, si
     clogc = np.zeros(cap + 1)
     for c in range(1, cap + 1):
         clogc[c] = c * np.log(c)
-    for y in prange(h):
+    for y in range(row0, row1):
         # per-row work buffers, reused across the row's pixels
         gy = np.empty(cap, np.int64)
         gx = np.empty(cap, np.int64)
@@ -357,4 +365,3 @@ def rpf_iteration(t: int, box: int, count_div: float, sample_fraction: float, si
                 for i in range(s):
                     if out[y, x, i, k] > lim:
                         out[y, x, i, k] = lim
-    return out

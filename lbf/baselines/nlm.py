@@ -7,6 +7,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
+from lbf._parallel import run
 from lbf import channels as ch
 from lbf.baselines._common import as_output, box_filter, resolve_params
 from lbf.buffers import PixelBuffers
@@ -37,20 +38,29 @@ class NLMParams:
             raise ValueError(f"NLM weight_threshold must be in [0, 1), got {self.weight_threshold}")
 
 
-@nb.njit(parallel=True, cache=True)
 def _nlm_cross_bands(a: np.ndarray, b: np.ndarray, va: np.ndarray, vb: np.ndarray, r: int, pr: int, k2: float,
                      thresh: float, cap: float, band: int) -> tuple[np.ndarray, np.ndarray]:
     """Cross NL-means over row bands (parallel); returns (A with B's weights, B with A's weights).
 
     Per band and window offset (dy, dx): channel-averaged pixel distances on the band
     plus a ``pr`` halo (clamped at ``cap``), box sums along x (running) then along y
-    (direct), weights, accumulation. Working memory per band is O(band * W).
+    (direct), weights, accumulation. Working memory per band is O(band * W). Bands shared by
+    threads (lbf._parallel).
     """
     h, w, c = a.shape
-    nbands = (h + band - 1) // band
     out_a = np.empty((h, w, c))
     out_b = np.empty((h, w, c))
-    for bi in nb.prange(nbands):
+    run(_nlm_cross_band_items, (h + band - 1) // band, a, b, va, vb, r, pr, k2, thresh, cap, band, out_a, out_b)
+    return out_a, out_b
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _nlm_cross_band_items(b0: int, b1: int, a: np.ndarray, b: np.ndarray, va: np.ndarray, vb: np.ndarray, r: int,
+                          pr: int, k2: float, thresh: float, cap: float, band: int, out_a: np.ndarray,
+                          out_b: np.ndarray) -> None:
+    """Bands [b0, b1) of _nlm_cross_bands into out_a, out_b."""
+    h, w, c = a.shape
+    for bi in range(b0, b1):
         y0 = bi * band
         y1 = min(h, y0 + band)
         e0 = max(0, y0 - pr)
@@ -153,7 +163,6 @@ def _nlm_cross_bands(a: np.ndarray, b: np.ndarray, va: np.ndarray, vb: np.ndarra
                 for cc in range(c):
                     out_a[y, x, cc] = acc_a[y - y0, x, cc] / ws_b[y - y0, x]
                     out_b[y, x, cc] = acc_b[y - y0, x, cc] / ws_a[y - y0, x]
-    return out_a, out_b
 
 
 def dual_buffer_variance(a: np.ndarray, b: np.ndarray, half_var: np.ndarray, smoothing_radius: int) -> np.ndarray:

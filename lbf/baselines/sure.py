@@ -7,6 +7,7 @@ from typing import Any
 import numba as nb
 import numpy as np
 
+from lbf._parallel import run
 from lbf import channels as ch
 from lbf.baselines._common import as_output, normalized_world, pbrt_gaussian_taps, resolve_params, separable_filter
 from lbf.buffers import PixelBuffers
@@ -54,7 +55,6 @@ class SUREDetails:
     sigmas: tuple[float, ...]
 
 
-@nb.njit(parallel=True, cache=True)
 def _bilateral_bank(values: np.ndarray, feats: np.ndarray, fvar: np.ndarray, gstart: np.ndarray,
                     inv_two_sigma2: np.ndarray, var_floor: float, spatial: np.ndarray,
                     radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -64,15 +64,26 @@ def _bilateral_bank(values: np.ndarray, feats: np.ndarray, fvar: np.ndarray, gst
     fvar (H,W,G) per-group variance (sum over components); spatial (S,2R+1,2R+1)
     spatial weights, R = max(radii). The feature factor of pair (i, j) is
     exp(-sum_g inv_two_sigma2[g] * |f_ig - f_jg|^2 / max(v_ig + v_jg, var_floor)).
-    Returns (filtered (S,H,W,C) float32, w_ii / sum_j w_ij (S,H,W) float32).
+    Returns (filtered (S,H,W,C) float32, w_ii / sum_j w_ij (S,H,W) float32). Rows shared by threads.
     """
+    h, w, c = values.shape
+    ns = spatial.shape[0]
+    out = np.empty((ns, h, w, c), np.float32)
+    ratio = np.empty((ns, h, w), np.float32)
+    run(_bilateral_rows, h, values, feats, fvar, gstart, inv_two_sigma2, float(var_floor), spatial, radii, out, ratio)
+    return out, ratio
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _bilateral_rows(row0: int, row1: int, values: np.ndarray, feats: np.ndarray, fvar: np.ndarray,
+                    gstart: np.ndarray, inv_two_sigma2: np.ndarray, var_floor: float, spatial: np.ndarray,
+                    radii: np.ndarray, out: np.ndarray, ratio: np.ndarray) -> None:
+    """Rows [row0, row1) of _bilateral_bank into out, ratio."""
     h, w, c = values.shape
     ns = spatial.shape[0]
     ng = gstart.shape[0] - 1
     rmax = (spatial.shape[1] - 1) // 2
-    out = np.empty((ns, h, w, c), np.float32)
-    ratio = np.empty((ns, h, w), np.float32)
-    for y in nb.prange(h):
+    for y in range(row0, row1):
         acc = np.zeros((ns, c))
         wsum = np.zeros(ns)
         for x in range(w):
@@ -105,7 +116,6 @@ def _bilateral_bank(values: np.ndarray, feats: np.ndarray, fvar: np.ndarray, gst
                 for cc in range(c):
                     out[s, y, x, cc] = acc[s, cc] / wsum[s]
                 ratio[s, y, x] = 1.0 / wsum[s]
-    return out, ratio
 
 
 def _spatial_table(sigmas: tuple[float, ...], radii: list[int]) -> np.ndarray:
