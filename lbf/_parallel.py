@@ -23,6 +23,7 @@ _lock = threading.Lock()
 _threads: int | None = None
 #: Chunks per thread: a few, so that uneven items (border tiles) still balance.
 _CHUNKS_PER_THREAD = 4
+_PREFIX = "lbf-kernel"
 
 
 def num_threads() -> int:
@@ -52,7 +53,7 @@ def _executor(workers: int) -> ThreadPoolExecutor:
         if _pool is None or _pool_size < workers:
             if _pool is not None:
                 _pool.shutdown(wait=False)
-            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lbf-kernel")
+            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=_PREFIX)
             _pool_size = workers
         return _pool
 
@@ -75,7 +76,7 @@ def run(kernel: Callable[..., None], n_items: int, *args, threads: int | None = 
         return
     t = num_threads() if threads is None else max(1, int(threads))
     t = min(t, n)
-    if t == 1:
+    if t == 1 or threading.current_thread().name.startswith(_PREFIX):  # nested in a pool thread: no new tasks
         kernel(0, n, *args)
         return
     todo = iter(chunks(n, t * _CHUNKS_PER_THREAD))  # next() on a list iterator is atomic under the GIL

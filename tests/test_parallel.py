@@ -78,3 +78,17 @@ def test_preprocessing_and_filter_do_not_depend_on_the_thread_count():
         _parallel.set_num_threads(None)
     for one, two in zip(*results):
         np.testing.assert_array_equal(one, two)
+
+
+def test_nested_run_inside_a_pool_thread_does_not_deadlock():
+    out = np.zeros((6, 5), np.int64)
+
+    def inner(start, stop, row):
+        row[start:stop] += 1
+
+    def outer(start, stop):
+        for i in range(start, stop):
+            _parallel.run(inner, 5, out[i], threads=2)
+
+    _parallel.run(outer, 6, threads=2)
+    assert (out == 1).all()
