@@ -343,3 +343,22 @@ print(" ".join(names))
     assert "_nlm" in compiled  # an early stage: not the helper's
     helped = {"_block_stats", "_mad16", "_group_mean", "_avg2", "_dilate3", "_filter_kernel", "_flag_neighbours_rows"}
     assert not compiled & helped
+
+
+def test_first_run_kernels_are_serial():
+    """parallel=True multiplies numba's compile time (docs/benchmarks.md, "First-call compile time"): the
+    kernels of lbf, cbf, sure, lwr, nlm and rpf are serial and run on threads through lbf._parallel."""
+    from numba.core.registry import CPUDispatcher
+
+    names = ["lbf.features._kernels", "lbf.features.prefilter", "lbf.features.secondary", "lbf.features.spikes",
+             "lbf.features.variance", "lbf.filter.fast", "lbf.baselines._common", "lbf.baselines.sure",
+             "lbf.baselines.nlm", "lbf.baselines._lwr_kernels", "lbf.baselines._rpf_kernels"]
+    parallel, checked = [], 0
+    for name in names:
+        for attr, obj in vars(importlib.import_module(name)).items():
+            if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == name:
+                checked += 1
+                if obj.targetoptions.get("parallel"):
+                    parallel.append(f"{name}.{attr}")
+    assert checked >= 25
+    assert not parallel, f"parallel=True kernels on the first-run path: {parallel}"
