@@ -10,9 +10,9 @@ spike removal, NL-means prefilter). The helper reports on its stdout when it sta
 each stage; when the main process reaches a later stage it calls :func:`wait_for` first, which
 waits while the helper is inside that stage (it started that compilation earlier, so it ends
 sooner than a fresh one here), then numba finds the kernels in the cache and loads them. A stage
-the helper has not reached yet the main process compiles itself, as without the helper; numba
-writes cache files atomically, so two processes compiling the same kernel only waste work. The
-helper is stopped when the main process exits.
+the helper has not reached yet the main process compiles itself, as without the helper, and tells
+the helper (a line on its stdin) to skip it. numba writes cache files atomically, so two processes
+compiling the same kernel would only waste work. The helper is stopped when the main process exits.
 
 It only helps when a core is free: by default (``LBF_COMPILE_HELPER`` unset) it starts when there
 are at least 2 cores and the 1-minute load average leaves one idle; ``LBF_COMPILE_HELPER=1``
@@ -72,7 +72,7 @@ def start(method: str | None) -> subprocess.Popen | None:
     if part is None or _started is not None or not _wanted():
         return None
     try:
-        proc = subprocess.Popen([sys.executable, "-m", "lbf._compile_helper", part], stdin=subprocess.DEVNULL,
+        proc = subprocess.Popen([sys.executable, "-m", "lbf._compile_helper", part], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     except OSError:
         return None
@@ -101,6 +101,14 @@ def wait_for(stage: str) -> None:
     with _cond:
         while _running and _stages.get(stage) == "start":
             _cond.wait()
+        if not _running or stage in _stages:
+            return
+        _stages[stage] = "mine"
+    try:  # not reached by the helper: compiled here, so the helper should skip it
+        _started.stdin.write(f"skip {stage}\n")
+        _started.stdin.flush()
+    except (OSError, ValueError, AttributeError):
+        pass
 
 
 def stop() -> None:
@@ -120,7 +128,6 @@ def compile_filter_part() -> None:
     """Run the stages after the prefilter once on tiny random inputs (the argument types real inputs have:
     every wrapper converts its arrays to C-contiguous float32 before calling its kernel)."""
     from lbf.features import _GSTART
-    from lbf.features._kernels import to_hwc
     from lbf.features.secondary import secondary_planar
     from lbf.features.spikes import remove_output_spikes
     from lbf.filter.config import FilterConfig
@@ -130,24 +137,43 @@ def compile_filter_part() -> None:
     rng = np.random.default_rng(0)
     h = w = 16
     nc = int(_GSTART[-1])
-    _say("start secondary")
     m, v = rng.random((nc, h, w), dtype=np.float32), rng.random((nc, h, w), dtype=np.float32)
-    secondary = secondary_planar(m, m, v, 8.0, _GSTART)
-    _say("done secondary")
+    if _stage("secondary"):
+        secondary_planar(m, m, v, 8.0, _GSTART)
+        _say("done secondary")
 
     def hwc(c: int) -> np.ndarray:
         return rng.random((h, w, c), dtype=np.float32) + np.float32(0.1)
 
     inputs = FilterInputs(color=hwc(3), color_var=hwc(3), features=hwc(FEATURE_CHANNELS),
-                          feature_var=hwc(FEATURE_CHANNELS), secondary=to_hwc(secondary), spp=8)
+                          feature_var=hwc(FEATURE_CHANNELS), secondary=hwc(36), spp=8)
     cfg = FilterConfig()
-    _say("start filter")
-    out = apply_filter(inputs, np.full((h, w, cfg.num_theta), 0.5, np.float32), cfg)
-    _say("done filter")
+    if _stage("filter"):
+        apply_filter(inputs, np.full((h, w, cfg.num_theta), 0.5, np.float32), cfg)
+        _say("done filter")
+    out = hwc(3)
     out[5, 5] = 100.0  # a spike, so the replacement kernel compiles too
-    _say("start output_spikes")
-    remove_output_spikes(out)
-    _say("done output_spikes")
+    if _stage("output_spikes"):
+        remove_output_spikes(out)
+        _say("done output_spikes")
+
+
+_skip: set[str] = set()  # in the helper: stages the main process compiles itself
+
+
+def _listen() -> None:
+    for line in sys.stdin:
+        what, _, stage = line.strip().partition(" ")
+        if what == "skip":
+            _skip.add(stage)
+
+
+def _stage(name: str) -> bool:
+    """In the helper: announce stage ``name`` and return True, or False when the main process took it."""
+    if name in _skip:
+        return False
+    _say(f"start {name}")
+    return True
 
 
 def _say(line: str) -> None:
@@ -165,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     from lbf._parallel import set_num_threads
 
     set_num_threads(1)  # tiny input; the main process uses the cores
+    threading.Thread(target=_listen, daemon=True).start()
     PART_FUNCTIONS[args[0]]()
     return 0
 

@@ -322,6 +322,7 @@ def test_compile_helper_compiles_the_kernels_the_pipeline_calls(tmp_path):
     (same argument types), only the early stages' kernels."""
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "LBF_COMPILE_HELPER": "0"}
     out = subprocess.run([sys.executable, "-m", "lbf._compile_helper", "filter"], env=env, capture_output=True,
+                         stdin=subprocess.DEVNULL,
                          text=True, check=True).stdout.split("\n")
     stages = ["secondary", "filter", "output_spikes"]
     assert [line for line in out if line] == [f"{w} {s}" for s in stages for w in ("start", "done")]
