@@ -75,7 +75,8 @@ def notify_first_compile(method: str | None, stream: TextIO | None = None,
     ``method`` picks the rough duration from COLD_SECONDS. A warm run (every kernel in the
     cache) prints nothing: numba raises the compile event only after a cache miss. With
     ``helper``, an empty cache for ``method`` (lbf, cbf), or that first miss, also starts
-    lbf._compile_helper: a second process compiling the pipeline's later kernels meanwhile. Returns the registered listener
+    lbf._compile_helper when LBF_COMPILE_HELPER asks for it (off by default): a second process
+    compiling the pipeline's later kernels meanwhile. Returns the registered listener
     (``numba.core.event.unregister("numba:compile", it)`` removes it).
     """
     from numba.core import event

@@ -287,14 +287,19 @@ def test_cold_call_says_it_compiles_and_warm_call_does_not(tmp_path):
 
 
 def test_compile_helper_switch_and_stage_wait(monkeypatch):
-    """LBF_COMPILE_HELPER=0 never starts it; wait_for blocks exactly while the helper is inside a stage."""
+    """Off unless LBF_COMPILE_HELPER asks; wait_for blocks exactly while the helper is inside a stage."""
     import threading
     import time
 
     from lbf import _compile_helper as helper
 
-    monkeypatch.setenv("LBF_COMPILE_HELPER", "0")
-    assert helper.start("lbf") is None
+    for setting in ("0", ""):
+        monkeypatch.setenv("LBF_COMPILE_HELPER", setting)
+        assert not helper._wanted() and helper.start("lbf") is None
+    monkeypatch.delenv("LBF_COMPILE_HELPER")
+    assert not helper._wanted()  # the default
+    monkeypatch.setenv("LBF_COMPILE_HELPER", "1")
+    assert helper._wanted() == ((os.cpu_count() or 1) >= 2)
     monkeypatch.setenv("LBF_COMPILE_HELPER", "1")
     assert helper.start("nlm") is None  # no helper part for this method
     monkeypatch.setattr(helper, "_started", object())
