@@ -111,15 +111,23 @@ def to_planar(img: np.ndarray, dtype=np.float32) -> np.ndarray:
     return out
 
 
+@nb.njit(**_OPTS)
+def _to_hwc(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
+    """Rows [start, stop) of out (H, W, C) from planar a (C, H, W)."""
+    nc, h, w = a.shape
+    for y in range(start, stop):
+        for x in range(w):
+            for c in range(nc):
+                out[y, x, c] = a[c, y, x]
+
+
 def to_hwc(a: np.ndarray, dtype=np.float32) -> np.ndarray:
-    """(C, H, W) -> contiguous (H, W, C) of ``dtype`` (threaded numpy copies, as to_planar)."""
-    a = np.asarray(a)
-    out = np.empty((a.shape[1], a.shape[2], a.shape[0]), dtype)
+    """(C, H, W) -> contiguous (H, W, C) of ``dtype``.
 
-    def rows(start: int, stop: int) -> None:
-        out[start:stop] = a[:, start:stop].transpose(1, 2, 0)
-
-    run(rows, a.shape[1])
+    A numba kernel: numpy's copy into a few-channel innermost axis takes 2-3x the CPU time."""
+    a = np.ascontiguousarray(a, dtype=dtype)
+    out = np.empty((a.shape[1], a.shape[2], a.shape[0]), a.dtype)
+    run(_to_hwc, a.shape[1], a, out)
     return out
 
 
