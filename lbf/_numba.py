@@ -22,10 +22,11 @@ import time
 from pathlib import Path
 from typing import Callable, TextIO
 
-#: Rough compile seconds of a cold (empty cache) `lbf denoise --method M`: CPU seconds measured on
+#: Rough seconds of a cold (empty cache) `lbf denoise --method M` at 128²: CPU seconds measured on
 #: the development machine (docs/benchmarks.md, "First-call compile time"; numba compiles on one
-#: thread, so about the wall time when the machine is idle). Only used in the notice.
-COLD_SECONDS: dict[str, int] = {"lbf": 50, "cbf": 50, "sure": 5, "lwr": 25, "nlm": 10, "rpf": 25}
+#: thread, so about the wall time when the machine is idle); rpf: its compile part only (its warm
+#: run alone takes ~45 s). Only used in the notice.
+COLD_SECONDS: dict[str, int] = {"lbf": 15, "cbf": 15, "sure": 3, "lwr": 16, "nlm": 4, "rpf": 5}
 
 
 def default_cache_dir() -> Path:
