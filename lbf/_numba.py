@@ -22,10 +22,11 @@ import time
 from pathlib import Path
 from typing import Callable, TextIO
 
-#: Rough compile seconds of a cold (empty cache) `lbf denoise --method M`: CPU seconds measured on
+#: Rough seconds of a cold (empty cache) `lbf denoise --method M` at 128²: CPU seconds measured on
 #: the development machine (docs/benchmarks.md, "First-call compile time"; numba compiles on one
-#: thread, so about the wall time when the machine is idle). Only used in the notice.
-COLD_SECONDS: dict[str, int] = {"lbf": 50, "cbf": 50, "sure": 5, "lwr": 25, "nlm": 10, "rpf": 25}
+#: thread, so about the wall time when the machine is idle); rpf: its compile part only (its warm
+#: run alone takes ~45 s). Only used in the notice.
+COLD_SECONDS: dict[str, int] = {"lbf": 15, "cbf": 15, "sure": 3, "lwr": 16, "nlm": 4, "rpf": 5}
 
 
 def default_cache_dir() -> Path:
@@ -69,12 +70,15 @@ _notified = False
 
 
 def notify_first_compile(method: str | None, stream: TextIO | None = None,
-                         say: Callable[[str], None] | None = None) -> object:
+                         say: Callable[[str], None] | None = None, helper: bool = True) -> object:
     """Print one line the first time this process compiles an lbf kernel (a cache miss).
 
     ``method`` picks the rough duration from COLD_SECONDS. A warm run (every kernel in the
-    cache) prints nothing: numba raises the compile event only after a cache miss. Returns the
-    registered listener (``numba.core.event.unregister("numba:compile", it)`` removes it).
+    cache) prints nothing: numba raises the compile event only after a cache miss. With
+    ``helper``, an empty cache for ``method`` (lbf, cbf), or that first miss, also starts
+    lbf._compile_helper when LBF_COMPILE_HELPER asks for it (off by default): a second process
+    compiling the pipeline's later kernels meanwhile. Returns the registered listener
+    (``numba.core.event.unregister("numba:compile", it)`` removes it).
     """
     from numba.core import event
 
@@ -93,6 +97,10 @@ def notify_first_compile(method: str | None, stream: TextIO | None = None,
             if _notified or not mod.startswith("lbf"):
                 return
             _notified = True
+            if helper:
+                from lbf._compile_helper import start
+
+                start(method)
             if say is not None:
                 say(message())
             else:
@@ -103,6 +111,11 @@ def notify_first_compile(method: str | None, stream: TextIO | None = None,
 
     listener = _Listener()
     event.register("numba:compile", listener)
+    if helper:
+        from lbf._compile_helper import cache_is_cold, start
+
+        if cache_is_cold(method):  # start it now rather than at the first compile, a second earlier
+            start(method)
     return listener
 
 

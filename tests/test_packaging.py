@@ -284,3 +284,87 @@ def test_cold_call_says_it_compiles_and_warm_call_does_not(tmp_path):
     assert "compiling" not in warm.stderr
     done = subprocess.run(LBF + ["warmup", "--methods", "nlm"], env=env, capture_output=True, text=True, check=True)
     assert "lbf warmup: nlm: already cached" in done.stderr
+
+
+def test_compile_helper_switch_and_stage_wait(monkeypatch):
+    """Off unless LBF_COMPILE_HELPER asks; wait_for blocks exactly while the helper is inside a stage."""
+    import threading
+    import time
+
+    from lbf import _compile_helper as helper
+
+    for setting in ("0", ""):
+        monkeypatch.setenv("LBF_COMPILE_HELPER", setting)
+        assert not helper._wanted() and helper.start("lbf") is None
+    monkeypatch.delenv("LBF_COMPILE_HELPER")
+    assert not helper._wanted()  # the default
+    monkeypatch.setenv("LBF_COMPILE_HELPER", "1")
+    assert helper._wanted() == ((os.cpu_count() or 1) >= 2)
+    monkeypatch.setenv("LBF_COMPILE_HELPER", "1")
+    assert helper.start("nlm") is None  # no helper part for this method
+    monkeypatch.setattr(helper, "_started", object())
+    monkeypatch.setattr(helper, "_running", True)
+    monkeypatch.setattr(helper, "_stages", {"filter": "start", "secondary": "done"})
+    t0 = time.perf_counter()
+    helper.wait_for("secondary")  # already done: no wait
+    helper.wait_for("output_spikes")  # not started by the helper: no wait
+    assert time.perf_counter() - t0 < 0.1
+
+    def finish():
+        time.sleep(0.3)
+        with helper._cond:
+            helper._stages["filter"] = "done"
+            helper._cond.notify_all()
+
+    threading.Thread(target=finish).start()
+    helper.wait_for("filter")
+    assert time.perf_counter() - t0 >= 0.25 and helper._stages["filter"] == "done"
+
+
+@pytest.mark.slow
+def test_compile_helper_compiles_the_kernels_the_pipeline_calls(tmp_path):
+    """On an empty cache the helper compiles its stages; a later lbf pipeline run then compiles none of them
+    (same argument types), only the early stages' kernels."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "LBF_COMPILE_HELPER": "0"}
+    out = subprocess.run([sys.executable, "-m", "lbf._compile_helper", "filter"], env=env, capture_output=True,
+                         stdin=subprocess.DEVNULL,
+                         text=True, check=True).stdout.split("\n")
+    stages = ["secondary", "filter", "output_spikes"]
+    assert [line for line in out if line] == [f"{w} {s}" for s in stages for w in ("start", "done")]
+    code = """
+from numba.core import event
+names = []
+class L(event.Listener):
+    def on_start(self, ev): names.append(ev.data["dispatcher"].py_func.__name__)
+    def on_end(self, ev): pass
+event.register("numba:compile", L())
+from lbf.methods import create_method
+from lbf.synthetic import synthetic_buffers
+b, _ = synthetic_buffers(24, 24, spp=4, seed=0)
+create_method("cbf").denoise(b)
+print(" ".join(names))
+"""
+    compiled = set(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                  check=True).stdout.split())
+    assert "_nlm" in compiled  # an early stage: not the helper's
+    helped = {"_block_stats", "_mad16", "_group_mean", "_avg2", "_dilate3", "_filter_kernel", "_flag_neighbours_rows"}
+    assert not compiled & helped
+
+
+def test_first_run_kernels_are_serial():
+    """parallel=True multiplies numba's compile time (docs/benchmarks.md, "First-call compile time"): the
+    kernels of lbf, cbf, sure, lwr, nlm and rpf are serial and run on threads through lbf._parallel."""
+    from numba.core.registry import CPUDispatcher
+
+    names = ["lbf.features._kernels", "lbf.features.prefilter", "lbf.features.secondary", "lbf.features.spikes",
+             "lbf.features.variance", "lbf.filter.fast", "lbf.baselines._common", "lbf.baselines.sure",
+             "lbf.baselines.nlm", "lbf.baselines._lwr_kernels", "lbf.baselines._rpf_kernels"]
+    parallel, checked = [], 0
+    for name in names:
+        for attr, obj in vars(importlib.import_module(name)).items():
+            if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == name:
+                checked += 1
+                if obj.targetoptions.get("parallel"):
+                    parallel.append(f"{name}.{attr}")
+    assert checked >= 25
+    assert not parallel, f"parallel=True kernels on the first-run path: {parallel}"
