@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import math
 import os
 import sys
 import time
@@ -35,7 +36,7 @@ from typing import Any, Callable, Iterator, Optional
 
 import numpy as np
 
-from lbf.datagen.scenes import FAMILIES, make_scene
+from lbf.datagen.scenes import FAMILIES, TRAIN_FAMILIES, make_scene
 from lbf import __version__
 from lbf.buffers import BufferError, validate_spp
 from lbf.config import add_config_arguments, check_same_config, config_from_args, config_to_dict
@@ -47,6 +48,9 @@ from lbf.fsutil import check_result_folder, is_temporary_of
 
 #: Config fields that may differ between a run and its resumption (they do not change the data).
 RESUMABLE_FIELDS = ("out", "workers", "progress", "ray_address", "ref_task_spp")
+
+#: Fields added after datasets were first made: a manifest without them was made with these values.
+NEW_FIELD_DEFAULTS = {"ref_target_error": 0.0, "ref_max_spp": 16384, "ref_error_epsilon": 0.01}
 
 REFERENCE_ITEM = "reference"
 #: Lock file in the dataset folder while a datagen process writes it.
@@ -65,12 +69,22 @@ class DatagenConfig:
     scenes: int = field(default=32, metadata=_h("number of scenes"))
     spp: tuple[int, ...] = field(default=(4, 8, 16, 32, 64),
                                  metadata=_h("noisy spp levels to render per scene (even integers >= 2)"))
-    ref_spp: int = field(default=1024, metadata=_h("samples per pixel of the reference"))
+    ref_spp: int = field(default=1024, metadata=_h(
+        "samples per pixel of the reference (with --ref-target-error: of its first round)"))
+    ref_target_error: float = field(default=0.0, metadata=_h(
+        "render each reference in rounds until the mean over pixels of its per-pixel relative standard error "
+        "(from its own variance, see docs/datagen.md) is at most this, e.g. 0.01; 0: exactly --ref-spp"))
+    ref_max_spp: int = field(default=16384, metadata=_h(
+        "cap on a reference's samples per pixel with --ref-target-error (a reference that cannot reach the "
+        "target stops here)"))
+    ref_error_epsilon: float = field(default=0.01, metadata=_h(
+        "epsilon of the relative standard error (as in relMSE: sqrt(var / (mean^2 + eps)))"))
     res: tuple[int, ...] = field(default=(128, 128), metadata=_h("image width and height in pixels"))
     seed: int = field(default=0, metadata=_h("dataset seed; scene i's seed is derived from it and i"))
     workers: int = field(default=1, metadata=_h("parallel render processes (each uses cores/workers threads)"))
-    families: tuple[str, ...] = field(default=FAMILIES,
-                                      metadata=_h("scene families, assigned round-robin", choices=FAMILIES))
+    families: tuple[str, ...] = field(default=TRAIN_FAMILIES, metadata=_h(
+        "scene families, assigned round-robin (default: every family but the held-out ones, "
+        "lbf.datagen.scenes.HELDOUT_FAMILIES)", choices=FAMILIES))
     samples_spp: tuple[int, ...] = field(default=(8,), metadata=_h(
         "spp levels that also record per-sample data for RPF (a subset of --spp; 0 for none; "
         "when not given: 8 if 8 is among --spp, else none)"))
@@ -116,6 +130,12 @@ class DatagenConfig:
             raise UsageError(f"--samples-spp {' '.join(map(str, extra))} not among --spp {' '.join(map(str, self.spp))}")
         if self.max_depth < 1:
             raise UsageError(f"--max-depth must be >= 1, got {self.max_depth}")
+        if not self.ref_target_error >= 0 or self.ref_target_error == float("inf"):
+            raise UsageError(f"--ref-target-error must be >= 0 (0: off), got {self.ref_target_error}")
+        if self.ref_target_error > 0 and self.ref_max_spp < self.ref_spp:
+            raise UsageError(f"--ref-max-spp {self.ref_max_spp} is below --ref-spp {self.ref_spp}")
+        if not self.ref_error_epsilon > 0:
+            raise UsageError(f"--ref-error-epsilon must be > 0, got {self.ref_error_epsilon}")
         if self.ref_task_spp < 0:
             raise UsageError(f"--ref-task-spp must be >= 0, got {self.ref_task_spp}")
         if self.adaptive is not None:
@@ -181,12 +201,44 @@ def item_is_valid(cfg: DatagenConfig, folder: Path, item: str | int) -> bool:
     try:
         if item == REFERENCE_ITEM:
             ref = exr.read_reference(folder / REFERENCE_NAME)
-            return ref.spp == cfg.ref_spp and ref.mean.shape[:2] == (cfg.height, cfg.width)
+            return reference_fits(cfg, ref)
         spp = int(item)
         buf = exr.read_buffers(folder / buffer_filename(spp), load_samples=spp in cfg.record_spp)
         return buf.spp == spp and (buf.height, buf.width) == (cfg.height, cfg.width)
     except (BufferError, OSError):  # unreadable, truncated, wrong channels: render it again
         return False
+
+
+def reference_fits(cfg: DatagenConfig, ref: Any) -> bool:
+    """True if a Reference read back has the size and sample count (or error target) ``cfg`` asks for."""
+    if ref.mean.shape[:2] != (cfg.height, cfg.width):
+        return False
+    if cfg.ref_target_error <= 0:
+        return ref.spp == cfg.ref_spp and "ref_target_error" not in ref.attributes
+    try:
+        target = float(ref.attributes.get("ref_target_error", "nan"))
+    except (TypeError, ValueError):
+        return False
+    # the header stores a 32-bit float
+    return math.isclose(target, cfg.ref_target_error, rel_tol=1e-6) and cfg.ref_spp <= ref.spp <= cfg.ref_max_spp
+
+
+def reference_info(cfg: DatagenConfig, ref: Any) -> dict[str, Any]:
+    """The manifest's ``reference`` entry of a scene (lbf.dataset): spp reached, relative standard error
+    (mean / p95 / max over pixels, epsilon ``cfg.ref_error_epsilon``), and target and rounds if converged."""
+    from lbf.stats import error_summary, relative_std_error
+
+    err = error_summary(relative_std_error(ref.mean, ref.var, cfg.ref_error_epsilon))
+    info: dict[str, Any] = {"spp": int(ref.spp), "rel_error_mean": round(err["mean"], 6),
+                            "rel_error_p95": round(err["p95"], 6), "rel_error_max": round(err["max"], 6),
+                            "error_epsilon": float(cfg.ref_error_epsilon)}
+    if cfg.ref_target_error > 0:
+        info["target"] = float(cfg.ref_target_error)
+        info["reached"] = bool(err["mean"] <= cfg.ref_target_error)
+        for key in ("ref_rounds", "ref_round_spp"):
+            if key in ref.attributes:
+                info[key[4:]] = ref.attributes[key]
+    return info
 
 
 # ----------------------------------------------------------------- versions (rendering: lbf.datagen.tasks)
@@ -228,7 +280,8 @@ def _open_dataset(cfg: DatagenConfig) -> Manifest:
             manifest = load_manifest(root)
         except DatasetError as exc:
             raise DatagenError(str(exc)) from None
-        check_same_config(manifest.config, config_to_dict(cfg), RESUMABLE_FIELDS, str(root))
+        saved = {**NEW_FIELD_DEFAULTS, **manifest.config}  # manifests older than these fields meant their defaults
+        check_same_config(saved, config_to_dict(cfg), RESUMABLE_FIELDS, str(root))
         return manifest
     if (root / SCENES_DIR).exists() and any((root / SCENES_DIR).iterdir()):
         raise DatagenError(f"{root}: has a {SCENES_DIR}/ folder but no manifest.json; not a dataset made by "
@@ -362,14 +415,20 @@ class _Run:
                 if not params:
                     spec = make_scene(family, seed, cfg.width, cfg.height)
                     params = {**spec.params, "time_strata": spec.time_strata}
-                self.entries[i] = self._entry(i, params)
+                info = dict(old.reference) if old and old.reference else {}
+                if not info:  # a manifest from before the entry existed (or lost): measure the file
+                    from lbf import exr
+
+                    info = reference_info(cfg, exr.read_reference(folder / REFERENCE_NAME))
+                self.entries[i] = self._entry(i, params, info)
             if pending:
                 self.todo.append((i, pending))
 
-    def _entry(self, i: int, params: dict[str, Any]) -> SceneEntry:
+    def _entry(self, i: int, params: dict[str, Any], ref_info: dict[str, Any]) -> SceneEntry:
         sid, family, seed = scene_plan(self.cfg, i)
         return SceneEntry(id=sid, family=family, seed=seed, params=params, spp=list(self.kept_levels[i]),
-                          ref_spp=self.cfg.ref_spp, timings=dict(self.kept_timings[i]), root=self.root)
+                          ref_spp=int(ref_info.get("spp", self.cfg.ref_spp)), timings=dict(self.kept_timings[i]),
+                          root=self.root, reference=dict(ref_info))
 
     def write_manifest(self) -> None:
         m = self.manifest
@@ -382,7 +441,7 @@ class _Run:
         """One item's file is written: enter it in the manifest (rewritten at once)."""
         i, item = msg["index"], msg["item"]
         if item == REFERENCE_ITEM:
-            self.entries[i] = self._entry(i, {**msg["params"], "time_strata": msg["time_strata"]})
+            self.entries[i] = self._entry(i, {**msg["params"], "time_strata": msg["time_strata"]}, msg["reference"])
         entry = self.entries[i]
         entry.timings[item_key(item)] = float(msg["seconds"])
         entry.params.setdefault("item_seeds", {})[item_key(item)] = int(msg["seed"])

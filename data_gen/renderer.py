@@ -25,7 +25,8 @@ import numpy as np
 
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers, Reference, buffers_from_arrays, validate_spp
-from lbf.stats import PixelMoments, half_buffer_stats, variance_of_mean
+from lbf.stats import (REL_ERROR_EPSILON, PixelMoments, error_summary, half_buffer_stats, relative_std_error,
+                       variance_of_mean)
 
 #: Upper bound of samples traced in one integrator call.
 MAX_SAMPLES_PER_PASS = 1 << 21  # bounds Dr.Jit's per-lane state (and the per-sample arrays with records)
@@ -414,6 +415,91 @@ def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp
                            reference_attributes(seed, max_depth, strata, len(plan)))
 
 
+# ----------------------------------------------------------------- references rendered to an error target
+
+#: Safety margin on the 1/sqrt(spp) prediction of the next round's sample count.
+ROUND_MARGIN = 1.1
+#: Bounds on how much one round may multiply the total sample count (the prediction is only an estimate).
+ROUND_GROWTH = (1.25, 4.0)
+
+
+def next_reference_spp(total: int, error: float, target: float, max_spp: int,
+                       pass_spp: int = DEFAULT_REF_PASS_SPP) -> int:
+    """Total samples per pixel after the next round; ``total`` itself means stop.
+
+    Stops when ``error`` (mean per-pixel relative standard error after ``total``
+    spp) is at most ``target``, or ``total`` reached ``max_spp``. Otherwise predicts
+    the count that reaches the target from error ~ 1/sqrt(spp), times ROUND_MARGIN,
+    keeps it within ROUND_GROWTH x total, rounds it up to whole ``pass_spp`` passes
+    (multiples of ``total`` while that is smaller) and caps it at ``max_spp``.
+    """
+    total, max_spp = int(total), int(max_spp)
+    if not error > target or total >= max_spp:  # (a NaN error also stops)
+        return total
+    want = total * (error / target) ** 2 * ROUND_MARGIN
+    want = min(max(want, ROUND_GROWTH[0] * total), ROUND_GROWTH[1] * total)
+    step = max(1, min(int(pass_spp), total))  # whole passes (small totals: multiples of the total so far)
+    want = int(math.ceil(want / step)) * step
+    return min(max(want, total + 1), max_spp)
+
+
+def round_seed(seed: int, round_index: int) -> int:
+    """Base seed of round ``round_index`` of a converged reference (round 0: ``seed`` itself, so a reference
+    that meets its target in the first round is the plain ``render_reference`` at that spp, bit for bit)."""
+    return int(seed) if round_index == 0 else pass_seed(seed, 11, round_index)
+
+
+def render_reference_converged(scene, start_spp: int, seed: int, target: float, max_spp: int, *,
+                               eps: float = REL_ERROR_EPSILON, max_depth: int = 8,
+                               pass_spp: int = DEFAULT_REF_PASS_SPP, set_time: SetTime | None = None,
+                               time_strata: int = 1, sensor: int = 0) -> Reference:
+    """A reference rendered in rounds until its mean per-pixel relative standard error is <= ``target``.
+
+    Round 0 traces ``start_spp`` samples per pixel; after each round the per-pixel
+    relative standard error of the mean (lbf.stats.relative_std_error with ``eps``,
+    from the reference's own variance of the mean) is averaged over pixels, and
+    next_reference_spp picks the next total, up to ``max_spp``. Each round is a
+    reference_plan of its own with its own base seed (round_seed), so no pass seed
+    repeats; every chunk merges into one float64 accumulator exactly as
+    merge_reference does. Returns the Reference with the usual attributes plus
+    ``ref_target_error``, ``ref_error_epsilon``, ``ref_rounds``, ``ref_rel_error_mean``,
+    ``ref_rel_error_p95``, ``ref_rel_error_max`` and ``ref_round_spp`` (totals after each round, text).
+    """
+    start_spp, max_spp = int(start_spp), int(max_spp)
+    if start_spp < 2 or max_spp < start_spp:
+        raise ValueError(f"need 2 <= start_spp <= max_spp, got {start_spp} and {max_spp}")
+    if not target > 0:
+        raise ValueError(f"target error must be > 0, got {target}")
+    _check_common(start_spp, time_strata, max_depth)
+    runner = _PassRunner(scene, max_depth, start_spp, sensor)
+    h, w, npix = runner.height, runner.width, runner.npix
+    acc = PixelMoments(npix, 3)
+    timed = set_time is not None
+    total, n_pass, rounds, totals, n_round = 0, 0, 0, [], start_spp
+    strata = 1
+    while True:
+        rs = round_seed(seed, rounds)
+        plan = reference_plan(n_round, rs, pass_spp=pass_spp, time_strata=time_strata, timed=timed)
+        for _p, p0, p1, n, mean_b, m2_b in _trace_reference(runner, plan, range(len(plan)), rs, set_time, _NoBar()):
+            acc.add(p0, p1, n, mean_b, m2_b)
+        strata = max(strata, min(time_strata, n_round) if timed else 1)
+        total += n_round
+        n_pass += len(plan)
+        rounds += 1
+        totals.append(total)
+        var = variance_of_mean(acc.counts, acc.m2).reshape(h, w, 3)
+        summary = error_summary(relative_std_error(acc.mean.reshape(h, w, 3), var, eps))
+        nxt = next_reference_spp(total, summary["mean"], target, max_spp, pass_spp)
+        if nxt <= total:
+            break
+        n_round = nxt - total
+    attrs = reference_attributes(seed, max_depth, strata, n_pass)
+    attrs.update(ref_target_error=float(target), ref_error_epsilon=float(eps), ref_rounds=rounds,
+                 ref_rel_error_mean=summary["mean"], ref_rel_error_p95=summary["p95"],
+                 ref_rel_error_max=summary["max"], ref_round_spp=" ".join(map(str, totals)))
+    return Reference(acc.mean.reshape(h, w, 3).astype(np.float32), var.astype(np.float32), total, attrs)
+
+
 class _NoBar:
     def update(self, n: int = 1) -> None:
         pass
@@ -432,4 +518,4 @@ def _progress(enabled: bool, total: int, desc: str):
 
 __all__ = ["render_buffers", "render_reference", "renderer_name", "pass_seed", "split_count",
            "reference_plan", "render_reference_passes", "merge_reference", "reference_attributes",
-           "MAX_SAMPLES_PER_PASS"]
+           "MAX_SAMPLES_PER_PASS", "render_reference_converged", "next_reference_spp", "round_seed"]

@@ -14,7 +14,16 @@ textured floors, a touch of depth of field or environment light):
 - ``envmap``: lighting from a procedural float32 lat-long sky (sun, clouds, ground);
 - ``indirect``: a closed room lit by a light hidden behind a partition (bounces only);
 - ``motion``: moving objects; rendered in ``time_strata`` passes, each at one
-  shutter time set through ``make_set_time(scene)`` (mi.traverse parameters).
+  shutter time set through ``make_set_time(scene)`` (mi.traverse parameters);
+- ``thin``: a lattice of bars and loose wires a pixel wide or less;
+- ``many_lights``: 8-40 small coloured spherical lights;
+- ``hifreq``: checkerboards and bitmaps at high uv scales on every surface, grazing views;
+- ``mixed``: rough conductor, dielectric and diffuse objects in the same scene;
+- ``hard_lights``: delta lights only (a directional sun, spot lights) plus a fill;
+- ``window_room``: a closed room lit by a sky through one window.
+
+Participating media are not among them: the lbf_features integrator traces surfaces only.
+``HELDOUT_FAMILIES`` are kept out of training sets (``TRAIN_FAMILIES``).
 
 The film is always an ``hdrfilm`` with a ``box`` reconstruction filter (pixel
 noise must be independent). The sensor's sampler is ``independent`` and the
@@ -33,7 +42,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-FAMILIES: tuple[str, ...] = ("dof", "soft_shadows", "glossy", "glass", "textured", "envmap", "indirect", "motion")
+FAMILIES: tuple[str, ...] = ("dof", "soft_shadows", "glossy", "glass", "textured", "envmap", "indirect", "motion",
+                              "thin", "many_lights", "hifreq", "mixed", "hard_lights", "window_room")
+#: Families never rendered into training data: a held-out set draws on them (and on other dataset seeds) to test
+#: generalisation to effects the network has not seen (docs/datagen.md, "Training and held-out split").
+HELDOUT_FAMILIES: tuple[str, ...] = ("mixed", "hard_lights")
+#: The families of a training set (``lbf datagen``'s default): every family but HELDOUT_FAMILIES, in FAMILIES order.
+TRAIN_FAMILIES: tuple[str, ...] = tuple(f for f in FAMILIES if f not in HELDOUT_FAMILIES)
 
 #: Number of time-stratified passes of the motion family (divides every spp in 4 8 16 32 64).
 MOTION_TIME_STRATA = 4
@@ -670,9 +685,215 @@ def _family_motion(rng, w, h):
     return scene, params, motion
 
 
+# ----------------------------------------------------------------- families added for issue 12 (more variety)
+
+def _family_thin(rng, w, h):
+    """Thin geometry: a lattice of bars (a fence or grid) and loose wires, some of them in front of objects."""
+    scene, params = _base(), {}
+    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
+    if rng.random() < 0.7:
+        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    objs = [_object(rng, p, *_material(rng)) for p in _place(rng, int(rng.integers(1, 4)), 1.6, 1.3)]
+    params["objects"] = _add_objects(scene, objs)
+    bar_bsdf, bar_p = _material(rng, weights={"diffuse": 0.5, "roughconductor": 0.3, "roughplastic": 0.2})
+    # a lattice: vertical and horizontal bars in a plane between the objects and the camera
+    gz = float(rng.uniform(0.8, 2.2))
+    half_t = float(rng.uniform(0.006, 0.03))            # bar half thickness: a pixel or less at 128 px
+    nx, ny = int(rng.integers(4, 16)), int(rng.integers(0, 10))
+    top = float(rng.uniform(1.2, 2.8))
+    xs = np.linspace(-2.2, 2.2, nx) + rng.uniform(-0.05, 0.05, nx)
+    ys = np.linspace(0.15, top, ny) if ny else np.zeros(0)
+    for i, x in enumerate(xs):
+        scene[f"bar_v{i}"] = {"type": "cube", "to_world": _transform([x, top / 2, gz], [half_t, top / 2, half_t]),
+                              "bsdf": bar_bsdf}
+    for j, y in enumerate(ys):
+        scene[f"bar_h{j}"] = {"type": "cube", "to_world": _transform([0.0, y, gz], [2.3, half_t, half_t]),
+                              "bsdf": bar_bsdf}
+    params["lattice"] = {"z": gz, "half_thickness": half_t, "x": _f(xs), "y": _f(ys), "material": bar_p}
+    # loose wires: thin open cylinders between random points
+    wires = []
+    wire_bsdf, wire_p = _material(rng, weights={"diffuse": 0.4, "conductor": 0.2, "roughconductor": 0.4})
+    for k in range(int(rng.integers(3, 12))):
+        p0 = rng.uniform([-2.5, 0.05, -2.5], [2.5, 2.5, 2.5])
+        p1 = p0 + rng.normal(0, 1.5, 3)
+        p1[1] = abs(p1[1])
+        r = float(rng.uniform(0.004, 0.025))
+        scene[f"wire{k}"] = {"type": "cylinder", "p0": _f(p0), "p1": _f(p1), "radius": r, "bsdf": wire_bsdf}
+        wires.append({"p0": _f(p0), "p1": _f(p1), "radius": r})
+    params["wires"] = {"wires": wires, "material": wire_p}
+    pos = np.array([rng.uniform(-3, 3), rng.uniform(4, 6.5), rng.uniform(-2, 3)])
+    scene["light"], params["light"] = _area_light(rng, pos, [0, 0, 0], (rng.uniform(0.3, 1.5),) * 2,
+                                                   power=rng.uniform(0.8, 1.4))
+    _fill_light(rng, scene, params, 0.8, (0.1, 0.5))
+    scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.7, 0], (5.5, 8.5), (8, 35),
+                                                thinlens=_maybe_dof(rng, 0.15, 6.0))
+    return scene, params
+
+
+def _family_many_lights(rng, w, h):
+    """Many small coloured spherical lights (8-40) and at most a dim fill: light-selection noise."""
+    scene, params = _base(), {}
+    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
+    if rng.random() < 0.6:
+        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    pts = _place(rng, int(rng.integers(2, 6)), 1.8, 1.2)
+    objs = [_object(rng, p, *_material(rng)) for p in pts]
+    params["objects"] = _add_objects(scene, objs)
+    n = int(rng.integers(8, 41))
+    total = float(rng.uniform(0.8, 1.5))
+    lights = []
+    for i in range(n):
+        pos = rng.uniform([-3.0, 0.3, -3.0], [3.0, 3.5, 3.0])
+        radius = float(rng.uniform(0.03, 0.12))
+        d, lp = _sphere_light(rng, pos, radius, [pos[0], 0.0, pos[2]], power=total * 4.0 / n)
+        colour = np.array(_random_colour(rng, 0.3, 1.0))
+        colour = colour / colour.max()
+        d["emitter"]["radiance"] = _rgb(np.asarray(lp["radiance"]) * colour)
+        lp["radiance"] = _f(np.asarray(lp["radiance"]) * colour)
+        scene[f"light{i}"] = d
+        lights.append(lp)
+    params["lights"] = lights
+    _fill_light(rng, scene, params, 0.5, (0.02, 0.1))
+    scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.6, 0], (5.5, 9), (10, 40))
+    return scene, params
+
+
+def _hifreq_texture(rng) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A checkerboard or striped/dotted bitmap at a high uv scale (many cycles per pixel far away)."""
+    if rng.random() < 0.5:
+        return _checker_texture(rng, float(rng.choice([32.0, 64.0, 128.0, 256.0])))
+    return _bitmap_texture(rng, str(rng.choice(["stripes", "dots", "bricks", "noise"])),
+                           float(rng.choice([6.0, 12.0, 24.0, 48.0])))
+
+
+def _family_hifreq(rng, w, h):
+    """High-frequency textures at several scales on every surface, seen at grazing angles (moire, aliasing)."""
+    scene, params = _base(), {}
+    tex, tp = _hifreq_texture(rng)
+    scene["floor"] = {"type": "rectangle", "to_world": _transform([0, 0, 0], [12.0, 12.0, 1.0], rotate_x=-90),
+                      "bsdf": {"type": "diffuse", "reflectance": tex}}
+    params["floor"] = {"size": 12.0, "material": {"bsdf": "diffuse", **tp}}
+    tex, tp = _hifreq_texture(rng)
+    scene["backdrop"] = {"type": "rectangle", "to_world": _transform([0, 6.0, -4.0], [12.0, 6.0, 1.0]),
+                         "bsdf": {"type": "diffuse", "reflectance": tex}}
+    params["backdrop"] = {"z": -4.0, "material": {"bsdf": "diffuse", **tp}}
+    objs = []
+    for p in _place(rng, int(rng.integers(2, 5)), 1.8, 1.2):
+        tex, tp = _hifreq_texture(rng)
+        bsdf: dict[str, Any] = {"type": "diffuse", "reflectance": tex}
+        if rng.random() < 0.3:
+            bsdf = {"type": "roughplastic", "diffuse_reflectance": tex, "alpha": float(rng.uniform(0.05, 0.3))}
+        objs.append(_object(rng, p, bsdf, {"bsdf": bsdf["type"], **tp}, shape=str(rng.choice(["sphere", "cube"]))))
+    params["objects"] = _add_objects(scene, objs)
+    pos = np.array([rng.uniform(-4, 4), rng.uniform(4, 6), rng.uniform(0, 4)])
+    scene["light"], params["light"] = _area_light(rng, pos, [0, 0, 0], (rng.uniform(0.5, 2.0),) * 2,
+                                                   power=rng.uniform(0.8, 1.3))
+    _fill_light(rng, scene, params, 0.7, (0.1, 0.4))
+    scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.4, 0], (5, 10), (3, 20), fov=(30, 55),
+                                                thinlens=_maybe_dof(rng, 0.15, 7.0))
+    return scene, params
+
+
+def _family_mixed(rng, w, h):
+    """Mixed materials in one scene: at least one rough conductor, one dielectric and one diffuse object."""
+    scene, params = _base(), {}
+    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
+    if rng.random() < 0.6:
+        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    pts = _place(rng, int(rng.integers(4, 8)), 2.0, 1.1)
+    kinds = ["roughconductor", str(rng.choice(["dielectric", "roughdielectric"])), "diffuse"]
+    kinds += [str(k) for k in rng.choice(["roughplastic", "principled", "textured", "conductor", "roughconductor",
+                                          "roughdielectric", "diffuse"], size=len(pts) - 3)]
+    order = rng.permutation(len(pts))
+    objs = [_object(rng, pts[int(i)], *_material(rng, kinds[k])) for k, i in enumerate(order)]
+    params["objects"] = _add_objects(scene, objs)
+    for i in range(int(rng.integers(1, 3))):
+        pos = np.array([rng.uniform(-4, 4), rng.uniform(3.5, 6), rng.uniform(-3, 4)])
+        scene[f"light{i}"], params[f"light{i}"] = _area_light(rng, pos, [0, 0.5, 0], (rng.uniform(0.3, 1.2),) * 2,
+                                                              power=rng.uniform(0.6, 1.2))
+    _fill_light(rng, scene, params, 0.8, (0.1, 0.4))
+    scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.5, 0], (5, 8.5), (10, 40),
+                                                thinlens=_maybe_dof(rng, 0.15, 6.5))
+    return scene, params
+
+
+def _family_hard_lights(rng, w, h):
+    """Delta lights only (a directional sun and 0-2 spot lights) plus a fill: hard-edged shadows and light pools."""
+    scene, params = _base(), {}
+    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
+    if rng.random() < 0.6:
+        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    pts = _place(rng, int(rng.integers(2, 5)), 1.7, 1.2)
+    objs = [_object(rng, p, *_material(rng)) for p in pts]
+    for p in _place(rng, int(rng.integers(0, 4)), 2.0, 0.5, pts):  # posts: long shadows
+        objs.append(_object(rng, p, *_material(rng, "diffuse"), shape="cylinder", size=float(rng.uniform(0.05, 0.12))))
+    params["objects"] = _add_objects(scene, objs)
+    el, az = float(rng.uniform(15, 70)), float(rng.uniform(0, 360))
+    d = -np.array([math.cos(math.radians(el)) * math.cos(math.radians(az)), math.sin(math.radians(el)),
+                   math.cos(math.radians(el)) * math.sin(math.radians(az))])
+    irr = float(rng.uniform(1.5, 3.5)) * (1.0 + 0.15 * rng.uniform(-1, 1, 3)) * np.array([1.0, 0.95, 0.85])
+    scene["sun"] = {"type": "directional", "direction": _f(d), "irradiance": _rgb(irr)}
+    params["sun"] = {"elevation": el, "azimuth": az, "irradiance": _f(irr)}
+    spots = []
+    for i in range(int(rng.integers(0, 3))):
+        pos = np.array([rng.uniform(-3, 3), rng.uniform(3, 5), rng.uniform(-2, 3)])
+        target = np.array([rng.uniform(-1.5, 1.5), 0.0, rng.uniform(-1.5, 1.5)])
+        cutoff = float(rng.uniform(12, 35))
+        dist2 = float(np.sum((target - pos) ** 2))
+        intensity = float(rng.uniform(1.0, 3.0)) * dist2 * np.array(_random_colour(rng, 0.5, 1.0))
+        scene[f"spot{i}"] = {"type": "spot", "to_world": _look_at(pos, target, _up_for(target - pos)),
+                             "intensity": _rgb(intensity), "cutoff_angle": cutoff,
+                             "beam_width": cutoff * float(rng.uniform(0.5, 0.9))}
+        spots.append({"position": _f(pos), "target": _f(target), "cutoff": cutoff, "intensity": _f(intensity)})
+    params["spots"] = spots
+    _fill_light(rng, scene, params, 1.0, (0.05, 0.25))
+    scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.5, 0], (5.5, 9), (10, 45), azimuth_deg=(-60, 60))
+    return scene, params
+
+
+def _family_window_room(rng, w, h):
+    """A closed room lit only through a window in one wall by a procedural sky with a sun: a beam and bounces."""
+    scene, params = _base(), {}
+    hw, hh, hd = float(rng.uniform(2.5, 4.0)), float(rng.uniform(1.6, 2.4)), float(rng.uniform(3.0, 4.5))
+    wall_mat, wp = _material(rng, weights={"diffuse": 0.8, "textured": 0.2})
+    floor_mat, fp = _material(rng, weights={"diffuse": 0.4, "textured": 0.4, "roughplastic": 0.2})
+    rects = {
+        "floor": (_transform([0, 0, 0], [hw, hd, 1], rotate_x=-90), floor_mat),
+        "ceiling": (_transform([0, 2 * hh, 0], [hw, hd, 1], rotate_x=90), wall_mat),
+        "back": (_transform([0, hh, -hd], [hw, hh, 1]), wall_mat),
+        "front": (_transform([0, hh, hd], [hw, hh, 1], rotate_y=180), wall_mat),
+        "right": (_transform([hw, hh, 0], [hd, hh, 1], rotate_y=-90), wall_mat),
+    }
+    # the left wall (x = -hw) is four panels around a window opening
+    wz, wy = float(rng.uniform(-hd * 0.5, hd * 0.5)), float(rng.uniform(hh * 0.6, hh * 1.2))
+    ww, wh = float(rng.uniform(0.4, 1.2)), float(rng.uniform(0.4, 0.9))
+    z0, z1, y0, y1 = wz - ww, wz + ww, wy - wh, wy + wh
+    panels = {"below": (-hd, hd, 0.0, y0), "above": (-hd, hd, y1, 2 * hh),
+              "side0": (-hd, z0, y0, y1), "side1": (z1, hd, y0, y1)}
+    for name, (za, zb, ya, yb) in panels.items():
+        rects[f"left_{name}"] = (_transform([-hw, (ya + yb) / 2, (za + zb) / 2], [(zb - za) / 2, (yb - ya) / 2, 1],
+                                            rotate_y=90), wall_mat)
+    for name, (tw, bsdf) in rects.items():
+        scene[f"wall_{name}"] = {"type": "rectangle", "to_world": tw, "bsdf": bsdf}
+    params["room"] = {"half_width": hw, "half_height": hh, "half_depth": hd, "walls": wp, "floor": fp,
+                      "window": {"z": wz, "y": wy, "half_width": ww, "half_height": wh}}
+    objs = [_object(rng, np.array([p[0] * hw / 2.5, p[1] * hd / 2.5]), *_material(rng))
+            for p in _place(rng, int(rng.integers(2, 5)), 1.8, 1.3)]
+    params["objects"] = _add_objects(scene, objs)
+    scene["env"], params["env"] = _envmap_emitter(rng, float(rng.uniform(3.0, 8.0)))
+    origin = np.array([rng.uniform(0.2, hw * 0.8), rng.uniform(0.8, min(1.6, hh * 1.2)), rng.uniform(hd * 0.4, hd - 0.3)])
+    target = np.array([-hw * rng.uniform(0.2, 0.9), rng.uniform(0.3, hh), rng.uniform(-hd * 0.6, 0.0)])
+    fov = float(rng.uniform(45, 65))
+    scene["sensor"] = _sensor(w, h, origin, target, fov)
+    params["camera"] = {"origin": _f(origin), "target": _f(target), "fov": fov}
+    return scene, params
+
+
 _BUILDERS: dict[str, Callable] = {
     "dof": _family_dof, "soft_shadows": _family_soft_shadows, "glossy": _family_glossy, "glass": _family_glass,
     "textured": _family_textured, "envmap": _family_envmap, "indirect": _family_indirect, "motion": _family_motion,
+    "thin": _family_thin, "many_lights": _family_many_lights, "hifreq": _family_hifreq, "mixed": _family_mixed,
+    "hard_lights": _family_hard_lights, "window_room": _family_window_room,
 }
 
 

@@ -70,8 +70,12 @@ def render_task(cfg_dict: dict[str, Any], index: int, item: str | int,
     spec, scene, set_time = _scene(cfg_dict, index)
     rseed = item_seed(seed, item)
     t0 = time.perf_counter()
-    if item == REFERENCE_ITEM:
-        result: Any = renderer.render_reference_passes(scene, cfg.ref_spp, rseed, passes, max_depth=cfg.max_depth,
+    if item == REFERENCE_ITEM and passes is None:  # rendered in rounds to an error target: one task, whole
+        result: Any = renderer.render_reference_converged(
+            scene, cfg.ref_spp, rseed, cfg.ref_target_error, cfg.ref_max_spp, eps=cfg.ref_error_epsilon,
+            max_depth=cfg.max_depth, set_time=set_time, time_strata=spec.time_strata)
+    elif item == REFERENCE_ITEM:
+        result = renderer.render_reference_passes(scene, cfg.ref_spp, rseed, passes, max_depth=cfg.max_depth,
                                                        set_time=set_time, time_strata=spec.time_strata)
     elif cfg.adaptive is not None:  # an adaptively sampled level (lbf.datagen.adaptive); no records
         from lbf.datagen.adaptive import render_datagen_level
@@ -101,6 +105,9 @@ def plan_tasks(cfg: Any, todo: list[tuple[int, list[str | int]]]) -> list[Task]:
     for index, items in todo:
         for item in items:
             if item != REFERENCE_ITEM:
+                tasks.append((index, item, None))
+                continue
+            if cfg.ref_target_error > 0:  # rounds depend on the error so far: the whole reference is one task
                 tasks.append((index, item, None))
                 continue
             # the pass count depends on the scene's time strata (motion): plan with the real ones
@@ -137,6 +144,18 @@ def _check_buffers(cfg: Any, msg: dict[str, Any]) -> Any:
     return buf
 
 
+def _check_reference(cfg: Any, ref: Any) -> Any:
+    from lbf.buffers import Reference
+    from lbf.datagen.datagen import reference_fits
+
+    if not isinstance(ref, Reference):
+        raise ValueError(f"task result is {type(ref).__name__}, not Reference")
+    if not reference_fits(cfg, ref):
+        raise ValueError(f"task result is a {ref.mean.shape[1]}x{ref.mean.shape[0]} reference at {ref.spp} spp, "
+                         f"expected {cfg.width}x{cfg.height} at {cfg.ref_spp}..{cfg.ref_max_spp} spp")
+    return ref
+
+
 def run_items(cfg: Any, todo: list[tuple[int, list[str | int]]], record: Callable[[dict[str, Any]], None],
               executor: Executor | None = None) -> None:
     """Render the pending items of ``todo`` on ``executor`` (default: from cfg.workers / cfg.ray_address).
@@ -149,7 +168,7 @@ def run_items(cfg: Any, todo: list[tuple[int, list[str | int]]], record: Callabl
     """
     from lbf import exr
     from lbf.dataset import REFERENCE_NAME, SCENES_DIR, buffer_filename
-    from lbf.datagen.datagen import REFERENCE_ITEM, scene_plan
+    from lbf.datagen.datagen import REFERENCE_ITEM, reference_info, scene_plan
     from lbf.datagen.renderer import merge_reference, reference_attributes
 
     tasks = plan_tasks(cfg, todo)
@@ -188,16 +207,20 @@ def run_items(cfg: Any, todo: list[tuple[int, list[str | int]]], record: Callabl
             parts.append(msg)
             if len(parts) < groups[index]:
                 continue
-            parts.sort(key=lambda m: m["passes"][0])
-            chunks = [c for m in parts for c in m["result"]]
-            strata = min(int(msg["time_strata"]), cfg.ref_spp) if msg["timed"] else 1
-            n_pass = sum(len(m["passes"]) for m in parts)
-            ref = merge_reference(cfg.width, cfg.height, cfg.ref_spp, chunks,
-                                  {**reference_attributes(msg["seed"], cfg.max_depth, strata, n_pass), **attrs})
+            if msg["passes"] is None:  # a converged reference, whole
+                ref = _check_reference(cfg, msg["result"])
+                ref = dataclasses.replace(ref, attributes={**ref.attributes, **attrs})
+            else:
+                parts.sort(key=lambda m: m["passes"][0])
+                chunks = [c for m in parts for c in m["result"]]
+                strata = min(int(msg["time_strata"]), cfg.ref_spp) if msg["timed"] else 1
+                n_pass = sum(len(m["passes"]) for m in parts)
+                ref = merge_reference(cfg.width, cfg.height, cfg.ref_spp, chunks,
+                                      {**reference_attributes(msg["seed"], cfg.max_depth, strata, n_pass), **attrs})
             folder.mkdir(parents=True, exist_ok=True)
             exr.write_reference(folder / REFERENCE_NAME, ref)
             del ref_parts[index], groups[index]
-            record(_summary(msg, sum(m["seconds"] for m in parts)))
+            record({**_summary(msg, sum(m["seconds"] for m in parts)), "reference": reference_info(cfg, ref)})
             for held in waiting.pop(index, []):
                 record(held)
     finally:

@@ -14,7 +14,13 @@
      "versions": {"mitsuba": "...", "drjit": "...", "variant": "..."},
      "scenes": [{"id": "0003_glossy", "family": "glossy", "seed": 17,
                  "params": {...}, "spp": [4, 8], "ref_spp": 1024,
-                 "timings": {"spp4": 0.8, "reference": 12.0}}, ...]}
+                 "timings": {"spp4": 0.8, "reference": 12.0},
+                 "reference": {"spp": 1024, "rel_error_mean": 0.012, ...}}, ...]}
+
+``reference`` (optional; absent in older manifests) describes the reference file:
+the samples per pixel it reached and its per-pixel relative standard error
+(lbf.stats.relative_std_error) as mean / p95 / max over pixels, with the target and
+rounds of a reference rendered to an error target (``lbf datagen --ref-target-error``).
 
 A scene entry lists only the spp levels that finished; the files are the truth
 (a listed file that fails to read is reported by the reader that opens it).
@@ -53,6 +59,8 @@ class SceneEntry:
     ref_spp: int = 0
     timings: dict[str, float] = field(default_factory=dict)
     root: Path = Path(".")
+    #: How far the reference converged (module doc); {} when the manifest predates it.
+    reference: dict[str, Any] = field(default_factory=dict)
 
     @property
     def folder(self) -> Path:
@@ -67,7 +75,8 @@ class SceneEntry:
 
     def to_json(self) -> dict[str, Any]:
         return {"id": self.id, "family": self.family, "seed": self.seed, "params": self.params,
-                "spp": sorted(self.spp), "ref_spp": self.ref_spp, "timings": self.timings}
+                "spp": sorted(self.spp), "ref_spp": self.ref_spp, "timings": self.timings,
+                **({"reference": self.reference} if self.reference else {})}
 
 
 @dataclass
@@ -115,7 +124,7 @@ def load_manifest(root: str | os.PathLike) -> Manifest:
             scenes.append(SceneEntry(id=str(s["id"]), family=str(s["family"]), seed=int(s["seed"]),
                                      params=dict(s.get("params", {})), spp=[int(v) for v in s.get("spp", [])],
                                      ref_spp=int(s.get("ref_spp", 0)), timings=dict(s.get("timings", {})),
-                                     root=root))
+                                     root=root, reference=dict(s.get("reference", {}))))
         except (KeyError, TypeError, ValueError) as exc:
             raise DatasetError(f"{path}: scene entry {i} malformed ({exc})") from None
     extra = {k: v for k, v in data.items() if k not in ("format", "lbf_version", "config", "versions", "scenes")}

@@ -77,3 +77,29 @@ def stats_from_samples(samples: np.ndarray) -> dict[str, np.ndarray]:
     halves[0].add_samples(flat[:, : s // 2])
     halves[1].add_samples(flat[:, s // 2:])
     return {k: v.reshape(h, w, c).astype(np.float32) for k, v in half_buffer_stats(*halves).items()}
+
+
+#: Default epsilon of :func:`relative_std_error`: the relMSE epsilon (lbf.metrics, the training loss).
+REL_ERROR_EPSILON = 0.01
+
+
+def relative_std_error(mean: np.ndarray, var_of_mean: np.ndarray, eps: float = REL_ERROR_EPSILON) -> np.ndarray:
+    """Per-pixel relative standard error of an estimated image, (H, W) float32 >= 0.
+
+    ``mean`` and ``var_of_mean`` are (H, W, 3): a pixel mean and the variance of that
+    mean (a reference's ``color.mean`` / ``color.var``). The error is
+    sqrt(mean_c var_c / (mean_c^2 + eps)), the square root of the relMSE (same eps)
+    that the estimate's own noise adds, in expectation, to a comparison against it;
+    for bright pixels it is the standard error over the value.
+    """
+    m = np.asarray(mean, np.float64)
+    v = np.maximum(np.asarray(var_of_mean, np.float64), 0.0)
+    if m.shape != v.shape or m.ndim != 3:
+        raise ValueError(f"mean {m.shape} and variance {v.shape} must both be (H, W, C)")
+    return np.sqrt((v / (m * m + float(eps))).mean(axis=-1)).astype(np.float32)
+
+
+def error_summary(err: np.ndarray) -> dict[str, float]:
+    """``{'mean', 'p95', 'max'}`` of a per-pixel error map (plain floats, for manifests and reports)."""
+    e = np.asarray(err, np.float64).ravel()
+    return {"mean": float(e.mean()), "p95": float(np.quantile(e, 0.95)), "max": float(e.max())}

@@ -194,8 +194,9 @@ def test_seeds_are_distinct_and_stable():
     cfg = DatagenConfig(scenes=16, seed=0)
     plans = [datagen.scene_plan(cfg, i) for i in range(16)]
     assert len({p[2] for p in plans}) == 16
-    assert [p[1] for p in plans[:8]] == list(cfg.families)
-    assert plans[9][0] == "0009_soft_shadows"
+    n = len(cfg.families)
+    assert [p[1] for p in plans[:n]] == list(cfg.families)
+    assert plans[n + 1][0] == f"{n + 1:04d}_soft_shadows"
     s = plans[0][2]
     items = [datagen.item_seed(s, it) for it in ("reference", 2, 4, 8)]
     assert len(set(items)) == 4

@@ -105,3 +105,82 @@ def test_sky_envmap_layout(rng):
     assert row < 8
     assert img.max() > 10 * np.median(img)
     assert params["sun_strength"] > 0
+
+
+# ----------------------------------------------------------------- the families added for issue 12
+
+NEW_FAMILIES = ("thin", "many_lights", "hifreq", "mixed", "hard_lights", "window_room")
+
+
+def test_train_and_heldout_families_partition_the_families():
+    assert set(NEW_FAMILIES) <= set(FAMILIES)
+    assert set(scenes.TRAIN_FAMILIES) | set(scenes.HELDOUT_FAMILIES) == set(FAMILIES)
+    assert not set(scenes.TRAIN_FAMILIES) & set(scenes.HELDOUT_FAMILIES)
+    assert scenes.HELDOUT_FAMILIES and len(scenes.TRAIN_FAMILIES) >= 8
+    from lbf.datagen.datagen import DatagenConfig
+
+    assert DatagenConfig().families == scenes.TRAIN_FAMILIES
+
+
+def _bsdf_types(scene_dict) -> list[str]:
+    out = []
+    for v in scene_dict.values():
+        if isinstance(v, dict) and "bsdf" in v:
+            out.append(v["bsdf"]["type"])
+    return out
+
+
+def _emitters(scene_dict) -> list[str]:
+    out = []
+    for v in scene_dict.values():
+        if isinstance(v, dict):
+            if "emitter" in v:
+                out.append("area")
+            elif v.get("type") in ("directional", "spot", "point", "envmap", "constant"):
+                out.append(v["type"])
+    return out
+
+
+def _check_structure(family: str, spec) -> None:
+    """What each new family promises, read off the drawn scene (so a family that lost its effect fails)."""
+    d, p = spec.scene_dict, spec.params
+    if family == "thin":
+        assert p["lattice"]["half_thickness"] <= 0.03 and len(p["lattice"]["x"]) >= 4
+        assert p["wires"]["wires"] and max(w["radius"] for w in p["wires"]["wires"]) <= 0.025
+    elif family == "many_lights":
+        assert _emitters(d).count("area") >= 8
+        assert all(lp["radius"] <= 0.12 for lp in p["lights"])
+    elif family == "hifreq":
+        scales = [p["floor"]["material"]["uv_scale"], p["backdrop"]["material"]["uv_scale"]]
+        scales += [o["material"]["uv_scale"] for o in p["objects"]]
+        assert min(scales) >= 6 and max(scales) >= 12
+    elif family == "mixed":
+        kinds = set(_bsdf_types(d))
+        assert "roughconductor" in kinds and "diffuse" in kinds
+        assert kinds & {"dielectric", "roughdielectric"}
+    elif family == "hard_lights":
+        em = _emitters(d)
+        assert "directional" in em and "area" not in em and "envmap" not in em[:1]
+    elif family == "window_room":
+        assert "envmap" in _emitters(d) and "area" not in _emitters(d)
+        assert {f"wall_left_{n}" for n in ("below", "above", "side0", "side1")} <= set(d)
+
+
+@pytest.mark.parametrize("family", NEW_FAMILIES)
+def test_new_family_renders_finite_features_at_32px(family, mitsuba_variant):
+    """Each new family through the lbf renderer at 32 px and 4 spp: finite features, not black, its effect drawn."""
+    from lbf import channels as ch
+    from lbf.datagen.renderer import render_buffers
+
+    for seed in (0, 1):
+        spec = make_scene(family, seed, 32, 32)
+        _check_structure(family, spec)
+    buf = render_buffers(spec.load(), 4, seed=1, max_depth=8)
+    assert (buf.height, buf.width, buf.spp) == (32, 32, 4)
+    for feat in ch.PRIMARY_FEATURES:
+        for stat in ch.STATS:
+            assert np.isfinite(buf[feat].stat(stat)).all(), f"{family}: {feat}.{stat} not finite"
+    assert buf.color.mean() > 1e-3, f"{family} renders black"
+    # geometry in view: normals are set where primary rays hit something
+    normals = np.linalg.norm(buf[ch.NORMAL].stat(ch.MEAN), axis=-1)
+    assert (normals > 0.5).mean() > 0.5, f"{family}: little geometry in view"

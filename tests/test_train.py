@@ -351,3 +351,72 @@ def test_old_format_checkpoint_resumes_with_its_csv_rows(dataset, tmp_path):
     torch.save(ck, last)
     with pytest.raises(CheckpointError, match="last.pt: cannot resume from it .*lacks training_state"):
         train(_cfg(dataset, run, epochs=3), log=lambda s: None)
+
+
+# --- --ref-noise-weight: pixels whose reference is still noisy ---------------------------------------------------
+
+def test_reference_weights_by_hand():
+    from lbf.errors import UsageError
+    from lbf.train.data import reference_weights
+
+    ref = np.ones((1, 3, 3), np.float32)
+    # relative standard errors (eps 0): 0.01, 0.04, 0.2
+    var = np.array([[[1e-4] * 3, [1.6e-3] * 3, [4e-2] * 3]], np.float32)
+    assert reference_weights(ref, var, "none", 0.05, 0.0) is None
+    mask = reference_weights(ref, var, "mask", 0.05, 0.0)
+    assert mask.dtype == np.float32 and mask.tolist() == [[1.0, 1.0, 0.0]]
+    soft = reference_weights(ref, var, "soft", 0.05, 0.0)
+    assert soft[0] == pytest.approx([1 / 1.04, 1 / 1.64, 1 / 17], rel=1e-5)
+    assert reference_weights(ref, None, "mask", 0.05, 0.0).tolist() == [[1.0, 1.0, 1.0]]
+    with pytest.raises(UsageError, match="--ref-noise-weight"):
+        reference_weights(ref, var, "hard", 0.05, 0.0)
+
+
+def test_weighted_loss_and_bank_weights():
+    import torch
+
+    from lbf.filter.config import FilterConfig
+    from lbf.filter_inputs import FilterInputs
+    from lbf.train.data import TrainingImage
+    from lbf.train.loop import _ImageBank, relmse_loss, weighted_relmse_loss
+
+    pred, ref = torch.tensor([[1.0, 1.0, 1.0], [3.0, 3.0, 3.0]]), torch.ones(2, 3)
+    eps = 0.0
+    assert float(weighted_relmse_loss(pred, ref, eps, torch.tensor([1.0, 1.0]))) == pytest.approx(
+        float(relmse_loss(pred, ref, eps)))
+    assert float(weighted_relmse_loss(pred, ref, eps, torch.tensor([2.0, 0.0]))) == 0.0
+    # pixel 2: (3-1)^2 = 4 per channel, weight 0.5; mean over 2 pixels x 3 channels: 6 / 6
+    assert float(weighted_relmse_loss(pred, ref, eps, torch.tensor([0.0, 0.5]))) == pytest.approx(1.0)
+
+    z = lambda c: np.zeros((8, 8, c), np.float32)  # noqa: E731  (hand-made inputs; only the weights matter here)
+    inputs = FilterInputs(z(3) + 0.5, z(3) + 0.01, z(13), z(13), z(36), 4)
+    var = z(3)
+    var[:2] = 1e6  # the top two rows: a hopeless reference
+    img = TrainingImage("a", "f", 4, inputs, z(3) + 0.5, var)
+    cfg = _cfg("d", "o", ref_noise_weight="mask", ref_noise_target=0.05)
+    bank = _ImageBank([img], FilterConfig(radius=3), cfg)
+    w = bank.weights[0].numpy().reshape(8, 8)
+    assert (w[:2] == 0).all() and np.allclose(w[2:], 64 / 48)  # mean 1 over the image
+    assert _ImageBank([img], FilterConfig(radius=3), _cfg("d", "o")).weights is None
+
+
+@pytest.mark.slow  # three tiny trainings: ~50 s on the loaded 2-core machine
+def test_masked_training_runs_and_differs(dataset, tmp_path):
+    from lbf import exr
+    from lbf.dataset import load_manifest
+    from lbf.train.loop import train
+
+    data = tmp_path / "data"
+    import shutil
+
+    shutil.copytree(dataset, data, ignore=shutil.ignore_patterns(".lbf_cache"))
+    for s in load_manifest(data).scenes:  # half of each reference noisy
+        ref = exr.read_reference(s.reference_path)
+        var = ref.var.copy()
+        var[: var.shape[0] // 2] = 1.0
+        exr.write_reference(s.reference_path, type(ref)(ref.mean, var, ref.spp, ref.attributes))
+    plain = train(_cfg(data, tmp_path / "plain"), log=lambda m: None)
+    masked = train(_cfg(data, tmp_path / "masked", ref_noise_weight="mask"), log=lambda m: None)
+    soft = train(_cfg(data, tmp_path / "soft", ref_noise_weight="soft"), log=lambda m: None)
+    losses = [r["metrics"]["train_loss"] for r in (plain, masked, soft)]
+    assert all(np.isfinite(losses)) and len(set(losses)) == 3

@@ -39,6 +39,13 @@ class TrainConfig:
     grad_clip: float = field(default=GRAD_CLIP_DEFAULT,
                              metadata=_h("clip the gradient's L2 norm to this before each step (0: no clipping); "
                                          "clipped steps are counted in metrics.csv"))
+    ref_noise_weight: str = field(default="none", metadata=_h(
+        "weight each training pixel by how converged its reference is (relative standard error from the "
+        "reference's variance, epsilon --loss-epsilon): none; mask (0 where the error > --ref-noise-target, else 1); "
+        "soft (1 / (1 + (error / --ref-noise-target)^2)). Untested default: none (docs/training.md)",
+        choices=("none", "mask", "soft")))
+    ref_noise_target: float = field(default=0.05, metadata=_h(
+        "reference relative standard error at which --ref-noise-weight masks a pixel (mask) or halves its weight (soft)"))
     progress: bool = field(default=True, metadata=_h("show progress bars"))
     world_size: int = field(default=0, metadata=_h(
         "training processes; set by torchrun (0: take it from the environment, 1 without torchrun); "
@@ -64,6 +71,8 @@ class TrainConfig:
             (self.radius >= 1, f"--radius {self.radius}: must be at least 1"),
             (self.loss_epsilon > 0, f"--loss-epsilon {self.loss_epsilon}: must be > 0"),
             (self.threads >= 0, f"--threads {self.threads}: must be >= 0"),
+            (self.ref_noise_target > 0 and self.ref_noise_target < float("inf"),
+             f"--ref-noise-target {self.ref_noise_target}: must be a positive number"),
             (self.val_max_images >= 0, f"--val-max-images {self.val_max_images}: must be >= 0"),
             (self.grad_clip >= 0 and self.grad_clip < float("inf"),
              f"--grad-clip {self.grad_clip}: must be >= 0 (0: no clipping)"),

@@ -21,7 +21,7 @@ from lbf.filter_inputs import FilterInputs
 from lbf.errors import DiskFullError, UsageError, is_disk_full
 from lbf.fsutil import atomic_path
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: the reference's variance is cached too
 
 
 @dataclass
@@ -33,6 +33,8 @@ class TrainingImage:
     spp: int
     inputs: FilterInputs
     reference: np.ndarray
+    #: Variance of the reference's mean (H, W, 3) float32 (every lbf reference file stores it).
+    reference_var: np.ndarray | None = None
 
 
 class DataProblem(Exception):
@@ -60,7 +62,7 @@ def cache_key(buffer_path: Path, reference_path: Path, code_digest: str) -> str:
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:24]
 
 
-def _compute(scene: SceneEntry, spp: int) -> tuple[FilterInputs, np.ndarray]:
+def _compute(scene: SceneEntry, spp: int) -> tuple[FilterInputs, np.ndarray, np.ndarray]:
     from lbf import exr
     from lbf.features import prepare_inputs
 
@@ -71,7 +73,7 @@ def _compute(scene: SceneEntry, spp: int) -> tuple[FilterInputs, np.ndarray]:
     if ref.mean.shape != buffers.color.shape:
         raise DataProblem(f"{scene.reference_path}: reference is {ref.mean.shape[:2]}, buffers are "
                           f"{buffers.color.shape[:2]}")
-    return prepare_inputs(buffers), ref.mean
+    return prepare_inputs(buffers), ref.mean, ref.var
 
 
 def load_image(scene: SceneEntry, spp: int, cache_dir: Path, code_digest: str) -> TrainingImage:
@@ -87,11 +89,11 @@ def load_image(scene: SceneEntry, spp: int, cache_dir: Path, code_digest: str) -
             with np.load(cpath) as z:
                 inputs = FilterInputs(z["color"], z["color_var"], z["features"], z["feature_var"], z["secondary"],
                                       int(z["spp"]))
-                return TrainingImage(scene.id, scene.family, spp, inputs, z["reference"])
+                return TrainingImage(scene.id, scene.family, spp, inputs, z["reference"], z["reference_var"])
         except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError):
             cpath.unlink(missing_ok=True)  # a corrupt cache entry is recomputed
     try:
-        inputs, reference = _compute(scene, spp)
+        inputs, reference, reference_var = _compute(scene, spp)
     except BufferError as exc:
         raise DataProblem(str(exc)) from None
     for name in ("color", "color_var", "features", "feature_var", "secondary"):
@@ -104,12 +106,37 @@ def load_image(scene: SceneEntry, spp: int, cache_dir: Path, code_digest: str) -
             with open(tmp, "wb") as f:
                 np.savez(f, color=inputs.color, color_var=inputs.color_var, features=inputs.features,
                          feature_var=inputs.feature_var, secondary=inputs.secondary, spp=inputs.spp,
-                         reference=reference)
+                         reference=reference, reference_var=reference_var)
     except OSError as exc:
         if is_disk_full(exc):
             raise DiskFullError(cpath) from exc
         raise
-    return TrainingImage(scene.id, scene.family, spp, inputs, reference)
+    return TrainingImage(scene.id, scene.family, spp, inputs, reference, reference_var)
+
+
+REF_NOISE_MODES = ("none", "mask", "soft")
+
+
+def reference_weights(reference: np.ndarray, reference_var: np.ndarray | None, mode: str, target: float,
+                      eps: float) -> np.ndarray | None:
+    """Per-pixel training weights (H, W) float32 from how converged the reference is; None for ``mode`` 'none'.
+
+    The error is lbf.stats.relative_std_error(reference, reference_var, eps). ``mask``: 1 where
+    it is <= ``target``, else 0; ``soft``: 1 / (1 + (error / target)^2). A missing variance
+    (None) counts as a converged reference (weights 1).
+    """
+    from lbf.stats import relative_std_error
+
+    if mode not in REF_NOISE_MODES:
+        raise UsageError(f"--ref-noise-weight {mode!r}: expected one of {', '.join(REF_NOISE_MODES)}")
+    if mode == "none":
+        return None
+    if reference_var is None:
+        return np.ones(reference.shape[:2], np.float32)
+    err = relative_std_error(reference, reference_var, eps).astype(np.float64)
+    if mode == "mask":
+        return (err <= target).astype(np.float32)
+    return (1.0 / (1.0 + (err / target) ** 2)).astype(np.float32)
 
 
 def load_images(manifest: Manifest, scene_ids: list[str], spp_levels: tuple[int, ...], cache_dir: Path,
@@ -162,4 +189,4 @@ def cache_dir_for(data: str, cache: str) -> Path:
     return Path(cache) if cache else Path(data) / ".lbf_cache"
 
 
-__all__ = ["TrainingImage", "DataProblem", "load_images", "split_scenes", "fit_standardisation", "cache_dir_for"]
+__all__ = ["TrainingImage", "DataProblem", "load_images", "reference_weights", "split_scenes", "fit_standardisation", "cache_dir_for"]

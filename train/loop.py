@@ -143,17 +143,34 @@ def relmse_loss(pred: torch.Tensor, ref: torch.Tensor, eps: float) -> torch.Tens
     return ((pred - ref) ** 2 / (ref * ref + eps)).mean()
 
 
+def weighted_relmse_loss(pred: torch.Tensor, ref: torch.Tensor, eps: float, weight: torch.Tensor) -> torch.Tensor:
+    """Mean over pixels and channels of weight * (pred-ref)^2/(ref^2+eps); pred, ref (N, 3), weight (N,)."""
+    return ((pred - ref) ** 2 / (ref * ref + eps) * weight[:, None]).mean()
+
+
 class _ImageBank:
     """Training images as tensors, grouped by spp so each spp level is drawn equally often."""
 
-    def __init__(self, images: list[TrainingImage], fcfg: FilterConfig):
+    def __init__(self, images: list[TrainingImage], fcfg: FilterConfig, cfg: TrainConfig | None = None):
         from lbf.filter.torch_filter import image_tensors
+        from lbf.train.data import reference_weights
 
         self.images = images
         self.tensors = [image_tensors(im.inputs, torch.float32) for im in images]
         self.secondary = [torch.from_numpy(im.inputs.secondary.reshape(-1, im.inputs.secondary.shape[-1]))
                           for im in images]
         self.reference = [torch.from_numpy(im.reference.reshape(-1, 3)) for im in images]
+        # --ref-noise-weight: per-pixel weights scaled to mean 1 over each image (an image whose reference is
+        # noisy everywhere under 'mask' contributes nothing), so the loss keeps its scale; None: unweighted
+        self.weights: list[torch.Tensor] | None = None
+        mode = "none" if cfg is None else cfg.ref_noise_weight
+        if mode != "none":
+            self.weights = []
+            for im in images:
+                w = reference_weights(im.reference, im.reference_var, mode, cfg.ref_noise_target,
+                                      cfg.loss_epsilon).reshape(-1).astype(np.float64)
+                m = w.mean()
+                self.weights.append(torch.from_numpy((w / m if m > 0 else w).astype(np.float32)))
         self.by_spp: dict[int, list[int]] = {}
         for i, im in enumerate(images):
             self.by_spp.setdefault(im.spp, []).append(i)
@@ -342,7 +359,11 @@ def train_step(state: TrainState, bank: "_ImageBank", cfg: TrainConfig, fcfg: Fi
         ys, xs = flat // im.inputs.width, flat % im.inputs.width
         theta = model(bank.secondary[idx][flat])
         pred = filter_pixels(bank.tensors[idx], ys, xs, theta, fcfg)
-        loss_i = relmse_loss(pred, bank.reference[idx][flat], cfg.loss_epsilon) * dctx.loss_weight(per_image)
+        if bank.weights is None:
+            loss_i = relmse_loss(pred, bank.reference[idx][flat], cfg.loss_epsilon)
+        else:
+            loss_i = weighted_relmse_loss(pred, bank.reference[idx][flat], cfg.loss_epsilon, bank.weights[idx][flat])
+        loss_i = loss_i * dctx.loss_weight(per_image)
         total = total + loss_i / cfg.images_per_batch
     loss = dctx.mean(float(total.detach()))  # the global batch's loss (this rank's own without torchrun)
     if not math.isfinite(loss):
@@ -478,7 +499,7 @@ def run_epochs(cfg: TrainConfig, paths: RunPaths, data: TrainData, state: TrainS
     """Epochs ``state.epoch + 1 .. cfg.epochs``, each validated and saved (by rank 0) before the next."""
     fcfg = filter_config_of(cfg)
     state.model = dctx.wrap(state.net)  # DistributedDataParallel under torchrun: gradients averaged over ranks
-    bank = _ImageBank(data.train_images, fcfg)
+    bank = _ImageBank(data.train_images, fcfg, cfg)
     per_image = cfg.batch_pixels // cfg.images_per_batch
     log(f"training on {len(data.train_images)} images ({len(data.train_ids)} scenes x spp {bank.spp_levels}), "
         f"validating on {len(data.val_images)}; {cfg.epochs} epochs x {cfg.steps_per_epoch} steps x "
