@@ -307,7 +307,7 @@ def test_integrator_works_through_mi_render(mi):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("family", ["dof", "soft_shadows", "glossy", "glass", "textured", "envmap", "indirect",
-                                    "motion"])
+                                    "motion", "thin", "many_lights", "hifreq", "mixed", "hard_lights", "window_room"])
 def test_colour_matches_builtin_path_on_scene_families(mi, family):
     """Same block z-test on every procedural family (motion: the scene at its load-time pose)."""
     from lbf.datagen.renderer import render_reference
