@@ -89,9 +89,9 @@ def cache_is_cold(method: str | None) -> bool:
     if method not in PARTS:
         return False
     try:
-        from lbf.filter.fast import _filter_kernel
+        from lbf.filter.fast import _filter_bilateral
 
-        return not os.path.exists(_filter_kernel._cache._cache_file._index_path)
+        return not os.path.exists(_filter_bilateral._cache._cache_file._index_path)
     except (ImportError, AttributeError):  # another numba's internals: rely on the compile event
         return False
 
