@@ -39,7 +39,8 @@ _F1 = np.float32(1.0)
 _EPS = np.float32(1e-10)
 _EXP_CLAMP = np.float32(32.0)
 _INV32 = np.float32(1.0 / 32.0)
-_TAYLOR = tuple(np.float32(1.0 / k) for k in range(2, 8))
+# 1/k for k = 2..7 as separate constants (indexing a tuple of constants costs type inference work)
+_T2, _T3, _T4, _T5, _T6, _T7 = (np.float32(1.0 / k) for k in range(2, 8))
 
 
 @nb.njit(inline="always", **_OPTS)
@@ -56,18 +57,79 @@ def _exp_neg(d: np.float32) -> np.float32:
     relative error < 1e-5 for d <= 10; d is clamped at 32 (weight ~1e-14).
     """
     t = min(d, _EXP_CLAMP) * _INV32
-    p = _F1 - t * _TAYLOR[5]
-    p = _F1 - t * _TAYLOR[4] * p
-    p = _F1 - t * _TAYLOR[3] * p
-    p = _F1 - t * _TAYLOR[2] * p
-    p = _F1 - t * _TAYLOR[1] * p
-    p = _F1 - t * _TAYLOR[0] * p
+    p = _F1 - t * _T7
+    p = _F1 - t * _T6 * p
+    p = _F1 - t * _T5 * p
+    p = _F1 - t * _T4 * p
+    p = _F1 - t * _T3 * p
+    p = _F1 - t * _T2 * p
     p = _F1 - t * p
     p = p * p
     p = p * p
     p = p * p
     p = p * p
     return p * p
+
+
+@nb.njit(**_OPTS)
+def _vsum(a: np.ndarray, g: int, r0: int, r1: int, off: int, out: np.ndarray) -> None:
+    """out[x] = a[g, r0 - off, x] + ... + a[g, r1 - 1 - off, x] (from 0, in that order) for x < len(out)."""
+    n = out.shape[0]
+    for x in range(n):
+        out[x] = _F0
+    for t in range(r0, r1):
+        src = a[g, t - off]
+        for x in range(n):
+            out[x] += src[x]
+
+
+@nb.njit(**_OPTS)
+def _hbox(src: np.ndarray, k: int, out: np.ndarray) -> None:
+    """out[x] = src[x] + src[x + 1] + ... + src[x + k] (in that order) for x < len(out)."""
+    n = out.shape[0]
+    for x in range(n):
+        out[x] = src[x]
+    for j in range(1, k + 1):
+        for x in range(n):
+            out[x] += src[x + j]
+
+
+@nb.njit(**_OPTS)
+def _accumulate_row(wfin: np.ndarray, s0: int, s1: int, wsum: np.ndarray, acc_m: np.ndarray, acc_v: np.ndarray,
+                    m: np.ndarray, v: np.ndarray, g: int, c0: int, c1: int, ty: int, tx0: int, sy: int,
+                    sx0: int) -> None:
+    """Add weights wfin[s0:s1] to wsum[g, ty, tx0:] and, for channels [c0, c1), the weighted
+    m/v[c, sy, sx0:] to acc_m/acc_v[c, ty, tx0:] (one pixel of each pair, one row)."""
+    n = s1 - s0
+    wseg = wfin[s0:s1]
+    ws = wsum[g, ty, tx0:tx0 + n]
+    for x in range(n):
+        ws[x] += wseg[x]
+    for c in range(c0, c1):
+        am = acc_m[c, ty, tx0:tx0 + n]
+        av = acc_v[c, ty, tx0:tx0 + n]
+        mb = m[c, sy, sx0:sx0 + n]
+        vb = v[c, sy, sx0:sx0 + n]
+        for x in range(n):
+            am[x] += wseg[x] * mb[x]
+            av[x] += wseg[x] * vb[x]
+
+
+@nb.njit(**_OPTS)
+def _pixel_distance_row(m: np.ndarray, v: np.ndarray, c0: int, c1: int, y: int, oy: int, x0: int, ox: int,
+                        inv_c: np.float32, out: np.ndarray) -> None:
+    """out[x] = inv_c · Σ_c (m[c,y,x0+x] − m[c,y+oy,x0+x+ox])² / (ε + v[c,y,x0+x] + v[c,y+oy,x0+x+ox]), x < len(out)."""
+    nx = out.shape[0]
+    for c in range(c0, c1):
+        ma = m[c, y, x0:x0 + nx]
+        mb = m[c, y + oy, x0 + ox:x0 + nx + ox]
+        va = v[c, y, x0:x0 + nx]
+        vb = v[c, y + oy, x0 + ox:x0 + nx + ox]
+        for x in range(nx):
+            diff = ma[x] - mb[x]
+            out[x] += diff * diff / (_EPS + va[x] + vb[x])
+    for x in range(nx):
+        out[x] *= inv_c
 
 
 @nb.njit(**_OPTS)
@@ -152,27 +214,12 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                             drow[x] = _F0
                         if y >= vr1:
                             continue
-                        dseg = drow[lvc0:lvc1]
-                        for c in range(gstart[g], gstart[g + 1]):
-                            ma = m[c, y, cx0 + lvc0:cx0 + lvc1]
-                            mb = m[c, y + oy, cx0 + lvc0 + ox:cx0 + lvc1 + ox]
-                            va = v[c, y, cx0 + lvc0:cx0 + lvc1]
-                            vb = v[c, y + oy, cx0 + lvc0 + ox:cx0 + lvc1 + ox]
-                            for x in range(nx):
-                                diff = ma[x] - mb[x]
-                                dseg[x] += diff * diff / (_EPS + va[x] + vb[x])
-                        for x in range(nx):
-                            dseg[x] *= inv_c[g]
+                        _pixel_distance_row(m, v, gstart[g], gstart[g + 1], y, oy, cx0 + lvc0, ox, inv_c[g],
+                                            drow[lvc0:lvc1])
                 # 2. vertical patch sums, rows [wr0, wr1)
                 for y in range(wr0, wr1):
                     for g in range(ng):
-                        out = dv[g, y - wr0, P:P + lw]
-                        for x in range(lw):
-                            out[x] = _F0
-                        for t in range(max(y - P, dr0), min(y + P + 1, dr1)):
-                            src = d[g, t - dr0]
-                            for x in range(lw):
-                                out[x] += src[x]
+                        _vsum(d, g, max(y - P, dr0), min(y + P + 1, dr1), dr0, dv[g, y - wr0, P:P + lw])
                 # 3. horizontal patch sums -> patch mean -> w(p, o); zero for invalid p
                 for y in range(wr0, wr1):
                     for g in range(ng):
@@ -182,12 +229,7 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                         if y >= vr1:
                             continue
                         inv_ny = _F1 / np.float32(_overlap(y, P, 0, vr1))
-                        src = dv[g, y - wr0]
-                        for x in range(lw):
-                            hacc[x] = src[x]
-                        for k in range(1, 2 * P + 1):
-                            for x in range(lw):
-                                hacc[x] += src[x + k]
+                        _hbox(dv[g, y - wr0], 2 * P, hacc)
                         oseg = out[lvc0:lvc1]
                         hseg = hacc[lvc0:lvc1]
                         iseg = inv_px[lvc0:lvc1]
@@ -205,47 +247,16 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                     if not (in_tile or pair_in_tile):
                         continue
                     for g in range(ng):
-                        for x in range(lw + 2 * B):
-                            wrow[x] = _F0
-                        for t in range(max(y - B, wr0), min(y + B + 1, wr1)):
-                            src = wimg[g, t - wr0]
-                            for x in range(lw + 2 * B):
-                                wrow[x] += src[x]
-                        for x in range(lw):
-                            hacc[x] = wrow[x]
-                        for k in range(1, 2 * B + 1):
-                            for x in range(lw):
-                                hacc[x] += wrow[x + k]
+                        _vsum(wimg, g, max(y - B, wr0), min(y + B + 1, wr1), wr0, wrow)
+                        _hbox(wrow, 2 * B, hacc)
                         for x in range(lw):
                             wfin[x] = hacc[x] * inv_ny * inv_bx[x]
-                        if in_tile:
-                            n = a1 - a0
-                            wseg = wfin[a0:a1]
-                            ws = wsum[g, y - y0, a0 - bx0:a1 - bx0]
-                            for x in range(n):
-                                ws[x] += wseg[x]
-                            for c in range(gstart[g], gstart[g + 1]):
-                                am = acc_m[c, y - y0, a0 - bx0:a1 - bx0]
-                                av = acc_v[c, y - y0, a0 - bx0:a1 - bx0]
-                                mb = m[c, y + oy, cx0 + a0 + ox:cx0 + a1 + ox]
-                                vb = v[c, y + oy, cx0 + a0 + ox:cx0 + a1 + ox]
-                                for x in range(n):
-                                    am[x] += wseg[x] * mb[x]
-                                    av[x] += wseg[x] * vb[x]
-                        if pair_in_tile:
-                            n = b1 - b0
-                            wseg = wfin[b0:b1]
-                            ws = wsum[g, y + oy - y0, b0 + ox - bx0:b1 + ox - bx0]
-                            for x in range(n):
-                                ws[x] += wseg[x]
-                            for c in range(gstart[g], gstart[g + 1]):
-                                am = acc_m[c, y + oy - y0, b0 + ox - bx0:b1 + ox - bx0]
-                                av = acc_v[c, y + oy - y0, b0 + ox - bx0:b1 + ox - bx0]
-                                ma = m[c, y, cx0 + b0:cx0 + b1]
-                                va = v[c, y, cx0 + b0:cx0 + b1]
-                                for x in range(n):
-                                    am[x] += wseg[x] * ma[x]
-                                    av[x] += wseg[x] * va[x]
+                        if in_tile:  # p gets w · f(p + o)
+                            _accumulate_row(wfin, a0, a1, wsum, acc_m, acc_v, m, v, g, gstart[g], gstart[g + 1],
+                                            y - y0, a0 - bx0, y + oy, cx0 + a0 + ox)
+                        if pair_in_tile:  # p + o gets w · f(p)
+                            _accumulate_row(wfin, b0, b1, wsum, acc_m, acc_v, m, v, g, gstart[g], gstart[g + 1],
+                                            y + oy - y0, b0 + ox - bx0, y, cx0 + b0)
         for g in range(ng):
             for c in range(gstart[g], gstart[g + 1]):
                 for yy in range(sh):
