@@ -72,18 +72,6 @@ def _exp_neg(d: np.float32) -> np.float32:
 
 
 @nb.njit(**_OPTS)
-def _vsum(a: np.ndarray, g: int, r0: int, r1: int, off: int, out: np.ndarray) -> None:
-    """out[x] = a[g, r0 - off, x] + ... + a[g, r1 - 1 - off, x] (from 0, in that order) for x < len(out)."""
-    n = out.shape[0]
-    for x in range(n):
-        out[x] = _F0
-    for t in range(r0, r1):
-        src = a[g, t - off]
-        for x in range(n):
-            out[x] += src[x]
-
-
-@nb.njit(**_OPTS)
 def _hbox(src: np.ndarray, k: int, out: np.ndarray) -> None:
     """out[x] = src[x] + src[x + 1] + ... + src[x + k] (in that order) for x < len(out)."""
     n = out.shape[0]
@@ -219,7 +207,13 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                 # 2. vertical patch sums, rows [wr0, wr1)
                 for y in range(wr0, wr1):
                     for g in range(ng):
-                        _vsum(d, g, max(y - P, dr0), min(y + P + 1, dr1), dr0, dv[g, y - wr0, P:P + lw])
+                        out = dv[g, y - wr0, P:P + lw]
+                        for x in range(lw):
+                            out[x] = _F0
+                        for t in range(max(y - P, dr0), min(y + P + 1, dr1)):
+                            src = d[g, t - dr0]
+                            for x in range(lw):
+                                out[x] += src[x]
                 # 3. horizontal patch sums -> patch mean -> w(p, o); zero for invalid p
                 for y in range(wr0, wr1):
                     for g in range(ng):
@@ -247,7 +241,12 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                     if not (in_tile or pair_in_tile):
                         continue
                     for g in range(ng):
-                        _vsum(wimg, g, max(y - B, wr0), min(y + B + 1, wr1), wr0, wrow)
+                        for x in range(lw + 2 * B):
+                            wrow[x] = _F0
+                        for t in range(max(y - B, wr0), min(y + B + 1, wr1)):
+                            src = wimg[g, t - wr0]
+                            for x in range(lw + 2 * B):
+                                wrow[x] += src[x]
                         _hbox(wrow, 2 * B, hacc)
                         for x in range(lw):
                             wfin[x] = hacc[x] * inv_ny * inv_bx[x]
