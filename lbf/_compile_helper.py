@@ -14,11 +14,12 @@ the helper has not reached yet the main process compiles itself, as without the 
 the helper (a line on its stdin) to skip it. numba writes cache files atomically, so two processes
 compiling the same kernel would only waste work. The helper is stopped when the main process exits.
 
-It can only help when a core is free, and on the shared development machine (load average 4-16
-on 2 cores) it never did: it made cold runs slower and used more CPU (docs/benchmarks.md,
-"First-call compile time"). So it is off unless asked for: ``LBF_COMPILE_HELPER=1`` starts it
-whenever there are 2 cores, ``LBF_COMPILE_HELPER=auto`` only when the 1-minute load average
-leaves a core idle; unset or ``0``: never.
+It can only help when a core is free: on an idle 2-core machine it brings a cold first
+``lbf denoise --method lbf`` at 128² from about 15 s to 8-10 s wall, while on a busy one (load
+average 4-16 on 2 cores) it made cold runs slower and used more CPU (docs/benchmarks.md,
+"First-call compile time"). So the default, ``LBF_COMPILE_HELPER=auto`` (also when unset), starts
+it only when there are at least 2 cores and the 1-minute load average leaves one idle;
+``LBF_COMPILE_HELPER=1`` starts it whenever there are 2 cores, ``0``: never.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ _running = False               # the helper's stdout is still open
 
 
 def _wanted() -> bool:
-    setting = os.environ.get("LBF_COMPILE_HELPER", "0")
+    setting = os.environ.get("LBF_COMPILE_HELPER") or "auto"
     cores = os.cpu_count() or 1
     if setting not in ("1", "auto") or cores < 2:
         return False

@@ -22,11 +22,11 @@ import time
 from pathlib import Path
 from typing import Callable, TextIO
 
-#: Rough seconds of a cold (empty cache) `lbf denoise --method M` at 128²: CPU seconds measured on
-#: the development machine (docs/benchmarks.md, "First-call compile time"; numba compiles on one
-#: thread, so about the wall time when the machine is idle); rpf: its compile part only (its warm
-#: run alone takes ~45 s). Only used in the notice.
-COLD_SECONDS: dict[str, int] = {"lbf": 15, "cbf": 15, "sure": 3, "lwr": 16, "nlm": 4, "rpf": 5}
+#: Rough wall seconds of a cold (empty cache) `lbf denoise --method M` at 128² on an idle 2-core machine
+#: (docs/benchmarks.md, "First-call compile time"; lbf/cbf with the compile helper on the second core,
+#: about 15 s without it); rpf: its compile part only (its warm run alone takes ~40 CPU s). Only used
+#: in the notice.
+COLD_SECONDS: dict[str, int] = {"lbf": 10, "cbf": 10, "sure": 3, "lwr": 15, "nlm": 3, "rpf": 5}
 
 
 def default_cache_dir() -> Path:
@@ -76,7 +76,7 @@ def notify_first_compile(method: str | None, stream: TextIO | None = None,
     ``method`` picks the rough duration from COLD_SECONDS. A warm run (every kernel in the
     cache) prints nothing: numba raises the compile event only after a cache miss. With
     ``helper``, an empty cache for ``method`` (lbf, cbf), or that first miss, also starts
-    lbf._compile_helper when LBF_COMPILE_HELPER asks for it (off by default): a second process
+    lbf._compile_helper (LBF_COMPILE_HELPER; by default only when a core is idle): a second process
     compiling the pipeline's later kernels meanwhile. Returns the registered listener
     (``numba.core.event.unregister("numba:compile", it)`` removes it).
     """

@@ -287,17 +287,28 @@ def test_cold_call_says_it_compiles_and_warm_call_does_not(tmp_path):
 
 
 def test_compile_helper_switch_and_stage_wait(monkeypatch):
-    """Off unless LBF_COMPILE_HELPER asks; wait_for blocks exactly while the helper is inside a stage."""
+    """LBF_COMPILE_HELPER: 0 never, 1 with 2 cores, auto (the default) only with an idle core;
+    wait_for blocks exactly while the helper is inside a stage."""
     import threading
     import time
 
     from lbf import _compile_helper as helper
 
-    for setting in ("0", ""):
+    monkeypatch.setenv("LBF_COMPILE_HELPER", "0")
+    assert not helper._wanted() and helper.start("lbf") is None
+    monkeypatch.setattr(helper.os, "cpu_count", lambda: 2)
+    for setting in ("auto", ""):  # "" / unset: the default, auto
         monkeypatch.setenv("LBF_COMPILE_HELPER", setting)
-        assert not helper._wanted() and helper.start("lbf") is None
+        monkeypatch.setattr(helper.os, "getloadavg", lambda: (0.4, 0.5, 0.6))
+        assert helper._wanted()
+        monkeypatch.setattr(helper.os, "getloadavg", lambda: (1.6, 1.0, 1.0))
+        assert not helper._wanted()
     monkeypatch.delenv("LBF_COMPILE_HELPER")
-    assert not helper._wanted()  # the default
+    assert not helper._wanted()  # unset = auto, and the load leaves no core idle
+    monkeypatch.setattr(helper.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(helper.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert not helper._wanted()  # one core: never
+    monkeypatch.undo()
     monkeypatch.setenv("LBF_COMPILE_HELPER", "1")
     assert helper._wanted() == ((os.cpu_count() or 1) >= 2)
     monkeypatch.setenv("LBF_COMPILE_HELPER", "1")
