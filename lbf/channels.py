@@ -79,6 +79,8 @@ assert len(SECONDARY_FEATURE_NAMES) == 36
 THETA_NAMES: Final[tuple[str, ...]] = ("spatial",) + SECONDARY_GROUPS
 #: Extra output predicted by the NL-means-colour filter variant.
 THETA_NLM_COLOR: Final = "nlm_color"
+#: Extra output of the "bilateral_color" variant: a per-pixel factor on the bilateral colour coefficient λ.
+THETA_COLOR_WEIGHT: Final = "color_weight"
 
 #: Per-sample record channels (RPF input), in storage order.
 SAMPLE_CHANNELS: Final[tuple[str, ...]] = (

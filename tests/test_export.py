@@ -44,13 +44,14 @@ def _torch_theta(net: LBFNet, raw: np.ndarray) -> np.ndarray:
     return out.numpy().reshape(*raw.shape[:2], -1)
 
 
-@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+@pytest.mark.parametrize("variant", ["bilateral", "nlm", "bilateral_color"])
 def test_onnxruntime_matches_torch_at_dynamic_sizes(tmp_path, rng, variant):
     ckpt, net = make_checkpoint(1, variant)
     path = tmp_path / "m.onnx"
     export_checkpoint(ckpt, path)
     model = om.ThetaModel(path, threads=1)
-    assert model.num_theta == (7 if variant == "nlm" else 6)
+    assert model.num_theta == (6 if variant == "bilateral" else 7)
+    assert model.filter_config.variant == variant
     mean, std = net.feature_mean.numpy(), net.feature_std.numpy()
     for h, w in ((5, 7), (33, 19), (1, 64)):  # none of them the 8x8 size used while exporting
         raw = (mean + 3.0 * std * rng.standard_normal((h, w, 36))).astype(np.float32)

@@ -166,7 +166,7 @@ def test_nlm_distance_hand_computed(backend):
 # ---------------------------------------------------------------- gradients
 
 @BACKENDS
-@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+@pytest.mark.parametrize("variant", ["bilateral", "nlm", "bilateral_color"])
 def test_gradcheck(rng, variant, backend):
     inp = random_inputs(rng, 6, 7)
     cfg = FilterConfig(radius=2, variant=variant, nlm_patch_radius=1, color_coefficient=0.05)
@@ -207,7 +207,7 @@ def test_gradient_matches_autograd_of_direct_formula(rng, backend):
     np.testing.assert_allclose(t1.grad.numpy(), t2.grad.numpy(), rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+@pytest.mark.parametrize("variant", ["bilateral", "nlm", "bilateral_color"])
 def test_backends_agree_forward_and_gradient(rng, variant):
     """numba and torch backends, float32, r=6 on random pixels: outputs and gradients."""
     inp = random_inputs(rng, 21, 17)
@@ -263,7 +263,7 @@ def test_fast_exp_accuracy():
     assert np.max(np.abs(approx / exact - 1)) < 3e-6
 
 
-@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
+@pytest.mark.parametrize("variant", ["bilateral", "nlm", "bilateral_color"])
 @pytest.mark.parametrize("tile", [(8, 16), (64, 64)])
 def test_fast_matches_torch(rng, variant, tile):
     inp = random_inputs(rng, 19, 23)
@@ -307,3 +307,52 @@ def test_pairs_count():
     # 3x3 image, r=1: per axis 2+3+2 = 7 neighbours → 49 pairs
     assert fast.pairs(3, 3, 1) == 49
     assert fast.pairs(1280, 720, 27) < 1280 * 720 * 55 * 55
+
+
+# ---------------------------------------------------------------- per-pixel colour weight ("bilateral_color")
+
+@BACKENDS
+def test_color_weight_scales_lambda_per_pixel(rng, backend):
+    """θ_colour multiplies λ at its own centre pixel: with θ_colour = 1 the output is the bilateral
+    filter's, with θ_colour = 3 (or 0) it is the bilateral filter with λ·3 (or λ = 0), pixel by pixel."""
+    from lbf.filter import fast
+
+    inp = random_inputs(rng, 7, 8)
+    base = FilterConfig(radius=2, color_coefficient=0.4)
+    cc = replace(base, variant="bilateral_color")
+    assert cc.num_theta == 7 and cc.theta_names[-1] == "color_weight"
+    th6 = (0.05 + 0.1 * rng.random((7, 8, 6))).astype(np.float32)
+    weight = np.where(rng.random((7, 8)) < 0.5, 3.0, 0.0).astype(np.float32)
+    weight[0, :] = 1.0
+    th7 = np.concatenate([th6, weight[..., None]], -1)
+    got = torch_at(inp, th7, cc, backend=backend)
+    for lam_factor in (0.0, 1.0, 3.0):
+        want = torch_at(inp, th6, replace(base, color_coefficient=0.4 * lam_factor), backend=backend)
+        m = weight == lam_factor
+        np.testing.assert_allclose(got[m], want[m], rtol=1e-6, atol=1e-7)
+    # the inference filter agrees with the training filter (float32 against float64, fast exp)
+    np.testing.assert_allclose(fast.apply_filter(inp, th7, cc), got, rtol=1e-4, atol=1e-6)
+    # and the colour weight matters here
+    assert np.abs(got - torch_at(inp, th6, base, backend=backend)).max() > 1e-3
+
+
+def test_color_weight_gradient_is_colour_distance_term(rng):
+    """∂ĉ_i/∂θ_colour = −Σ_j (w_ij/W_i)·λD_c(i,j)·(c̄_j − ĉ_i): numba backward against central differences."""
+    inp = random_inputs(rng, 6, 6)
+    cfg = FilterConfig(radius=2, variant="bilateral_color", color_coefficient=0.3)
+    img = tf.image_tensors(inp, torch.float64)
+    ys, xs = torch.tensor([1, 4, 0]), torch.tensor([2, 3, 5])
+    theta = 0.05 + 0.2 * torch.rand(3, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    theta[:, 1:6] = 1e-4  # weak feature terms: many neighbours keep a weight
+    theta[:, 6] = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    g = torch.tensor([[1.0, -0.5, 0.25]], dtype=torch.float64)
+    t = theta.clone().requires_grad_()
+    (tf.filter_pixels(img, ys, xs, t, cfg) * g).sum().backward()
+    h = 1e-6
+    for n in range(3):
+        tp, tm = theta.clone(), theta.clone()
+        tp[n, 6] += h
+        tm[n, 6] -= h
+        fd = ((tf.filter_pixels(img, ys, xs, tp, cfg) - tf.filter_pixels(img, ys, xs, tm, cfg)) * g).sum() / (2 * h)
+        assert abs(float(t.grad[n, 6]) - float(fd)) < 1e-7 + 1e-6 * abs(float(fd))
+    assert float(t.grad[:, 6].abs().min()) > 1e-4

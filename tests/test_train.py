@@ -420,3 +420,145 @@ def test_masked_training_runs_and_differs(dataset, tmp_path):
     soft = train(_cfg(data, tmp_path / "soft", ref_noise_weight="soft"), log=lambda m: None)
     losses = [r["metrics"]["train_loss"] for r in (plain, masked, soft)]
     assert all(np.isfinite(losses)) and len(set(losses)) == 3
+
+
+# --- issue 12: training options (per-pixel colour weight, cosine schedule, image weights, family filter) -----------
+
+def test_color_weight_variant_trains_and_starts_at_lambda(dataset, tmp_path):
+    """bilateral_color: 7 outputs, the 7th (θ_colour) starts at 1 (the constant λ of the bilateral filter)."""
+    import torch
+
+    from lbf.model import LBFNet
+    from lbf.train.loop import train
+
+    run = tmp_path / "cw"
+    train(_cfg(dataset, run, epochs=1, steps_per_epoch=2, variant="bilateral_color"), log=lambda s: None)
+    ck = _state(run)
+    assert ck["filter_config"]["variant"] == "bilateral_color"
+    assert ck["init_kwargs"]["n_outputs"] == 7 and ck["theta_names"][-1] == "color_weight"
+    assert np.isfinite(ck["metrics"]["val_relmse"])
+    torch.manual_seed(0)
+    with torch.no_grad():  # output weights start small: θ ≈ its typical value (±~5 %) for any input
+        fresh = LBFNet(n_outputs=7, extra_theta="color_weight")
+        fresh.output.weight.zero_()
+        assert fresh(torch.zeros(3, 36))[:, 6].numpy() == pytest.approx(1.0, rel=1e-5)
+        nlm = LBFNet(n_outputs=7)
+        nlm.output.weight.zero_()
+        assert nlm(torch.zeros(1, 36))[0, 6].item() == pytest.approx(0.5, rel=1e-5)  # the nlm default
+
+
+def test_cosine_learning_rate_by_hand():
+    import math
+
+    from lbf.train.config import TrainConfig
+    from lbf.train.loop import learning_rate
+
+    c = TrainConfig(epochs=2, steps_per_epoch=3, lr=0.1, lr_schedule="cosine", lr_min_factor=0.2)
+    got = [learning_rate(c, e, s) for e in (1, 2) for s in range(3)]
+    want = [0.1 * (0.2 + 0.8 * 0.5 * (1 + math.cos(math.pi * k / 5))) for k in range(6)]
+    assert got == pytest.approx(want)
+    assert got[0] == pytest.approx(0.1) and got[-1] == pytest.approx(0.02)
+    assert learning_rate(TrainConfig(lr=0.03), 5, 7) == 0.03
+
+
+def test_cosine_schedule_reaches_the_optimiser_and_resumes(dataset, tmp_path, monkeypatch):
+    import torch
+
+    from lbf.train import loop
+    from lbf.train.loop import train
+
+    kw = dict(lr_schedule="cosine", lr_min_factor=0.1, lr=0.01, epochs=2)
+    straight, split = tmp_path / "s", tmp_path / "p"
+    train(_cfg(dataset, straight, **kw), log=lambda s: None)
+    real = loop.train_epoch
+
+    def interrupted(state, bank, cfg, epoch, *a, **k):
+        if epoch == 2:
+            raise KeyboardInterrupt
+        return real(state, bank, cfg, epoch, *a, **k)
+
+    monkeypatch.setattr(loop, "train_epoch", interrupted)
+    with pytest.raises(KeyboardInterrupt):  # killed during epoch 2: the folder keeps epoch 1
+        train(_cfg(dataset, split, **kw), log=lambda s: None)
+    monkeypatch.setattr(loop, "train_epoch", real)
+    train(_cfg(dataset, split, **kw), log=lambda s: None)
+    a, b = _state(straight), _state(split)
+    assert a["training_state"]["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.001)
+    for k in a["state_dict"]:
+        torch.testing.assert_close(a["state_dict"][k], b["state_dict"][k], rtol=0, atol=1e-6)
+
+
+def test_image_weights_equalise_relative_errors(monkeypatch, tmp_path):
+    """baseline weights are G / b_i (G the geometric mean of the baselines), cached by scene and spp."""
+    import math
+    from types import SimpleNamespace
+
+    from lbf.train import weighting
+
+    errs = {("a", 4): 0.04, ("a", 8): 0.01, ("b", 4): 0.0025}
+    calls = []
+
+    def fake(im, radius, eps):
+        calls.append((im.scene_id, im.spp))
+        return errs[(im.scene_id, im.spp)]
+
+    monkeypatch.setattr(weighting, "baseline_error", fake)
+    ims = [SimpleNamespace(scene_id=s, spp=n) for s, n in errs]
+    w = weighting.image_weights(ims, "baseline", 3, 0.01, tmp_path)
+    g = math.exp(sum(math.log(v) for v in errs.values()) / 3)  # 0.01
+    assert w == pytest.approx([g / 0.04, g / 0.01, g / 0.0025])
+    assert w[0] * 0.04 == pytest.approx(w[2] * 0.0025)  # weighted errors are equal
+    assert len(calls) == 3
+    assert weighting.image_weights(ims, "baseline", 3, 0.01, tmp_path) == pytest.approx(w) and len(calls) == 3
+    assert weighting.image_weights(ims, "none", 3, 0.01, tmp_path) == [1.0, 1.0, 1.0]
+
+
+def test_baseline_error_is_the_fixed_filter_relmse(dataset):
+    """baseline_error equals the relMSE of the typical-θ filter on the stride-3 grid, computed directly."""
+    import torch
+
+    from lbf.dataset import load_manifest
+    from lbf.filter.config import FilterConfig
+    from lbf.filter.torch_filter import filter_image
+    from lbf.train.data import load_images
+    from lbf.train.weighting import _fixed_theta, baseline_error
+
+    m = load_manifest(dataset)
+    im = load_images(m, [m.scenes[0].id], (4,), dataset / ".lbf_cache", False)[0][0]
+    h, w = im.inputs.height, im.inputs.width
+    out = filter_image(im.inputs, np.tile(_fixed_theta(6), (h, w, 1)), FilterConfig(radius=3), dtype=torch.float32)
+    sub, ref = out[1::3, 1::3], im.reference[1::3, 1::3]
+    want = float(np.mean((sub.astype(np.float64) - ref) ** 2 / (ref.astype(np.float64) ** 2 + 0.01)))
+    assert baseline_error(im, 3, 0.01) == pytest.approx(want, rel=1e-4)
+
+
+def test_image_weighting_changes_training_and_geo_selection(dataset, tmp_path):
+    import csv as _csv
+
+    from lbf.train.loop import train
+
+    plain, weighted = tmp_path / "plain", tmp_path / "w"
+    train(_cfg(dataset, plain, epochs=1), log=lambda s: None)
+    s = train(_cfg(dataset, weighted, epochs=2, image_weight="baseline", select_by="geo"), log=lambda s: None)
+    assert _state(plain)["metrics_history"][0]["train_loss"] != _state(weighted)["metrics_history"][0]["train_loss"]
+    rows = list(_csv.DictReader(open(weighted / "metrics.csv")))
+    geo = [float(r["val_relmse_geo"]) for r in rows]
+    assert all(0 < g <= float(r["val_relmse"]) + 1e-12 for g, r in zip(geo, rows))  # geo mean <= mean
+    assert s["best_val_relmse"] == pytest.approx(min(geo))
+
+
+def test_exclude_families(dataset, tmp_path):
+    from types import SimpleNamespace
+
+    from lbf.errors import UsageError
+    from lbf.train.loop import train, used_scene_ids
+
+    fake = SimpleNamespace(scenes=[SimpleNamespace(id="0000_dof", family="dof"),
+                                   SimpleNamespace(id="0001_motion", family="motion"),
+                                   SimpleNamespace(id="0002_glass", family="glass")])
+    cfg = _cfg(dataset, tmp_path / "x", exclude_families=("motion", "nothing"))
+    assert used_scene_ids(cfg, fake) == ["0000_dof", "0002_glass"]
+    # the synthetic dataset's scenes are all of family 'synthetic': excluding it leaves none to train on
+    with pytest.raises(UsageError, match="0 scene"):
+        train(_cfg(dataset, tmp_path / "y", exclude_families=("synthetic",), val_scenes=0), log=lambda s: None)
+    assert not (tmp_path / "y" / "config.json").exists()

@@ -21,15 +21,24 @@ class TrainConfig:
     out: str = field(default="runs/default", metadata=_h("run folder (the unit of work; reruns resume it)"))
     spp: tuple[int, ...] = field(default=(4, 8, 16, 32, 64),
                                  metadata=_h("spp levels to train on, sampled in equal proportion"))
+    exclude_families: tuple[str, ...] = field(default=(), metadata=_h(
+        "scene families of the dataset not to train or validate on (e.g. motion, whose references integrate the "
+        "shutter at too few instants in datasets made before that fix)"))
     val_scenes: int = field(default=4, metadata=_h("scenes held out for validation (chosen by seed)"))
     epochs: int = field(default=40, metadata=_h("training epochs (may be raised when resuming)"))
     steps_per_epoch: int = field(default=100, metadata=_h("optimiser steps per epoch"))
     batch_pixels: int = field(default=4096, metadata=_h("pixels per optimiser step"))
     images_per_batch: int = field(default=8, metadata=_h("images (scene, spp) each step's pixels come from"))
     lr: float = field(default=1e-2, metadata=_h("Adam learning rate"))
+    lr_schedule: str = field(default="constant", metadata=_h(
+        "learning-rate schedule over the run's steps: constant, or cosine (from --lr down to --lr * --lr-min-factor "
+        "at the last step of --epochs)", choices=("constant", "cosine")))
+    lr_min_factor: float = field(default=0.05, metadata=_h("final learning rate of --lr-schedule cosine, as a "
+                                                             "fraction of --lr"))
     hidden: tuple[int, ...] = field(default=(10,), metadata=_h("hidden layer sizes of the per-pixel MLP"))
-    variant: str = field(default="bilateral", metadata=_h("filter variant: colour term per pixel or NL-means patch",
-                                                          choices=("bilateral", "nlm")))
+    variant: str = field(default="bilateral", metadata=_h(
+        "filter variant: colour term per pixel (bilateral), NL-means patch (nlm), or per pixel times a learned "
+        "per-pixel weight (bilateral_color)", choices=("bilateral", "nlm", "bilateral_color")))
     radius: int = field(default=27, metadata=_h("filter window radius r (window (2r+1)^2)"))
     loss_epsilon: float = field(default=0.01, metadata=_h("epsilon of the relative-MSE loss"))
     seed: int = field(default=0, metadata=_h("seed of the validation split, initialisation and pixel sampling"))
@@ -46,6 +55,13 @@ class TrainConfig:
         choices=("none", "mask", "soft")))
     ref_noise_target: float = field(default=0.05, metadata=_h(
         "reference relative standard error at which --ref-noise-weight masks a pixel (mask) or halves its weight (soft)"))
+    image_weight: str = field(default="none", metadata=_h(
+        "weight each training image's loss: none (as is), or baseline (divided by that image's relMSE under the "
+        "fixed typical-θ filter, times their geometric mean: every image counts by its relative error, "
+        "lbf.train.weighting)", choices=("none", "baseline")))
+    select_by: str = field(default="mean", metadata=_h(
+        "validation number that picks checkpoints/best.pt: mean (arithmetic mean of the images' relMSE) or geo "
+        "(their geometric mean, which weights every image by its relative error)", choices=("mean", "geo")))
     progress: bool = field(default=True, metadata=_h("show progress bars"))
     world_size: int = field(default=0, metadata=_h(
         "training processes; set by torchrun (0: take it from the environment, 1 without torchrun); "
@@ -67,6 +83,7 @@ class TrainConfig:
             (len(set(self.spp)) == len(self.spp), f"--spp {list(self.spp)}: a level is repeated"),
             (self.val_scenes >= 0, f"--val-scenes {self.val_scenes}: must be >= 0"),
             (self.lr > 0 and self.lr < float("inf"), f"--lr {self.lr}: must be a positive number"),
+            (0 < self.lr_min_factor <= 1, f"--lr-min-factor {self.lr_min_factor}: must be in (0, 1]"),
             (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"--hidden {list(self.hidden)}: sizes >= 1"),
             (self.radius >= 1, f"--radius {self.radius}: must be at least 1"),
             (self.loss_epsilon > 0, f"--loss-epsilon {self.loss_epsilon}: must be > 0"),

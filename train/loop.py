@@ -48,7 +48,7 @@ from lbf.train.distributed import DistContext
 from lbf.train.data import TrainingImage, cache_dir_for, fit_standardisation, load_images, split_scenes
 
 METRIC_FIELDS = ("epoch", "train_loss", "val_relmse", "val_psnr", "val_ssim", "epoch_seconds", "pixels_per_second",
-                 "grad_norm_max", "clipped_steps")
+                 "grad_norm_max", "clipped_steps", "val_relmse_geo")
 #: Lock file in the run folder while an ``lbf train`` writes it.
 LOCK_NAME = ".train.lock"
 
@@ -171,6 +171,13 @@ class _ImageBank:
                                       cfg.loss_epsilon).reshape(-1).astype(np.float64)
                 m = w.mean()
                 self.weights.append(torch.from_numpy((w / m if m > 0 else w).astype(np.float32)))
+        # --image-weight: one loss factor per image (lbf.train.weighting)
+        from lbf.train.data import cache_dir_for
+        from lbf.train.weighting import image_weights
+
+        mode = "none" if cfg is None else cfg.image_weight
+        self.image_weight = image_weights(images, mode, fcfg.radius, 0.01 if cfg is None else cfg.loss_epsilon,
+                                          None if cfg is None else cache_dir_for(cfg.data, cfg.cache))
         self.by_spp: dict[int, list[int]] = {}
         for i, im in enumerate(images):
             self.by_spp.setdefault(im.spp, []).append(i)
@@ -188,7 +195,7 @@ def _validate(net: LBFNet, images: list[TrainingImage], fcfg: FilterConfig) -> d
     from lbf.filter.fast import apply_filter
 
     if not images:
-        return {"val_relmse": math.nan, "val_psnr": math.nan, "val_ssim": math.nan}
+        return {"val_relmse": math.nan, "val_psnr": math.nan, "val_ssim": math.nan, "val_relmse_geo": math.nan}
     rel, ps, ss = [], [], []
     net.eval()
     with torch.no_grad():
@@ -200,7 +207,8 @@ def _validate(net: LBFNet, images: list[TrainingImage], fcfg: FilterConfig) -> d
             ps.append(metrics.psnr(out, im.reference))
             ss.append(metrics.ssim(out, im.reference))
     net.train()
-    return {"val_relmse": float(np.mean(rel)), "val_psnr": float(np.mean(ps)), "val_ssim": float(np.mean(ss))}
+    return {"val_relmse": float(np.mean(rel)), "val_psnr": float(np.mean(ps)), "val_ssim": float(np.mean(ss)),
+            "val_relmse_geo": float(np.exp(np.mean(np.log(np.maximum(rel, 1e-12)))))}
 
 
 def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -247,6 +255,11 @@ def check_run_folder(cfg: TrainConfig) -> RunPaths:
     return paths
 
 
+def used_scene_ids(cfg: TrainConfig, manifest: Manifest) -> list[str]:
+    """Ids of the dataset's scenes outside ``--exclude-families``."""
+    return [s.id for s in manifest.scenes if s.family not in cfg.exclude_families]
+
+
 def load_data(cfg: TrainConfig, manifest: Manifest, paths: RunPaths, log: Callable[[str], None],
               dctx: DistContext = DistContext()) -> TrainData:
     """Split the scenes, load every (scene, spp) item (refused ones go to skipped.txt by name).
@@ -254,7 +267,7 @@ def load_data(cfg: TrainConfig, manifest: Manifest, paths: RunPaths, log: Callab
     Under torchrun rank 0 builds the feature cache first and the other ranks read it
     after a barrier; rank 0 alone loads the validation images and writes skipped.txt.
     """
-    train_ids, val_ids = split_scenes([s.id for s in manifest.scenes], cfg.val_scenes, cfg.seed)
+    train_ids, val_ids = split_scenes(used_scene_ids(cfg, manifest), cfg.val_scenes, cfg.seed)
     cache = cache_dir_for(cfg.data, cfg.cache)
     show = cfg.progress and dctx.is_rank0
     with dctx.rank0_first():  # the feature cache is built once, by rank 0
@@ -281,8 +294,9 @@ def fresh_state(cfg: TrainConfig, data: TrainData) -> TrainState:
     rng = np.random.default_rng(cfg.seed)
     fcfg = filter_config_of(cfg)
     mean, std = fit_standardisation(data.train_images, seed=cfg.seed)
+    extra = fcfg.theta_names[6] if fcfg.num_theta > 6 else None
     net = LBFNet(n_inputs=len(ch.SECONDARY_FEATURE_NAMES), hidden=tuple(cfg.hidden), n_outputs=fcfg.num_theta,
-                 feature_mean=mean, feature_std=std)
+                 feature_mean=mean, feature_std=std, extra_theta=extra)
     return TrainState(net, torch.optim.Adam(net.parameters(), lr=cfg.lr), rng)
 
 
@@ -363,7 +377,7 @@ def train_step(state: TrainState, bank: "_ImageBank", cfg: TrainConfig, fcfg: Fi
             loss_i = relmse_loss(pred, bank.reference[idx][flat], cfg.loss_epsilon)
         else:
             loss_i = weighted_relmse_loss(pred, bank.reference[idx][flat], cfg.loss_epsilon, bank.weights[idx][flat])
-        loss_i = loss_i * dctx.loss_weight(per_image)
+        loss_i = loss_i * (dctx.loss_weight(per_image) * bank.image_weight[idx])
         total = total + loss_i / cfg.images_per_batch
     loss = dctx.mean(float(total.detach()))  # the global batch's loss (this rank's own without torchrun)
     if not math.isfinite(loss):
@@ -378,6 +392,21 @@ def train_step(state: TrainState, bank: "_ImageBank", cfg: TrainConfig, fcfg: Fi
     return loss, norm
 
 
+def learning_rate(cfg: TrainConfig, epoch: int, step: int) -> float:
+    """Learning rate of step ``step`` (0-based) of epoch ``epoch`` (1-based) under ``cfg.lr_schedule``.
+
+    cosine: lr · (f + (1 − f)·(1 + cos(π·t))/2), t = (global step) / (epochs · steps − 1), f = lr_min_factor,
+    so the first step uses --lr and the last step of --epochs uses --lr · f. A function of the step alone,
+    so a resumed run gets the same rates (raising --epochs on resumption stretches the rest of the curve).
+    """
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    total = max(1, cfg.epochs * cfg.steps_per_epoch - 1)
+    t = min(1.0, ((epoch - 1) * cfg.steps_per_epoch + step) / total)
+    f = cfg.lr_min_factor
+    return cfg.lr * (f + (1.0 - f) * 0.5 * (1.0 + math.cos(math.pi * t)))
+
+
 def train_epoch(state: TrainState, bank: "_ImageBank", cfg: TrainConfig, epoch: int,
                 dctx: DistContext = DistContext()) -> EpochResult:
     """``cfg.steps_per_epoch`` steps; NonFiniteTraining says which epoch and step failed."""
@@ -390,6 +419,9 @@ def train_epoch(state: TrainState, bank: "_ImageBank", cfg: TrainConfig, epoch: 
     bar = tqdm(range(cfg.steps_per_epoch), desc=f"epoch {epoch}/{cfg.epochs}", unit="step",
                disable=not (cfg.progress and dctx.is_rank0), leave=False)
     for step in bar:
+        lr = learning_rate(cfg, epoch, step)
+        for group in state.opt.param_groups:
+            group["lr"] = lr
         try:
             loss, norm = train_step(state, bank, cfg, fcfg, per_image, dctx)
         except NonFiniteTraining as exc:
@@ -466,7 +498,7 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict[str, Any
         log = distributed.quiet
     paths = check_run_folder(cfg) if dctx.is_rank0 else RunPaths(Path(cfg.out))
     manifest = load_manifest(cfg.data)
-    cfg.validate(scene_count=len(manifest.scenes))
+    cfg.validate(scene_count=len(used_scene_ids(cfg, manifest)))
     dctx.check_batch(cfg.batch_pixels // cfg.images_per_batch)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -513,7 +545,8 @@ def run_epochs(cfg: TrainConfig, paths: RunPaths, data: TrainData, state: TrainS
         val = _validate(state.net, data.val_images, fcfg)
         row = epoch_row(cfg, epoch, result, val, time.perf_counter() - t0)
         # Without validation scenes the training loss picks the best epoch.
-        criterion = row["train_loss"] if math.isnan(val["val_relmse"]) else val["val_relmse"]
+        key = "val_relmse_geo" if cfg.select_by == "geo" else "val_relmse"
+        criterion = row["train_loss"] if math.isnan(val[key]) else val[key]
         is_best = criterion < state.best
         state.best = min(state.best, criterion)
         state.epoch = epoch
@@ -521,5 +554,6 @@ def run_epochs(cfg: TrainConfig, paths: RunPaths, data: TrainData, state: TrainS
         save_epoch(paths, cfg, state, is_best)
         clip_note = (f"  gradient clipped on {result.clipped_steps}/{cfg.steps_per_epoch} steps "
                      f"(max norm {result.grad_norm_max:.3g} > {cfg.grad_clip:g})" if result.clipped_steps else "")
-        log(f"epoch {epoch}: train {row['train_loss']:.4f}  val relMSE {val['val_relmse']:.4f}  "
+        log(f"epoch {epoch}: train {row['train_loss']:.4f}  val relMSE {val['val_relmse']:.4f} "
+            f"(geo {val['val_relmse_geo']:.5f})  "
             f"PSNR {val['val_psnr']:.2f}  SSIM {val['val_ssim']:.4f}  ({row['epoch_seconds']:.0f} s){clip_note}")

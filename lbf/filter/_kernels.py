@@ -29,10 +29,10 @@ def _exp_neg_overload(e):
 
 
 @njit(cache=True, fastmath=True, inline="always", error_model="numpy")
-def _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2row, ndrow, nlm, lam, eps,
+def _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2row, ndrow, nlm, ctheta, lam, eps,
                dbuf, cbuf):
     """Fill dbuf[k, 0:m] with the θ_k-multiplied distances of pixel (y, x) to row yj, columns xa..xb-1,
-    cbuf[0:m] with the θ-free colour term (bilateral)."""
+    cbuf[0:m] with the θ-free colour term (bilateral; with ``ctheta`` it goes to the last dbuf row instead)."""
     m = xb - xa
     for k in range(m):
         dbuf[0, k] = s2row[k]
@@ -64,6 +64,12 @@ def _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2ro
             for k in range(m):
                 d = ci - cj[k]
                 cbuf[k] += lam * d * d / (eps + vi + vj[k])
+        if ctheta:
+            # "bilateral_color": the colour term is multiplied by the last θ, so it is a D row
+            drow = dbuf[1 + ngroups]
+            for k in range(m):
+                drow[k] = cbuf[k]
+                cbuf[k] = 0.0
 
 
 @njit(cache=True, fastmath=True, inline="always", error_model="numpy")
@@ -89,15 +95,15 @@ def _row_exponents(theta, n, m, dbuf, cbuf, ebuf):
 
 @njit(parallel=True, fastmath=True, cache=True, error_model="numpy")
 def pixels_forward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, floor, eps, cutoff,
-                   nlm, ndist, s2tab, out, den):
+                   nlm, ctheta, ndist, s2tab, out, den):
     """out (N, 3), den (N,) ← filter at pixels (ys, xs) with theta (N, K).
 
     groups (13,) int: feature channel → group index; ndist (N, (2r+1)²) nlm distances (nlm; else
-    any (1, (2r+1)²) array);
+    any (1, (2r+1)²) array); ctheta: the bilateral colour term is multiplied by theta[:, -1] ("bilateral_color");
     s2tab ((2r+1)²,) squared offset lengths, row-major."""
     h, w = col.shape[1], col.shape[2]
     nth = theta.shape[1]
-    ngroups = nth - 1 - (1 if nlm else 0)
+    ngroups = nth - 1 - (1 if (nlm or ctheta) else 0)
     win = 2 * radius + 1
     for n in prange(ys.shape[0]):
         y, x = ys[n], xs[n]
@@ -117,7 +123,7 @@ def pixels_forward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, fl
                 continue
             base = (dy + radius) * win + (xa - x + radius)
             _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2tab[base:base + m],
-                       ndist[nrow, base:base + m], nlm, lam, eps, dbuf, cbuf)
+                       ndist[nrow, base:base + m], nlm, ctheta, lam, eps, dbuf, cbuf)
             _row_exponents(theta, n, m, dbuf, cbuf, ebuf)
             c0 = col[0, yj, xa:xb]
             c1 = col[1, yj, xa:xb]
@@ -137,11 +143,11 @@ def pixels_forward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, fl
 
 @njit(parallel=True, fastmath=True, cache=True, error_model="numpy")
 def pixels_backward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, floor, eps, cutoff,
-                    nlm, ndist, s2tab, out, den, grad_out, grad):
+                    nlm, ctheta, ndist, s2tab, out, den, grad_out, grad):
     """grad (N, K) ← ∂L/∂θ = −(1/W) Σ_j w_ij D_k(i,j) Σ_c g_c (c̄_jc − ĉ_ic), recomputing the weights."""
     h, w = col.shape[1], col.shape[2]
     nth = theta.shape[1]
-    ngroups = nth - 1 - (1 if nlm else 0)
+    ngroups = nth - 1 - (1 if (nlm or ctheta) else 0)
     win = 2 * radius + 1
     for n in prange(ys.shape[0]):
         y, x = ys[n], xs[n]
@@ -163,7 +169,7 @@ def pixels_backward(col, cvar, feat, fvar, groups, ys, xs, theta, radius, lam, f
                 continue
             base = (dy + radius) * win + (xa - x + radius)
             _row_terms(n, y, x, yj, xa, xb, col, cvar, feat, coef, groups, ngroups, s2tab[base:base + m],
-                       ndist[nrow, base:base + m], nlm, lam, eps, dbuf, cbuf)
+                       ndist[nrow, base:base + m], nlm, ctheta, lam, eps, dbuf, cbuf)
             _row_exponents(theta, n, m, dbuf, cbuf, ebuf)
             c0 = col[0, yj, xa:xb]
             c1 = col[1, yj, xa:xb]

@@ -6,9 +6,12 @@ from typing import Final
 
 from lbf import channels as ch
 
-#: Filter variants: "bilateral" (per-pixel colour distance times the constant λ) and "nlm"
-#: (NL-means patch distance on colour times a 7th learned parameter).
-VARIANTS: Final[tuple[str, ...]] = ("bilateral", "nlm")
+#: Filter variants: "bilateral" (per-pixel colour distance times the constant λ), "nlm"
+#: (NL-means patch distance on colour times a 7th learned parameter) and "bilateral_color" (the
+#: bilateral colour distance times λ·θ_colour, θ_colour a 7th learned per-pixel parameter).
+VARIANTS: Final[tuple[str, ...]] = ("bilateral", "nlm", "bilateral_color")
+#: Variants with a 7th per-pixel parameter, and its name.
+EXTRA_THETA: Final[dict[str, str]] = {"nlm": ch.THETA_NLM_COLOR, "bilateral_color": ch.THETA_COLOR_WEIGHT}
 
 #: A neighbour whose exponent is >= this gets weight 0 in both implementations. The centre pixel
 #: always has exponent 0 (weight 1), so skipping changes an output by at most
@@ -23,7 +26,7 @@ COLOR_VAR_EPS: Final[float] = 1e-10
 #: starts there (lbf.model) and the fixed-theta ablation was tuned from there (lbf.inference.method).
 TYPICAL_THETA: Final[dict[str, float]] = {
     "spatial": 0.005, ch.WORLD: 0.0, ch.NORMAL: 0.01, ch.TEXTURE1: 0.09, ch.TEXTURE2: 0.8,
-    ch.VISIBILITY: 1.3, ch.THETA_NLM_COLOR: 0.5,
+    ch.VISIBILITY: 1.3, ch.THETA_NLM_COLOR: 0.5, ch.THETA_COLOR_WEIGHT: 1.0,
 }
 
 
@@ -33,8 +36,9 @@ class FilterConfig:
 
     radius: int = field(default=27, metadata={"help": "window radius r: (2r+1)^2 neighbours (LBF: 27 = 55x55)"})
     variant: str = field(default="bilateral", metadata={
-        "help": "colour term: 'bilateral' (per-pixel distance x lambda) or 'nlm' (NL-means patch distance x "
-                "a 7th learned theta)", "choices": VARIANTS})
+        "help": "colour term: 'bilateral' (per-pixel distance x lambda), 'nlm' (NL-means patch distance x "
+                "a 7th learned theta) or 'bilateral_color' (per-pixel distance x lambda x a 7th learned theta)",
+        "choices": VARIANTS})
     color_coefficient: float = field(default=1.0 / 98.0, metadata={
         "help": "lambda of the bilateral colour term, 1/(2*7^2) in LBF (unused by 'nlm')"})
     nlm_patch_radius: int = field(default=3, metadata={"help": "patch radius of the 'nlm' colour distance (3 = 7x7)"})
@@ -55,13 +59,14 @@ class FilterConfig:
 
     @property
     def num_theta(self) -> int:
-        """Number of per-pixel parameters: 6 (channels.THETA_NAMES), 7 with the 'nlm' colour parameter."""
-        return len(ch.THETA_NAMES) + (1 if self.variant == "nlm" else 0)
+        """Number of per-pixel parameters: 6 (channels.THETA_NAMES), 7 with the 'nlm' or 'bilateral_color' one."""
+        return len(self.theta_names)
 
     @property
     def theta_names(self) -> tuple[str, ...]:
         """Names of the parameters in theta order."""
-        return ch.THETA_NAMES + ((ch.THETA_NLM_COLOR,) if self.variant == "nlm" else ())
+        extra = EXTRA_THETA.get(self.variant)
+        return ch.THETA_NAMES + ((extra,) if extra else ())
 
     @property
     def window(self) -> int:

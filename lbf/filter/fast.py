@@ -131,8 +131,9 @@ def _normalise(acc, den, y0, x0, out):
 def _filter_bilateral(start, stop, col, cvar, feat, coef, theta0, radius, lam, cutoff, tile_h, tile_w, out):
     """"bilateral" variant, tiles [start, stop) (row-major over the image's tile grid) into out.
 
-    col/cvar (3,H,W), feat/coef (13,H,W), theta0 (H,W), out (H,W,3). All float32. Its own kernel (not a
-    flag of the nlm one) so that the lbf and cbf methods compile none of the nlm code."""
+    col/cvar (3,H,W), feat/coef (13,H,W), theta0 (H,W), lam (H,W) the colour coefficient per centre
+    pixel, out (H,W,3). All float32. Its own kernel (not a flag of the nlm one) so that the lbf and cbf
+    methods compile none of the nlm code."""
     h, w = col.shape[1], col.shape[2]
     ntx = (w + tile_w - 1) // tile_w
     eps = np.float32(COLOR_VAR_EPS)
@@ -167,6 +168,7 @@ def _filter_bilateral(start, stop, col, cvar, feat, coef, theta0, radius, lam, c
                 for y in range(ya, yb):
                     yj = y + dy
                     _spatial_feature_term(e, theta0, feat, coef, s2, y, yj, xa, xb, ja, jb)
+                    lr = lam[y, xa:xb]
                     for c in range(3):
                         ci = col[c, y, xa:xb]
                         cj = col[c, yj, ja:jb]
@@ -174,7 +176,7 @@ def _filter_bilateral(start, stop, col, cvar, feat, coef, theta0, radius, lam, c
                         vj = cvar[c, yj, ja:jb]
                         for k in range(n):
                             d = ci[k] - cj[k]
-                            e[k] += lam * d * d / (eps + vi[k] + vj[k])
+                            e[k] += lr[k] * d * d / (eps + vi[k] + vj[k])
                     _accumulate(e, col, acc, den, cutoff, y - y0, yj, xa, xb, ja, jb, x0)
         _normalise(acc, den, y0, x0, out)
 
@@ -279,7 +281,8 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
                  *, tile: tuple[int, int] = (TILE_H, TILE_W)) -> np.ndarray:
     """Filter the whole image: (H, W, 3) float32 from ``inputs`` and per-pixel ``theta`` (H, W, K) float32.
 
-    K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant), all >= 0.
+    K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant,
+    THETA_COLOR_WEIGHT for "bilateral_color"), all >= 0.
     Raises ValueError on a shape mismatch, non-finite or negative theta.
     """
     h, w = inputs.height, inputs.width
@@ -316,8 +319,17 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
             config.nlm_patch_radius, cutoff, tile_h, tile_w, out)
     else:
         run(_filter_bilateral, tiles, col, cvar, feat, coef, theta0, config.radius,
-            np.float32(config.color_coefficient), cutoff, tile_h, tile_w, out)
+            color_coefficients(theta, config), cutoff, tile_h, tile_w, out)
     return out
+
+
+def color_coefficients(theta: np.ndarray, config: FilterConfig) -> np.ndarray:
+    """The bilateral colour coefficient per centre pixel, (H, W) float32 C-contiguous: λ·θ_colour for the
+    "bilateral_color" variant (θ_colour = theta[..., 6]), else the constant λ = config.color_coefficient."""
+    lam = np.float32(config.color_coefficient)
+    if config.variant == "bilateral_color":
+        return np.ascontiguousarray(theta[..., 6] * lam, dtype=np.float32)
+    return np.full(theta.shape[:2], lam, np.float32)
 
 
 def pairs(height: int, width: int, radius: int) -> int:

@@ -7,6 +7,7 @@ outside the image skipped), w_ij = exp(−e_ij),
     e_ij = θ0·‖p_i−p_j‖² + Σ_k θk·D_k(i,j) + colour term,
     D_k(i,j) = Σ_q∈k (f_iq − f_jq)² / max(floor, σ²_iq)            (centre variance only)
     colour term = λ·Σ_c (c_ic − c_jc)² / (1e-10 + σ²_ic + σ²_jc)     ("bilateral")
+                = θ_colour·λ·Σ_c (c_ic − c_jc)² / (1e-10 + σ²_ic + σ²_jc)  ("bilateral_color", θ_colour the 7th θ)
                 = θ_nlm · d²_nlm(i,j)                                  ("nlm", see nlm_color_distance)
 
 and w_ij = 0 when e_ij >= config.EXPONENT_CUTOFF (same rule as lbf.filter.fast).
@@ -183,6 +184,9 @@ def _chunk_terms(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, cen: dic
         vj = img.color_var[j]
         const = config.color_coefficient * (
             (cen["c"][:, None, :] - cj) ** 2 / (COLOR_VAR_EPS + cen["v"][:, None, :] + vj)).sum(-1)
+        if config.variant == "bilateral_color":  # the colour term times θ_colour: one more D column
+            cols.append(const[..., None])
+            const = None
     return torch.cat(cols, dim=-1), const, valid, cj
 
 
@@ -256,7 +260,7 @@ def _numba_args(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: np
              else np.zeros((1, config.window ** 2), pl["color"].dtype))
     return (pl["color"], pl["color_var"], pl["features"], pl["feature_var"], groups, ys.numpy(), xs.numpy(),
             theta, config.radius, dt(config.color_coefficient), dt(config.feature_var_floor), dt(COLOR_VAR_EPS),
-            dt(EXPONENT_CUTOFF), nlm is not None, ndist, s2tab)
+            dt(EXPONENT_CUTOFF), nlm is not None, config.variant == "bilateral_color", ndist, s2tab)
 
 
 class _NumbaFilterFunction(torch.autograd.Function):
