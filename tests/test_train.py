@@ -16,7 +16,8 @@ def _cfg(data, out, **kw):
     from lbf.train.config import TrainConfig
 
     base = dict(data=str(data), out=str(out), spp=(4, 8), val_scenes=1, epochs=2, steps_per_epoch=3,
-                batch_pixels=64, images_per_batch=2, radius=3, seed=7, progress=False)
+                batch_pixels=64, images_per_batch=2, radius=3, seed=7, progress=False,
+                lr_schedule="constant")  # tests of resumption raise --epochs, which stretches a cosine schedule
     base.update(kw)
     return TrainConfig(**base)
 
@@ -48,7 +49,7 @@ def test_run_folder_contents(dataset, tmp_path):
     ck = _state(run)
     assert ck["feature_names"][0].startswith("mad_noise") and len(ck["feature_names"]) == 36
     assert ck["filter_config"]["radius"] == 3
-    assert summary["best_val_relmse"] == min(float(r["val_relmse"]) for r in rows)
+    assert summary["best_val_relmse"] == min(float(r["val_relmse_geo"]) for r in rows)  # --select-by geo
     assert json.loads((run / "config.json").read_text())["radius"] == 3
 
 
@@ -124,7 +125,8 @@ def test_nlm_variant_trains_and_exports(dataset, tmp_path):
 def _argv(data, out, **kw):
     """lbf train flags equal to _cfg's settings."""
     opts = {"--spp": ["4", "8"], "--val-scenes": ["1"], "--epochs": ["1"], "--steps-per-epoch": ["3"],
-            "--batch-pixels": ["64"], "--images-per-batch": ["2"], "--radius": ["3"], "--seed": ["7"]}
+            "--batch-pixels": ["64"], "--images-per-batch": ["2"], "--radius": ["3"], "--seed": ["7"],
+            "--lr-schedule": ["constant"]}
     opts.update({k: [str(v)] for k, v in kw.items()})
     argv = ["train", "--data", str(data), "--out", str(out), "--no-progress"]
     for k, v in opts.items():
@@ -458,7 +460,7 @@ def test_cosine_learning_rate_by_hand():
     want = [0.1 * (0.2 + 0.8 * 0.5 * (1 + math.cos(math.pi * k / 5))) for k in range(6)]
     assert got == pytest.approx(want)
     assert got[0] == pytest.approx(0.1) and got[-1] == pytest.approx(0.02)
-    assert learning_rate(TrainConfig(lr=0.03), 5, 7) == 0.03
+    assert learning_rate(TrainConfig(lr=0.03, lr_schedule="constant"), 5, 7) == 0.03
 
 
 def test_cosine_schedule_reaches_the_optimiser_and_resumes(dataset, tmp_path, monkeypatch):
@@ -538,7 +540,7 @@ def test_image_weighting_changes_training_and_geo_selection(dataset, tmp_path):
     from lbf.train.loop import train
 
     plain, weighted = tmp_path / "plain", tmp_path / "w"
-    train(_cfg(dataset, plain, epochs=1), log=lambda s: None)
+    train(_cfg(dataset, plain, epochs=1, image_weight="none"), log=lambda s: None)
     s = train(_cfg(dataset, weighted, epochs=2, image_weight="baseline", select_by="geo"), log=lambda s: None)
     assert _state(plain)["metrics_history"][0]["train_loss"] != _state(weighted)["metrics_history"][0]["train_loss"]
     rows = list(_csv.DictReader(open(weighted / "metrics.csv")))

@@ -19,18 +19,18 @@ def _h(text: str, **extra) -> dict:
 class TrainConfig:
     data: str = field(default="data/train", metadata=_h("dataset folder made by 'lbf datagen'"))
     out: str = field(default="runs/default", metadata=_h("run folder (the unit of work; reruns resume it)"))
-    spp: tuple[int, ...] = field(default=(4, 8, 16, 32, 64),
+    spp: tuple[int, ...] = field(default=(4, 8, 16, 32),
                                  metadata=_h("spp levels to train on, sampled in equal proportion"))
-    exclude_families: tuple[str, ...] = field(default=(), metadata=_h(
-        "scene families of the dataset not to train or validate on (e.g. motion, whose references integrate the "
-        "shutter at too few instants in datasets made before that fix)"))
-    val_scenes: int = field(default=4, metadata=_h("scenes held out for validation (chosen by seed)"))
-    epochs: int = field(default=40, metadata=_h("training epochs (may be raised when resuming)"))
+    exclude_families: tuple[str, ...] = field(default=("motion",), metadata=_h(
+        "scene families of the dataset not to train or validate on (default motion: its references integrate the "
+        "shutter at only 4 instants in the datasets made so far, docs/training.md)"))
+    val_scenes: int = field(default=8, metadata=_h("scenes held out for validation (chosen by seed)"))
+    epochs: int = field(default=30, metadata=_h("training epochs (may be raised when resuming)"))
     steps_per_epoch: int = field(default=100, metadata=_h("optimiser steps per epoch"))
     batch_pixels: int = field(default=4096, metadata=_h("pixels per optimiser step"))
     images_per_batch: int = field(default=8, metadata=_h("images (scene, spp) each step's pixels come from"))
     lr: float = field(default=1e-2, metadata=_h("Adam learning rate"))
-    lr_schedule: str = field(default="constant", metadata=_h(
+    lr_schedule: str = field(default="cosine", metadata=_h(
         "learning-rate schedule over the run's steps: constant, or cosine (from --lr down to --lr * --lr-min-factor "
         "at the last step of --epochs)", choices=("constant", "cosine")))
     lr_min_factor: float = field(default=0.05, metadata=_h("final learning rate of --lr-schedule cosine, as a "
@@ -55,11 +55,11 @@ class TrainConfig:
         choices=("none", "mask", "soft")))
     ref_noise_target: float = field(default=0.05, metadata=_h(
         "reference relative standard error at which --ref-noise-weight masks a pixel (mask) or halves its weight (soft)"))
-    image_weight: str = field(default="none", metadata=_h(
+    image_weight: str = field(default="baseline", metadata=_h(
         "weight each training image's loss: none (as is), or baseline (divided by that image's relMSE under the "
         "fixed typical-θ filter, times their geometric mean: every image counts by its relative error, "
         "lbf.train.weighting)", choices=("none", "baseline")))
-    select_by: str = field(default="mean", metadata=_h(
+    select_by: str = field(default="geo", metadata=_h(
         "validation number that picks checkpoints/best.pt: mean (arithmetic mean of the images' relMSE) or geo "
         "(their geometric mean, which weights every image by its relative error)", choices=("mean", "geo")))
     progress: bool = field(default=True, metadata=_h("show progress bars"))
