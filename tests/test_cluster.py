@@ -524,7 +524,8 @@ def train_data(tmp_path_factory):
 def _train_args(data: Path, out: Path, epochs: int) -> list[str]:
     return ["train", "--data", str(data), "--out", str(out), "--spp", "4", "8", "--val-scenes", "1",
             "--epochs", str(epochs), "--steps-per-epoch", "3", "--batch-pixels", "64", "--images-per-batch", "2",
-            "--radius", "3", "--seed", "7", "--no-progress", "--threads", "1"]
+            "--radius", "3", "--seed", "7", "--no-progress", "--threads", "1",
+            "--lr-schedule", "constant"]  # the resume step raises --epochs, which would stretch a cosine schedule
 
 
 def _torchrun(nproc: int, args: list[str]) -> subprocess.CompletedProcess:
