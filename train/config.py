@@ -51,7 +51,7 @@ class TrainConfig:
     ref_noise_weight: str = field(default="none", metadata=_h(
         "weight each training pixel by how converged its reference is (relative standard error from the "
         "reference's variance, epsilon --loss-epsilon): none; mask (0 where the error > --ref-noise-target, else 1); "
-        "soft (1 / (1 + (error / --ref-noise-target)^2)). Untested default: none (docs/training.md)",
+        "soft (1 / (1 + (error / --ref-noise-target)^2)). Default none: soft did not help on validation (docs/training.md)",
         choices=("none", "mask", "soft")))
     ref_noise_target: float = field(default=0.05, metadata=_h(
         "reference relative standard error at which --ref-noise-weight masks a pixel (mask) or halves its weight (soft)"))
