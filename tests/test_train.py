@@ -395,11 +395,12 @@ def test_weighted_loss_and_bank_weights():
     var = z(3)
     var[:2] = 1e6  # the top two rows: a hopeless reference
     img = TrainingImage("a", "f", 4, inputs, z(3) + 0.5, var)
-    cfg = _cfg("d", "o", ref_noise_weight="mask", ref_noise_target=0.05)
+    # image_weight none: these hand-made inputs are for the pixel weights (and "d" is no folder to cache in)
+    cfg = _cfg("d", "o", ref_noise_weight="mask", ref_noise_target=0.05, image_weight="none")
     bank = _ImageBank([img], FilterConfig(radius=3), cfg)
     w = bank.weights[0].numpy().reshape(8, 8)
     assert (w[:2] == 0).all() and np.allclose(w[2:], 64 / 48)  # mean 1 over the image
-    assert _ImageBank([img], FilterConfig(radius=3), _cfg("d", "o")).weights is None
+    assert _ImageBank([img], FilterConfig(radius=3), _cfg("d", "o", image_weight="none")).weights is None
 
 
 @pytest.mark.slow  # three tiny trainings: ~50 s on the loaded 2-core machine
