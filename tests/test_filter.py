@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from lbf import _parallel
 from lbf.filter.config import FilterConfig
 from lbf.filter_inputs import FilterInputs
 
@@ -307,3 +308,54 @@ def test_pairs_count():
     # 3x3 image, r=1: per axis 2+3+2 = 7 neighbours → 49 pairs
     assert fast.pairs(3, 3, 1) == 49
     assert fast.pairs(1280, 720, 27) < 1280 * 720 * 55 * 55
+
+
+def _bilateral_with_lambda(inp, theta, cfg, lam, **kw):
+    col, cvar, feat, coef, theta0 = fast.planar_inputs(inp, theta, cfg)
+    return fast.bilateral(col, cvar, feat, coef, theta0, lam, cfg.radius, **kw)
+
+
+@pytest.mark.parametrize("h, w, radius", [(15, 150, 6), (5, 140, 66)])
+def test_fast_bilateral_per_pixel_lambda_matches_torch(rng, h, w, radius):
+    """λ read at the centre pixel: each pixel equals torch run with that pixel's λ. Widths span several
+    64-column chunks; r = 66 needs two blocks of horizontal offsets; every pixel of (5, 140) is near a border."""
+    inp = random_inputs(rng, h, w)
+    values = np.array([0.0, 0.1, 0.4], np.float32)
+    lam = values[rng.integers(0, 3, (h, w))]
+    cfg = FilterConfig(radius=radius)
+    theta = (0.05 * rng.random((h, w, 6))).astype(np.float32)
+    theta[:2, -3:, 0] = 5.0   # the spatial cutoff and the offset skip
+    got = _bilateral_with_lambda(inp, theta, cfg, lam)
+    want = np.empty_like(got)
+    for v in values:
+        ref = torch_at(inp, theta, replace(cfg, color_coefficient=float(v)))
+        want[lam == v] = ref[lam == v]
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+    # λ does something: a constant λ gives another result
+    assert np.abs(got - _bilateral_with_lambda(inp, theta, cfg, np.full((h, w), 0.1, np.float32))).max() > 1e-3
+
+
+def test_fast_bilateral_independent_of_tiles_threads_and_aligned_crops(rng):
+    """Same bits for any tile shape, 1 or 2 threads, and a crop starting at a multiple of 64 columns
+    (as lbf.inference.tiling cuts them) for the pixels whose window lies inside the crop."""
+    h, w, r = 21, 200, 5
+    inp = random_inputs(rng, h, w)
+    cfg = FilterConfig(radius=r, color_coefficient=0.3)
+    theta = (0.05 * rng.random((h, w, 6))).astype(np.float32)
+    lam = (0.5 * rng.random((h, w))).astype(np.float32)
+    full = _bilateral_with_lambda(inp, theta, cfg, lam)
+    for tile in [(8, 16), (3, 70), (64, 64), (21, 200)]:
+        np.testing.assert_array_equal(_bilateral_with_lambda(inp, theta, cfg, lam, tile=tile), full)
+    try:
+        for n in (1, 2):
+            _parallel.set_num_threads(n)
+            np.testing.assert_array_equal(_bilateral_with_lambda(inp, theta, cfg, lam, tile=(8, 32)), full)
+    finally:
+        _parallel.set_num_threads(None)
+    x0 = 64
+    crop = _bilateral_with_lambda(inp.crop(0, h, x0, w), theta[:, x0:], cfg, lam[:, x0:])
+    np.testing.assert_array_equal(crop[:, r:], full[:, x0 + r:])
+    assert np.abs(crop[:, :r] - full[:, x0:x0 + r]).max() > 0  # the crop's own border pixels do differ
+    # apply_filter is this filter with a constant λ
+    np.testing.assert_array_equal(fast.apply_filter(inp, theta, cfg, tile=(8, 32)),
+                                  _bilateral_with_lambda(inp, theta, cfg, np.full((h, w), 0.3, np.float32)))
