@@ -1,4 +1,9 @@
-"""The LBF filter for whole-image CPU inference: numba, parallel over tiles, no torch.
+"""Reference for A/B runs (bench/bench_filter.py --ab): lbf.filter.fast as it was at commit f6247da.
+
+Not used by lbf. The old kernels: per tile of 8×512 pixels and per offset, one pass over an exponent
+array per feature channel, 256-bit vectors, scalar λ. Its docstring from then:
+
+The LBF filter for whole-image CPU inference: numba, parallel over tiles, no torch.
 
 Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every pixel:
 

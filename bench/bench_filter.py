@@ -6,10 +6,14 @@ synthetic scene (lbf.synthetic + lbf.features.prepare_inputs), r = 27 unless --r
 - ``torch``: filter_pixels forward + backward (float32, each of --backends) on a batch of --batch random
   pixels, ms per batch (best of --repeats), and the peak RSS added by forward+backward; for "nlm" also
   the distance precomputation alone and a step with it precomputed;
-- ``fast`` : lbf.filter.fast.apply_filter on the whole image, seconds and ns per (centre, neighbour)
-  pair, against its peer torch filter_pixels (no grad) over the same pixels in the same child.
+- ``fast`` : lbf.filter.fast.apply_filter on the whole image: wall and CPU seconds, pairs per second
+  and per CPU-second, cycles per pair (--ghz) and the fraction of the float32 FMA peak (OPS_PER_PAIR
+  operations per pair against --peak-lanes per core); with --ab also the previous kernels
+  (bench/_fast_reference.py) alternating with the new ones in the same child, and their ratio; unless
+  --no-torch, the peer torch filter_pixels (no grad) over the same pixels in the same child.
 
 Usage: nice python bench/bench_filter.py [--size 256x256] [--batch 2048 4096] [--variants bilateral nlm]
+       nice python bench/bench_filter.py --size 1280x720 --parts fast --ab --no-torch --repeats 2
 """
 from __future__ import annotations
 
@@ -79,40 +83,84 @@ def child_torch(args) -> dict:
     return res
 
 
-def child_fast(args) -> dict:
-    import torch
+#: FMA-equivalent float operations per pixel pair of the filter's formula (13 feature terms, 3 colour
+#: terms, exp, 4 accumulations), the yardstick for "fraction of the FMA peak" (docs/benchmarks.md).
+OPS_PER_PAIR = 28
 
+
+def _timed(fn, repeats: int):
+    """Best wall and CPU seconds of fn() over repeats, and its last result."""
+    best_wall = best_cpu = float("inf")
+    out = None
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        out = fn()
+        best_wall = min(best_wall, time.perf_counter() - wall)
+        best_cpu = min(best_cpu, time.process_time() - cpu)
+    return best_wall, best_cpu, out
+
+
+def child_fast(args) -> dict:
     from lbf.filter import fast
-    from lbf.filter import torch_filter as tf
     from lbf.filter.config import FilterConfig
 
     h, w = args.height, args.width
     inp = _inputs(h, w)
     cfg = FilterConfig(radius=args.radius, variant=args.variant)
     theta = _theta(np.random.default_rng(0), (h, w), cfg.num_theta)
+    kernels = [("new", fast.apply_filter)]
+    if args.ab:  # the previous kernels (bench/_fast_reference.py), same inputs, alternating with the new ones
+        import _fast_reference
+
+        kernels.append(("old", _fast_reference.apply_filter))
     t = time.perf_counter()
-    fast.apply_filter(inp.crop(0, 16, 0, 16), theta[:16, :16], cfg)  # JIT compile / cache load
+    for _, fn in kernels:
+        fn(inp.crop(0, 16, 0, 16), theta[:16, :16], cfg)  # JIT compile / cache load
     compile_s = time.perf_counter() - t
-    times = []
-    with PeakRSS() as mem:
-        for _ in range(args.repeats):
-            t = time.perf_counter()
-            out = fast.apply_filter(inp, theta, cfg)
-            times.append(time.perf_counter() - t)
-    img = tf.image_tensors(inp, torch.float32)
-    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
-    t = time.perf_counter()
-    with torch.no_grad():
-        ref = tf.filter_pixels(img, ys.reshape(-1), xs.reshape(-1), torch.from_numpy(theta.reshape(-1, cfg.num_theta)),
-                               cfg).reshape(h, w, 3).numpy()
-    torch_s = time.perf_counter() - t
     pairs = fast.pairs(h, w, cfg.radius)
-    best = min(times)
-    return {"what": "fast", "variant": cfg.variant, "radius": cfg.radius, "size": f"{w}x{h}",
-            "seconds": best, "ns_per_pair": 1e9 * best / pairs, "compile_or_load_s": compile_s,
-            "torch_forward_s": torch_s, "speedup_vs_torch_forward": torch_s / best,
-            "max_rel_diff_vs_torch": float(np.max(np.abs(out - ref) / (np.abs(ref) + 1e-3))),
-            "peak_rss_added_mb": (mem.peak - mem.base) / 2**20}
+    res = {"what": "fast", "variant": cfg.variant, "radius": cfg.radius, "size": f"{w}x{h}", "pairs": pairs,
+           "threads": _num_threads(), "compile_or_load_s": compile_s}
+    outs, walls, cpus = {}, {}, {}
+    with PeakRSS() as mem:
+        for _ in range(args.repeats):  # alternate, so both see the same machine load
+            for name, fn in kernels:
+                wall, cpu, outs[name] = _timed(lambda: fn(inp, theta, cfg), 1)
+                walls[name] = min(walls.get(name, float("inf")), wall)
+                cpus[name] = min(cpus.get(name, float("inf")), cpu)
+    for name, _ in kernels:
+        per_cpu_s = pairs / cpus[name]
+        res.update({f"{name}_s": walls[name], f"{name}_cpu_s": cpus[name], f"{name}_pairs_per_s": pairs / walls[name],
+                    f"{name}_pairs_per_cpu_s": per_cpu_s, f"{name}_cycles_per_pair": args.ghz * 1e9 / per_cpu_s,
+                    f"{name}_fma_peak_fraction": per_cpu_s * OPS_PER_PAIR / args.peak_lanes})
+    res["seconds"] = walls["new"]
+    res["ns_per_pair"] = 1e9 * walls["new"] / pairs
+    if args.ab:
+        res["old_over_new_wall"] = walls["old"] / walls["new"]
+        res["old_over_new_cpu"] = cpus["old"] / cpus["new"]
+        res["max_rel_diff_new_vs_old"] = float(np.max(np.abs(outs["new"] - outs["old"]) / (np.abs(outs["old"]) + 1e-3)))
+    if not args.no_torch:
+        import torch
+
+        from lbf.filter import torch_filter as tf
+
+        img = tf.image_tensors(inp, torch.float32)
+        ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+        t = time.perf_counter()
+        with torch.no_grad():
+            ref = tf.filter_pixels(img, ys.reshape(-1), xs.reshape(-1),
+                                   torch.from_numpy(theta.reshape(-1, cfg.num_theta)), cfg).reshape(h, w, 3).numpy()
+        res["torch_forward_s"] = time.perf_counter() - t
+        res["speedup_vs_torch_forward"] = res["torch_forward_s"] / walls["new"]
+        res["max_rel_diff_vs_torch"] = float(np.max(np.abs(outs["new"] - ref) / (np.abs(ref) + 1e-3)))
+    res["peak_rss_added_mb"] = (mem.peak - mem.base) / 2**20
+    res["load_1min"] = os.getloadavg()[0]
+    return res
+
+
+def _num_threads() -> int:
+    from lbf import _parallel
+
+    return _parallel.num_threads()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -128,6 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--child", choices=["torch", "fast"], help=argparse.SUPPRESS)
     p.add_argument("--variant", default="bilateral", help=argparse.SUPPRESS)
     p.add_argument("--backend", default="numba", help=argparse.SUPPRESS)
+    p.add_argument("--ab", action="store_true",
+                   help="fast: also time the previous kernels (bench/_fast_reference.py) in the same child, alternating")
+    p.add_argument("--no-torch", action="store_true", help="fast: skip the torch reference (its forward is slow at 720p)")
+    p.add_argument("--ghz", type=float, default=2.6, help="clock for cycles per pair (default 2.6)")
+    p.add_argument("--peak-lanes", type=float, default=84.5e9,
+                   help="float32 FMA lanes per second of one core (default 84.5e9, measured 512-bit peak)")
     p.add_argument("--json", help="also write the results to this JSON file")
     args = p.parse_args(argv)
     try:
@@ -141,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     results = []
     base = [sys.executable, os.path.abspath(__file__), "--size", args.size, "--radius", str(args.radius),
-            "--repeats", str(args.repeats)]
+            "--repeats", str(args.repeats), "--ghz", str(args.ghz), "--peak-lanes", str(args.peak_lanes)]
+    base += ["--ab"] * args.ab + ["--no-torch"] * args.no_torch
     jobs = []
     for variant in args.variants:
         if "torch" in args.parts:

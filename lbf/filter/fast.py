@@ -1,20 +1,24 @@
 """The LBF filter for whole-image CPU inference: numba, parallel over tiles, no torch.
 
-Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every pixel:
+Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every pixel (docs/filter.md,
+"Implementations", has the details):
 
-- planar float32 copies of the inputs, and per centre pixel the products θ_k / max(floor, σ²_iq)
-  (13 of them), so the inner loop is a handful of multiply-adds per neighbour;
-- the image is cut into TILE_H × TILE_W tiles (tiles shared by threads, lbf._parallel); for one tile the loop runs
-  over the (2r+1)² offsets and, inside, over the tile's rows and columns, the column loop innermost
-  and branch-free so LLVM vectorises it (AVX2/AVX-512) — the tile's data stays in L2 across offsets;
-- exp(−e) is a polynomial + exponent-bit construction (relative error < 2e-6 on [0, 30], float32 argument rounding) because
-  numba has no vectorised libm exp here; neighbours with e >= EXPONENT_CUTOFF get weight 0 (as in
-  the torch version), and a whole offset is skipped when θ0·‖Δp‖² alone reaches the cutoff for every
-  pixel of the tile;
-- "nlm" variant (its own kernel, _filter_nlm, so the bilateral methods never compile it): for each tile and offset the per-pixel colour term is computed on the tile plus a
-  patch-radius margin, then box-summed over the patch with running sums (patch pixels outside the
-  image take the nearest border value, as in torch).
-Memory: the planar copies (~40 floats per pixel) plus per-tile accumulators; nothing scales with r.
+- per centre pixel the products θ_k / max(floor, σ²_iq) (13 of them), so a pair costs one multiply-add
+  per feature channel;
+- "bilateral" (_filter_bilateral): each pixel pair (p, p + o) is computed once for both centres (the
+  squared differences and the colour term are symmetric; θ0, the coefficients and the per-pixel λ are
+  the centre's), in a branch-free 512-bit vector loop over packed 64-column scratch rows with the
+  exponents in registers; tiles of TILE_H × TILE_W are independent (a pair straddling two tiles is
+  computed by both) and a pixel's sums grow in an order fixed by the 64-column chunk grid, so the
+  result does not depend on the tiling or the thread count;
+- exp(−e) is a polynomial + exponent-bit construction because numba has no vectorised libm exp here;
+  neighbours with e >= EXPONENT_CUTOFF get weight 0 (as in the torch version), and a whole offset is
+  skipped when θ0·‖Δp‖² alone reaches the cutoff for every pixel of the tile;
+- "nlm" variant (its own kernel, _filter_nlm, so the bilateral methods never compile it): for each tile
+  and offset the per-pixel colour term is computed on the tile plus a patch-radius margin, then
+  box-summed over the patch with running sums (patch pixels outside the image take the nearest border
+  value, as in torch).
+Memory: a packed copy of the inputs (~35 floats per pixel) plus per-tile accumulators; nothing scales with r.
 """
 from __future__ import annotations
 
@@ -30,17 +34,14 @@ from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
 #: Tile of the bilateral kernel (rows, columns): a tile recomputes the pairs it shares with the tiles
-#: around it (up to radius rows/columns), so tiles are tall and wide; 320 = 1280 / 4.
+#: around it (up to radius rows/columns), so tiles are tall and wide (640 = 1280 / 2, a 640² inference tile).
 TILE_H = 128
-TILE_W = 320
-#: Tile of the nlm kernel (offset-outer loop: few rows keep a tile's data in L2 across offsets).
-NLM_TILE_H = 8
-NLM_TILE_W = 512
+TILE_W = 640
 
 
 @intrinsic
 def _bits_to_float32(typingctx, x):
-    """Reinterpret the low 32 bits of an integer as float32 (used to build 2^n in _exp_neg)."""
+    """Reinterpret the low 32 bits of an integer as float32 (used to build 2^n in _exp_neg5)."""
     if not isinstance(x, types.Integer):
         return None
 
@@ -83,7 +84,8 @@ _E4, _E5 = np.float32(0.041898752157665455), np.float32(0.008261532498450642)
 
 @njit(inline="always", fastmath=True, error_model="numpy")
 def _exp_neg(e):
-    """exp(−e) for float32 e in [−87, 87]: 2^n · exp(x), |x| <= ln2/2, degree-7 Taylor polynomial."""
+    """exp(−e) for float32 e in [−87, 87]: 2^n · exp(x), |x| <= ln2/2, degree-7 Taylor polynomial
+    (the training kernels, lbf.filter._kernels, use this one; the inference kernels use _exp_neg5)."""
     t = -e * _LOG2E
     n = np.floor(t + np.float32(0.5))
     x = (t - n) * _LN2
@@ -93,156 +95,14 @@ def _exp_neg(e):
 
 @njit(cache=True, fastmath=True, error_model="numpy")
 def exp_neg_array(e: np.ndarray) -> np.ndarray:
-    """Vector of _exp_neg (for tests of the approximation)."""
+    """Vector of _exp_neg5 (for tests of the approximation)."""
     out = np.empty_like(e)
     for i in range(e.shape[0]):
-        out[i] = _exp_neg(e[i])
+        out[i] = _exp_neg5(e[i])
     return out
 
 
 _KERNEL_OPTS = dict(fastmath=True, cache=True, nogil=True, error_model="numpy")
-
-
-@njit(**_KERNEL_OPTS)
-def _spatial_feature_term(e, theta0, feat, coef, s2, y, yj, xa, xb, ja, jb):
-    """e[:xb-xa] = θ0·‖Δp‖² + Σ_q coef_q·(f_iq − f_jq)² for row y against row yj (shared by both variants)."""
-    n = xb - xa
-    # 1-D views indexed from 0 so LLVM sees non-negative, contiguous accesses and vectorises
-    t0 = theta0[y, xa:xb]
-    for k in range(n):
-        e[k] = t0[k] * s2
-    for q in range(feat.shape[0]):
-        fi = feat[q, y, xa:xb]
-        fj = feat[q, yj, ja:jb]
-        cq = coef[q, y, xa:xb]
-        for k in range(n):
-            d = fi[k] - fj[k]
-            e[k] += cq[k] * d * d
-
-
-@njit(**_KERNEL_OPTS)
-def _accumulate(e, col, acc, den, cutoff, ty, yj, xa, xb, ja, jb, x0):
-    """den/acc of tile row ty += w, w·c_j with w = exp(−e) (0 from the cutoff on), for row yj of col."""
-    n = xb - xa
-    zero = np.float32(0.0)
-    dn = den[ty, xa - x0:xb - x0]
-    a0 = acc[0, ty, xa - x0:xb - x0]
-    a1 = acc[1, ty, xa - x0:xb - x0]
-    a2 = acc[2, ty, xa - x0:xb - x0]
-    c0 = col[0, yj, ja:jb]
-    c1 = col[1, yj, ja:jb]
-    c2 = col[2, yj, ja:jb]
-    for k in range(n):
-        ex = e[k]
-        wgt = _exp_neg(ex) if ex < cutoff else zero
-        dn[k] += wgt
-        a0[k] += wgt * c0[k]
-        a1[k] += wgt * c1[k]
-        a2[k] += wgt * c2[k]
-
-
-@njit(**_KERNEL_OPTS)
-def _normalise(acc, den, y0, x0, out):
-    """out[y0 + ty, x0 + tx, c] = acc[c, ty, tx] / den[ty, tx] over the tile."""
-    th, tw = den.shape
-    for ty in range(th):
-        for tx in range(tw):
-            inv = np.float32(1.0) / den[ty, tx]
-            for c in range(3):
-                out[y0 + ty, x0 + tx, c] = acc[c, ty, tx] * inv
-
-
-@njit(**_KERNEL_OPTS)
-def _filter_nlm(start, stop, col, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad,
-                radius, patch_r, cutoff, tile_h, tile_w, out):
-    """"nlm" variant, tiles [start, stop) (row-major over the image's tile grid) into out.
-
-    col (3,H,W), feat/coef (13,H,W), theta0/theta_nlm (H,W), col_pad/var_pad (3,H+2pad,W+2pad)
-    replicate-padded copies, out (H,W,3). All float32."""
-    _prefer_512_bit()
-    h, w = col.shape[1], col.shape[2]
-    ntx = (w + tile_w - 1) // tile_w
-    eps = np.float32(COLOR_VAR_EPS)
-    zero = np.float32(0.0)
-    npatch = np.float32((2 * patch_r + 1) * (2 * patch_r + 1) * 3)
-    for tile in range(start, stop):
-        y0 = (tile // ntx) * tile_h
-        x0 = (tile % ntx) * tile_w
-        y1 = min(h, y0 + tile_h)
-        x1 = min(w, x0 + tile_w)
-        th, tw = y1 - y0, x1 - x0
-        acc = np.zeros((3, th, tw), np.float32)
-        den = np.zeros((th, tw), np.float32)
-        e = np.empty(tw, np.float32)
-        gh, gw = th + 2 * patch_r, tw + 2 * patch_r
-        g = np.empty((gh, gw), np.float32)
-        rows = np.empty((th, gw), np.float32)
-        pdist = np.empty((th, tw), np.float32)
-        t0min = np.float32(np.inf)
-        for y in range(y0, y1):
-            for x in range(x0, x1):
-                t0min = min(t0min, theta0[y, x])
-        for dy in range(-radius, radius + 1):
-            ya = max(y0, -dy)
-            yb = min(y1, h - dy)
-            if ya >= yb:
-                continue
-            for dx in range(-radius, radius + 1):
-                xa = max(x0, -dx)
-                xb = min(x1, w - dx)
-                if xa >= xb:
-                    continue
-                s2 = np.float32(dy * dy + dx * dx)
-                if t0min * s2 >= cutoff:
-                    continue
-                # colour term g(a, a+o) per position a of the tile + patch margin (padded coords)
-                ax0 = x0 - patch_r + pad
-                for gy in range(gh):
-                    ay = y0 - patch_r + gy + pad
-                    grow = g[gy]
-                    for k in range(gw):
-                        grow[k] = zero
-                    for c in range(3):
-                        ua = col_pad[c, ay, ax0:ax0 + gw]
-                        ub = col_pad[c, ay + dy, ax0 + dx:ax0 + dx + gw]
-                        va = var_pad[c, ay, ax0:ax0 + gw]
-                        vb = var_pad[c, ay + dy, ax0 + dx:ax0 + dx + gw]
-                        for k in range(gw):
-                            d = ua[k] - ub[k]
-                            grow[k] += (d * d - (va[k] + min(va[k], vb[k]))) / (eps + va[k] + vb[k])
-                # patch sums: running sums down the columns, then 2·patch_r+1 shifted adds along rows
-                for k in range(gw):
-                    rows[0, k] = zero
-                for gy in range(2 * patch_r + 1):
-                    for k in range(gw):
-                        rows[0, k] += g[gy, k]
-                for ty in range(1, th):
-                    r_prev = rows[ty - 1]
-                    r_cur = rows[ty]
-                    g_in = g[ty + 2 * patch_r]
-                    g_out = g[ty - 1]
-                    for k in range(gw):
-                        r_cur[k] = r_prev[k] + g_in[k] - g_out[k]
-                for ty in range(th):
-                    prow = pdist[ty]
-                    for k in range(tw):
-                        prow[k] = zero
-                    for sx in range(2 * patch_r + 1):
-                        rsh = rows[ty, sx:sx + tw]
-                        for k in range(tw):
-                            prow[k] += rsh[k]
-                n = xb - xa
-                ja, jb = xa + dx, xb + dx
-                for y in range(ya, yb):
-                    yj = y + dy
-                    ty = y - y0
-                    _spatial_feature_term(e, theta0, feat, coef, s2, y, yj, xa, xb, ja, jb)
-                    tn = theta_nlm[y, xa:xb]
-                    pr = pdist[ty, xa - x0:xb - x0]
-                    for k in range(n):
-                        e[k] += tn[k] * max(zero, pr[k] / npatch)
-                    _accumulate(e, col, acc, den, cutoff, ty, yj, xa, xb, ja, jb, x0)
-        _normalise(acc, den, y0, x0, out)
 
 
 # ---------------------------------------------------------------- bilateral: symmetric row-pair kernel
@@ -347,22 +207,23 @@ def _filter_bilateral(start, stop, pk, radius, cutoff, tile_h, tile_w, out):
                 t0min = min(t0min, pk[_T, y0 + ty, x0 + tx])
         ca_lo = max(0, x0 - radius) // CA          # chunks holding a pair partner of a tile pixel
         ca_hi = (min(w, x1 + radius) - 1) // CA
-        for dy in range(radius + 1):
-            dx_first = 1 if dy == 0 else -radius
-            for y in range(max(0, y0 - dy), min(y1, h - dy)):
-                yb = y + dy
-                a_in = y >= y0
-                b_in = yb < y1
-                for cb in range(ca_lo, ca_hi + 1):
-                    c0 = cb * CA
-                    na = min(CA, w - c0)
-                    for ch in range(_NCH):
-                        src = pk[ch, y, c0:c0 + na]
-                        dst = ra[ch * CA:(ch + 1) * CA]
-                        for k in range(na):
-                            dst[k] = src[k]
-                        for k in range(na, CA):
-                            dst[k] = zero
+        # rows y outer, then chunks, then dy: the rows y .. y + radius a chunk pairs with stay in cache
+        for y in range(max(0, y0 - radius), y1):
+            a_in = y >= y0
+            for cb in range(ca_lo, ca_hi + 1):
+                c0 = cb * CA
+                na = min(CA, w - c0)
+                for ch in range(_NCH):
+                    src = pk[ch, y, c0:c0 + na]
+                    dst = ra[ch * CA:(ch + 1) * CA]
+                    for k in range(na):
+                        dst[k] = src[k]
+                    for k in range(na, CA):
+                        dst[k] = zero
+                for dy in range(max(0, y0 - y), min(radius, h - 1 - y) + 1):
+                    yb = y + dy
+                    b_in = yb < y1
+                    dx_first = 1 if dy == 0 else -radius
                     for lo in range(dx_first, radius + 1, DXB):
                         hi = min(radius, lo + DXB - 1)
                         boff = c0 + lo                      # rb/ab index = column − boff
@@ -384,7 +245,7 @@ def _filter_bilateral(start, stop, pk, radius, cutoff, tile_h, tile_w, out):
                             s2 = np.float32(dy * dy + dx * dx)
                             if t0min * s2 >= cutoff:
                                 continue
-                            # first centres p of pairs (p, p + dx) with p or p + dx in the tile and both in the image
+                            # first partners p of pairs (p, p + dx) with p or p + dx in the tile and both in the image
                             pa = max(0, -dx, min(x0, x0 - dx), c0)
                             pb = min(w, w - dx, max(x1, x1 - dx), c0 + CA)
                             if pa >= pb:
@@ -394,6 +255,199 @@ def _filter_bilateral(start, stop, pk, radius, cutoff, tile_h, tile_w, out):
                             kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
                             kb = ka + dx - lo
                             _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2, cutoff)
+                        if a_in:
+                            for x in range(max(c0, x0), min(c0 + CA, x1)):
+                                for c in range(4):
+                                    acc[c, y - y0, x - x0] += aa[c * CA + x - c0]
+                        if b_in:
+                            for x in range(max(qlo, x0), min(qhi, x1)):
+                                for c in range(4):
+                                    acc[c, yb - y0, x - x0] += ab[c * CB + x - boff]
+        for ty in range(th):
+            for tx in range(tw):
+                inv = np.float32(1.0) / acc[0, ty, tx]
+                for c in range(3):
+                    out[y0 + ty, x0 + tx, c] = acc[1 + c, ty, tx] * inv
+
+
+@njit(inline="always", fastmath=True, error_model="numpy")
+def _pair_pass_nlm(ra, rb, aa, ab, da, db, n, s2, cutoff, inv_np):
+    """_pair_pass for the nlm variant: the colour term of direction A is θ_nlm(A)·max(0, da[k]·inv_np),
+    of B θ_nlm(B)·max(0, db[k]·inv_np), da/db the two patch-distance sums of the pair."""
+    zero = np.float32(0.0)
+    for k in range(n):
+        ea = ra[_T * CA + k] * s2
+        eb = rb[_T * CB + k] * s2
+        for q in range(_HALF):
+            d = ra[(_F + q) * CA + k] - rb[(_F + q) * CB + k]
+            d = d * d
+            ea += ra[(_K + q) * CA + k] * d
+            eb += rb[(_K + q) * CB + k] * d
+        ea2 = ra[_L * CA + k] * max(zero, da[k] * inv_np)
+        eb2 = rb[_L * CB + k] * max(zero, db[k] * inv_np)
+        for q in range(_HALF, FEATURE_CHANNELS):
+            d = ra[(_F + q) * CA + k] - rb[(_F + q) * CB + k]
+            d = d * d
+            ea2 += ra[(_K + q) * CA + k] * d
+            eb2 += rb[(_K + q) * CB + k] * d
+        ea += ea2
+        eb += eb2
+        wa = (_exp_neg5(ea) if ea < cutoff else zero) * rb[_M * CB + k]
+        wb = (_exp_neg5(eb) if eb < cutoff else zero) * ra[_M * CA + k]
+        aa[k] += wa
+        ab[k] += wb
+        for c in range(3):
+            aa[(1 + c) * CA + k] += wa * rb[(_C + c) * CB + k]
+            ab[(1 + c) * CB + k] += wb * ra[(_C + c) * CA + k]
+
+
+@njit(**_KERNEL_OPTS)
+def _filter_nlm(start, stop, pk, up, vp, pad, radius, patch_r, cutoff, tile_h, tile_w, out):
+    """"nlm" variant, tiles [start, stop) into out (H, W, 3): the bilateral kernel's pair loop with the
+    patch distance as colour term (pk's λ channel holds θ_nlm).
+
+    up/vp (3, H+2pad, W+2pad): replicate-padded colour and variance, pad = radius + patch_r. For a pair
+    (a, a+o) both directions' per-position terms share d², min(V_a, V_b) and 1/(ε+V_a+V_b):
+    g_A = (d² − min − V_a)/s, g_B = (d² − min − V_b)/s. Per dy and row they are summed along the patch
+    row (fixed order), kept in a ring of 2·patch_r+1 rows per dx, and summed down the patch (fixed
+    order), so a pixel's patch distance does not depend on the tile."""
+    _prefer_512_bit()
+    h, w = pk.shape[1], pk.shape[2]
+    ntx = (w + tile_w - 1) // tile_w
+    zero = np.float32(0.0)
+    eps = np.float32(COLOR_VAR_EPS)
+    npr = 2 * patch_r + 1
+    inv_np = np.float32(1.0) / np.float32(npr * npr * 3)
+    nd = 2 * radius + 1
+    ra = np.zeros(_NCH * CA, np.float32)
+    rb = np.zeros(_NCH * CB, np.float32)
+    aa = np.zeros(4 * CA, np.float32)
+    ab = np.zeros(4 * CB, np.float32)
+    for tile in range(start, stop):
+        y0 = (tile // ntx) * tile_h
+        x0 = (tile % ntx) * tile_w
+        y1 = min(h, y0 + tile_h)
+        x1 = min(w, x0 + tile_w)
+        th, tw = y1 - y0, x1 - x0
+        acc = np.empty((4, th, tw), np.float32)
+        t0min = np.float32(np.inf)
+        for ty in range(th):
+            for tx in range(tw):
+                acc[0, ty, tx] = np.float32(1.0)
+                for c in range(3):
+                    acc[1 + c, ty, tx] = pk[_C + c, y0 + ty, x0 + tx]
+                t0min = min(t0min, pk[_T, y0 + ty, x0 + tx])
+        ca_lo = max(0, x0 - radius) // CA
+        ca_hi = (min(w, x1 + radius) - 1) // CA
+        cbase = ca_lo * CA
+        ncol = (ca_hi + 1) * CA - cbase            # first-partner columns [cbase, cbase + ncol)
+        cs, ce = cbase, min(w, cbase + ncol)        # of which inside the image
+        gx = ce - cs + 2 * patch_r
+        xa = np.empty(gx, np.float32)
+        xb = np.empty(gx, np.float32)
+        ring_a = np.zeros((npr, nd, ncol), np.float32)
+        ring_b = np.zeros((npr, nd, ncol), np.float32)
+        dist_a = np.zeros((nd, ncol + CB), np.float32)
+        dist_b = np.zeros((nd, ncol + CB), np.float32)
+        for dy in range(radius + 1):
+            dx_first = 1 if dy == 0 else -radius
+            ys, ye = max(0, y0 - dy), min(y1, h - dy)
+            if ys >= ye:
+                continue
+            for r_ in range(ys - patch_r, ye + patch_r):
+                slot = (r_ - ys + npr) % npr
+                ay = r_ + pad
+                for dx in range(dx_first, radius + 1):
+                    # per-position terms on row r_, columns [cs − patch_r, ce + patch_r), summed along the patch row
+                    ax = cs - patch_r + pad
+                    for k in range(gx):
+                        xa[k] = zero
+                        xb[k] = zero
+                    for c in range(3):
+                        ua = up[c, ay, ax:ax + gx]
+                        ub = up[c, ay + dy, ax + dx:ax + dx + gx]
+                        va = vp[c, ay, ax:ax + gx]
+                        vb = vp[c, ay + dy, ax + dx:ax + dx + gx]
+                        for k in range(gx):
+                            d = ua[k] - ub[k]
+                            rs = np.float32(1.0) / (eps + va[k] + vb[k])
+                            t = d * d - min(va[k], vb[k])
+                            xa[k] += (t - va[k]) * rs
+                            xb[k] += (t - vb[k]) * rs
+                    ha = ring_a[slot, dx + radius]
+                    hb = ring_b[slot, dx + radius]
+                    for k in range(ce - cs):
+                        sa = xa[k]
+                        sb = xb[k]
+                        for s in range(1, npr):
+                            sa += xa[k + s]
+                            sb += xb[k + s]
+                        ha[k] = sa
+                        hb[k] = sb
+                y = r_ - patch_r
+                if y < ys:
+                    continue
+                # row y: patch distances (sum down the patch in row order), then the pair passes
+                for dx in range(dx_first, radius + 1):
+                    pa_ = dist_a[dx + radius]
+                    pb_ = dist_b[dx + radius]
+                    first = (y - patch_r - ys + npr) % npr
+                    r0a = ring_a[first, dx + radius]
+                    r0b = ring_b[first, dx + radius]
+                    for k in range(ce - cs):
+                        pa_[k] = r0a[k]
+                        pb_[k] = r0b[k]
+                    for t in range(1, npr):
+                        sl = (y - patch_r + t - ys + npr) % npr
+                        rta = ring_a[sl, dx + radius]
+                        rtb = ring_b[sl, dx + radius]
+                        for k in range(ce - cs):
+                            pa_[k] += rta[k]
+                            pb_[k] += rtb[k]
+                yb = y + dy
+                a_in = y >= y0
+                b_in = yb < y1
+                for cb in range(ca_lo, ca_hi + 1):
+                    c0 = cb * CA
+                    na = min(CA, w - c0)
+                    for ch in range(_NCH):
+                        src = pk[ch, y, c0:c0 + na]
+                        dst = ra[ch * CA:(ch + 1) * CA]
+                        for k in range(na):
+                            dst[k] = src[k]
+                        for k in range(na, CA):
+                            dst[k] = zero
+                    for lo in range(dx_first, radius + 1, DXB):
+                        hi = min(radius, lo + DXB - 1)
+                        boff = c0 + lo
+                        qlo, qhi = max(0, boff), min(w, c0 + CA + hi)
+                        for ch in range(_NCH):
+                            src = pk[ch, yb, qlo:qhi]
+                            dst = rb[ch * CB:(ch + 1) * CB]
+                            for k in range(qlo - boff):
+                                dst[k] = zero
+                            for k in range(qhi - qlo):
+                                dst[qlo - boff + k] = src[k]
+                            for k in range(qhi - boff, CB):
+                                dst[k] = zero
+                        for k in range(4 * CA):
+                            aa[k] = zero
+                        for k in range(4 * CB):
+                            ab[k] = zero
+                        for dx in range(lo, hi + 1):
+                            s2 = np.float32(dy * dy + dx * dx)
+                            if t0min * s2 >= cutoff:
+                                continue
+                            pa = max(0, -dx, min(x0, x0 - dx), c0)
+                            pb = min(w, w - dx, max(x1, x1 - dx), c0 + CA)
+                            if pa >= pb:
+                                continue
+                            ka = ((pa - c0) // _VEC) * _VEC
+                            kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
+                            kb = ka + dx - lo
+                            dk = c0 - cbase + ka
+                            _pair_pass_nlm(ra[ka:], rb[kb:], aa[ka:], ab[kb:], dist_a[dx + radius, dk:],
+                                           dist_b[dx + radius, dk:], kn, s2, cutoff, inv_np)
                         if a_in:
                             for x in range(max(c0, x0), min(c0 + CA, x1)):
                                 for c in range(4):
@@ -431,8 +485,8 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     """Filter the whole image: (H, W, 3) float32 from ``inputs`` and per-pixel ``theta`` (H, W, K) float32.
 
     K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant), all >= 0.
-    ``tile`` (rows, columns) of the kernel's work items; None: TILE_H × TILE_W (bilateral) or
-    NLM_TILE_H × NLM_TILE_W (nlm). The result does not depend on it (bit for bit).
+    ``tile`` (rows, columns) of the kernel's work items, None: TILE_H × TILE_W; the result does not
+    depend on it (bit for bit).
     Raises ValueError on a shape mismatch, non-finite or negative theta.
     """
     h, w = inputs.height, inputs.width
@@ -448,20 +502,20 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         raise ValueError("theta has negative values; the filter parameters must be >= 0")
     theta = theta.astype(np.float32, copy=False)
     col, cvar, feat, coef, theta0 = planar_inputs(inputs, theta, config)
-    out = np.empty((h, w, 3), np.float32)
-    cutoff = np.float32(EXPONENT_CUTOFF)
     if config.variant == "nlm":
-        tile_h, tile_w = (NLM_TILE_H, NLM_TILE_W) if tile is None else (int(tile[0]), int(tile[1]))
-        tiles = -(-h // tile_h) * -(-w // tile_w)
+        tile_h, tile_w = (TILE_H, TILE_W) if tile is None else (int(tile[0]), int(tile[1]))
         pad = config.radius + config.nlm_patch_radius
-        col_pad = np.pad(col, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-        var_pad = np.pad(cvar, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-        theta_nlm = np.ascontiguousarray(theta[..., 6])
-        run(_filter_nlm, tiles, col, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad, config.radius,
-            config.nlm_patch_radius, cutoff, tile_h, tile_w, out)
+        up = np.pad(col, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+        vp = np.pad(cvar, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+        pk = _pack(col, cvar, feat, coef, theta0, theta[..., 6])  # λ's channel holds θ_nlm
+        del col, cvar, feat, coef, theta0
+        out = np.empty((h, w, 3), np.float32)
+        run(_filter_nlm, -(-h // tile_h) * -(-w // tile_w), pk, up, vp, pad, config.radius,
+            config.nlm_patch_radius, np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
         return out
-    lam = np.full((h, w), config.color_coefficient, np.float32)
-    return bilateral(col, cvar, feat, coef, theta0, lam, config.radius, tile=tile)
+    pk = _pack(col, cvar, feat, coef, theta0, np.full((h, w), config.color_coefficient, np.float32))
+    del col, cvar, feat, coef, theta0  # the packed copy is all the kernel reads
+    return _run_bilateral(pk, config.radius, tile)
 
 
 def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndarray, theta0: np.ndarray,
@@ -470,9 +524,12 @@ def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndar
 
     col/cvar (3, H, W), feat/coef (13, H, W) (coef = θ_k / max(floor, σ²_iq) of the centre), theta0 (H, W),
     lam (H, W) the colour coefficient λ of each centre pixel; all float32 (converted otherwise)."""
+    return _run_bilateral(_pack(col, cvar, feat, coef, theta0, lam), radius, tile)
+
+
+def _pack(col, cvar, feat, coef, theta0, lam) -> np.ndarray:
+    """(_NCH, H, W) float32: the per-pixel channels of the bilateral kernel (_F.._M)."""
     h, w = theta0.shape
-    tile_h, tile_w = (TILE_H, TILE_W) if tile is None else (int(tile[0]), int(tile[1]))
-    tiles = -(-h // tile_h) * -(-w // tile_w)
     pk = np.empty((_NCH, h, w), np.float32)
     pk[_F:_F + FEATURE_CHANNELS] = feat
     pk[_K:_K + FEATURE_CHANNELS] = coef
@@ -481,6 +538,13 @@ def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndar
     pk[_T] = theta0
     pk[_L] = lam
     pk[_M] = 1.0
+    return pk
+
+
+def _run_bilateral(pk: np.ndarray, radius: int, tile: tuple[int, int] | None) -> np.ndarray:
+    h, w = pk.shape[1], pk.shape[2]
+    tile_h, tile_w = (TILE_H, TILE_W) if tile is None else (int(tile[0]), int(tile[1]))
+    tiles = -(-h // tile_h) * -(-w // tile_w)
     out = np.empty((h, w, 3), np.float32)
     run(_filter_bilateral, tiles, pk, int(radius), np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
     return out
@@ -493,4 +557,4 @@ def pairs(height: int, width: int, radius: int) -> int:
     return one_axis(height) * one_axis(width)
 
 
-__all__ = ["apply_filter", "bilateral", "planar_inputs", "pairs", "exp_neg_array", "TILE_H", "TILE_W", "NLM_TILE_H", "NLM_TILE_W"]
+__all__ = ["apply_filter", "bilateral", "planar_inputs", "pairs", "exp_neg_array", "TILE_H", "TILE_W"]
