@@ -18,7 +18,8 @@ Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every p
   and offset the per-pixel colour term is computed on the tile plus a patch-radius margin, then
   box-summed over the patch with running sums (patch pixels outside the image take the nearest border
   value, as in torch).
-Memory: a packed copy of the inputs (~35 floats per pixel) plus per-tile accumulators; nothing scales with r.
+Memory: a packed copy of the inputs (~35 floats per pixel; nlm: planar and padded copies) plus per-tile
+accumulators; nothing scales with r.
 """
 from __future__ import annotations
 
@@ -34,9 +35,14 @@ from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
 #: Tile of the bilateral kernel (rows, columns): a tile recomputes the pairs it shares with the tiles
-#: around it (up to radius rows/columns), so tiles are tall and wide (640 = 1280 / 2, a 640² inference tile).
+#: around it (up to radius rows/columns), so tiles are tall and wide; 320 = 1280 / 4 leaves enough tiles
+#: to balance two threads on a 640² inference tile.
 TILE_H = 128
-TILE_W = 640
+TILE_W = 320
+#: Tile of the nlm kernel (offset-outer loop: few rows keep a tile's data in L2 across offsets). Its
+#: running sums start at the tile's top row, so its bits depend on this grid (fixed: tiled == untiled).
+NLM_TILE_H = 8
+NLM_TILE_W = 512
 
 
 @intrinsic
@@ -270,197 +276,147 @@ def _filter_bilateral(start, stop, pk, radius, cutoff, tile_h, tile_w, out):
                     out[y0 + ty, x0 + tx, c] = acc[1 + c, ty, tx] * inv
 
 
-@njit(inline="always", fastmath=True, error_model="numpy")
-def _pair_pass_nlm(ra, rb, aa, ab, da, db, n, s2, cutoff, inv_np):
-    """_pair_pass for the nlm variant: the colour term of direction A is θ_nlm(A)·max(0, da[k]·inv_np),
-    of B θ_nlm(B)·max(0, db[k]·inv_np), da/db the two patch-distance sums of the pair."""
-    zero = np.float32(0.0)
+# ---------------------------------------------------------------- nlm: per tile and offset
+
+@njit(**_KERNEL_OPTS)
+def _spatial_feature_term(e, theta0, feat, coef, s2, y, yj, xa, xb, ja, jb):
+    """e[:xb-xa] = θ0·‖Δp‖² + Σ_q coef_q·(f_iq − f_jq)² for row y against row yj (shared by both variants)."""
+    n = xb - xa
+    # 1-D views indexed from 0 so LLVM sees non-negative, contiguous accesses and vectorises
+    t0 = theta0[y, xa:xb]
     for k in range(n):
-        ea = ra[_T * CA + k] * s2
-        eb = rb[_T * CB + k] * s2
-        for q in range(_HALF):
-            d = ra[(_F + q) * CA + k] - rb[(_F + q) * CB + k]
-            d = d * d
-            ea += ra[(_K + q) * CA + k] * d
-            eb += rb[(_K + q) * CB + k] * d
-        ea2 = ra[_L * CA + k] * max(zero, da[k] * inv_np)
-        eb2 = rb[_L * CB + k] * max(zero, db[k] * inv_np)
-        for q in range(_HALF, FEATURE_CHANNELS):
-            d = ra[(_F + q) * CA + k] - rb[(_F + q) * CB + k]
-            d = d * d
-            ea2 += ra[(_K + q) * CA + k] * d
-            eb2 += rb[(_K + q) * CB + k] * d
-        ea += ea2
-        eb += eb2
-        wa = (_exp_neg5(ea) if ea < cutoff else zero) * rb[_M * CB + k]
-        wb = (_exp_neg5(eb) if eb < cutoff else zero) * ra[_M * CA + k]
-        aa[k] += wa
-        ab[k] += wb
-        for c in range(3):
-            aa[(1 + c) * CA + k] += wa * rb[(_C + c) * CB + k]
-            ab[(1 + c) * CB + k] += wb * ra[(_C + c) * CA + k]
+        e[k] = t0[k] * s2
+    for q in range(feat.shape[0]):
+        fi = feat[q, y, xa:xb]
+        fj = feat[q, yj, ja:jb]
+        cq = coef[q, y, xa:xb]
+        for k in range(n):
+            d = fi[k] - fj[k]
+            e[k] += cq[k] * d * d
 
 
 @njit(**_KERNEL_OPTS)
-def _filter_nlm(start, stop, pk, up, vp, pad, radius, patch_r, cutoff, tile_h, tile_w, out):
-    """"nlm" variant, tiles [start, stop) into out (H, W, 3): the bilateral kernel's pair loop with the
-    patch distance as colour term (pk's λ channel holds θ_nlm).
-
-    up/vp (3, H+2pad, W+2pad): replicate-padded colour and variance, pad = radius + patch_r. For a pair
-    (a, a+o) both directions' per-position terms share d², min(V_a, V_b) and 1/(ε+V_a+V_b):
-    g_A = (d² − min − V_a)/s, g_B = (d² − min − V_b)/s. Per dy and row they are summed along the patch
-    row (fixed order), kept in a ring of 2·patch_r+1 rows per dx, and summed down the patch (fixed
-    order), so a pixel's patch distance does not depend on the tile."""
-    _prefer_512_bit()
-    h, w = pk.shape[1], pk.shape[2]
-    ntx = (w + tile_w - 1) // tile_w
+def _accumulate(e, col, acc, den, cutoff, ty, yj, xa, xb, ja, jb, x0):
+    """den/acc of tile row ty += w, w·c_j with w = exp(−e) (0 from the cutoff on), for row yj of col."""
+    n = xb - xa
     zero = np.float32(0.0)
+    dn = den[ty, xa - x0:xb - x0]
+    a0 = acc[0, ty, xa - x0:xb - x0]
+    a1 = acc[1, ty, xa - x0:xb - x0]
+    a2 = acc[2, ty, xa - x0:xb - x0]
+    c0 = col[0, yj, ja:jb]
+    c1 = col[1, yj, ja:jb]
+    c2 = col[2, yj, ja:jb]
+    for k in range(n):
+        ex = e[k]
+        wgt = _exp_neg(ex) if ex < cutoff else zero
+        dn[k] += wgt
+        a0[k] += wgt * c0[k]
+        a1[k] += wgt * c1[k]
+        a2[k] += wgt * c2[k]
+
+
+@njit(**_KERNEL_OPTS)
+def _normalise(acc, den, y0, x0, out):
+    """out[y0 + ty, x0 + tx, c] = acc[c, ty, tx] / den[ty, tx] over the tile."""
+    th, tw = den.shape
+    for ty in range(th):
+        for tx in range(tw):
+            inv = np.float32(1.0) / den[ty, tx]
+            for c in range(3):
+                out[y0 + ty, x0 + tx, c] = acc[c, ty, tx] * inv
+
+
+@njit(**_KERNEL_OPTS)
+def _filter_nlm(start, stop, col, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad,
+                radius, patch_r, cutoff, tile_h, tile_w, out):
+    """"nlm" variant, tiles [start, stop) (row-major over the image's tile grid) into out.
+
+    col (3,H,W), feat/coef (13,H,W), theta0/theta_nlm (H,W), col_pad/var_pad (3,H+2pad,W+2pad)
+    replicate-padded copies, out (H,W,3). All float32."""
+    h, w = col.shape[1], col.shape[2]
+    ntx = (w + tile_w - 1) // tile_w
     eps = np.float32(COLOR_VAR_EPS)
-    npr = 2 * patch_r + 1
-    inv_np = np.float32(1.0) / np.float32(npr * npr * 3)
-    nd = 2 * radius + 1
-    ra = np.zeros(_NCH * CA, np.float32)
-    rb = np.zeros(_NCH * CB, np.float32)
-    aa = np.zeros(4 * CA, np.float32)
-    ab = np.zeros(4 * CB, np.float32)
+    zero = np.float32(0.0)
+    npatch = np.float32((2 * patch_r + 1) * (2 * patch_r + 1) * 3)
     for tile in range(start, stop):
         y0 = (tile // ntx) * tile_h
         x0 = (tile % ntx) * tile_w
         y1 = min(h, y0 + tile_h)
         x1 = min(w, x0 + tile_w)
         th, tw = y1 - y0, x1 - x0
-        acc = np.empty((4, th, tw), np.float32)
+        acc = np.zeros((3, th, tw), np.float32)
+        den = np.zeros((th, tw), np.float32)
+        e = np.empty(tw, np.float32)
+        gh, gw = th + 2 * patch_r, tw + 2 * patch_r
+        g = np.empty((gh, gw), np.float32)
+        rows = np.empty((th, gw), np.float32)
+        pdist = np.empty((th, tw), np.float32)
         t0min = np.float32(np.inf)
-        for ty in range(th):
-            for tx in range(tw):
-                acc[0, ty, tx] = np.float32(1.0)
-                for c in range(3):
-                    acc[1 + c, ty, tx] = pk[_C + c, y0 + ty, x0 + tx]
-                t0min = min(t0min, pk[_T, y0 + ty, x0 + tx])
-        ca_lo = max(0, x0 - radius) // CA
-        ca_hi = (min(w, x1 + radius) - 1) // CA
-        cbase = ca_lo * CA
-        ncol = (ca_hi + 1) * CA - cbase            # first-partner columns [cbase, cbase + ncol)
-        cs, ce = cbase, min(w, cbase + ncol)        # of which inside the image
-        gx = ce - cs + 2 * patch_r
-        xa = np.empty(gx, np.float32)
-        xb = np.empty(gx, np.float32)
-        ring_a = np.zeros((npr, nd, ncol), np.float32)
-        ring_b = np.zeros((npr, nd, ncol), np.float32)
-        dist_a = np.zeros((nd, ncol + CB), np.float32)
-        dist_b = np.zeros((nd, ncol + CB), np.float32)
-        for dy in range(radius + 1):
-            dx_first = 1 if dy == 0 else -radius
-            ys, ye = max(0, y0 - dy), min(y1, h - dy)
-            if ys >= ye:
+        for y in range(y0, y1):
+            for x in range(x0, x1):
+                t0min = min(t0min, theta0[y, x])
+        for dy in range(-radius, radius + 1):
+            ya = max(y0, -dy)
+            yb = min(y1, h - dy)
+            if ya >= yb:
                 continue
-            for r_ in range(ys - patch_r, ye + patch_r):
-                slot = (r_ - ys + npr) % npr
-                ay = r_ + pad
-                for dx in range(dx_first, radius + 1):
-                    # per-position terms on row r_, columns [cs − patch_r, ce + patch_r), summed along the patch row
-                    ax = cs - patch_r + pad
-                    for k in range(gx):
-                        xa[k] = zero
-                        xb[k] = zero
-                    for c in range(3):
-                        ua = up[c, ay, ax:ax + gx]
-                        ub = up[c, ay + dy, ax + dx:ax + dx + gx]
-                        va = vp[c, ay, ax:ax + gx]
-                        vb = vp[c, ay + dy, ax + dx:ax + dx + gx]
-                        for k in range(gx):
-                            d = ua[k] - ub[k]
-                            rs = np.float32(1.0) / (eps + va[k] + vb[k])
-                            t = d * d - min(va[k], vb[k])
-                            xa[k] += (t - va[k]) * rs
-                            xb[k] += (t - vb[k]) * rs
-                    ha = ring_a[slot, dx + radius]
-                    hb = ring_b[slot, dx + radius]
-                    for k in range(ce - cs):
-                        sa = xa[k]
-                        sb = xb[k]
-                        for s in range(1, npr):
-                            sa += xa[k + s]
-                            sb += xb[k + s]
-                        ha[k] = sa
-                        hb[k] = sb
-                y = r_ - patch_r
-                if y < ys:
+            for dx in range(-radius, radius + 1):
+                xa = max(x0, -dx)
+                xb = min(x1, w - dx)
+                if xa >= xb:
                     continue
-                # row y: patch distances (sum down the patch in row order), then the pair passes
-                for dx in range(dx_first, radius + 1):
-                    pa_ = dist_a[dx + radius]
-                    pb_ = dist_b[dx + radius]
-                    first = (y - patch_r - ys + npr) % npr
-                    r0a = ring_a[first, dx + radius]
-                    r0b = ring_b[first, dx + radius]
-                    for k in range(ce - cs):
-                        pa_[k] = r0a[k]
-                        pb_[k] = r0b[k]
-                    for t in range(1, npr):
-                        sl = (y - patch_r + t - ys + npr) % npr
-                        rta = ring_a[sl, dx + radius]
-                        rtb = ring_b[sl, dx + radius]
-                        for k in range(ce - cs):
-                            pa_[k] += rta[k]
-                            pb_[k] += rtb[k]
-                yb = y + dy
-                a_in = y >= y0
-                b_in = yb < y1
-                for cb in range(ca_lo, ca_hi + 1):
-                    c0 = cb * CA
-                    na = min(CA, w - c0)
-                    for ch in range(_NCH):
-                        src = pk[ch, y, c0:c0 + na]
-                        dst = ra[ch * CA:(ch + 1) * CA]
-                        for k in range(na):
-                            dst[k] = src[k]
-                        for k in range(na, CA):
-                            dst[k] = zero
-                    for lo in range(dx_first, radius + 1, DXB):
-                        hi = min(radius, lo + DXB - 1)
-                        boff = c0 + lo
-                        qlo, qhi = max(0, boff), min(w, c0 + CA + hi)
-                        for ch in range(_NCH):
-                            src = pk[ch, yb, qlo:qhi]
-                            dst = rb[ch * CB:(ch + 1) * CB]
-                            for k in range(qlo - boff):
-                                dst[k] = zero
-                            for k in range(qhi - qlo):
-                                dst[qlo - boff + k] = src[k]
-                            for k in range(qhi - boff, CB):
-                                dst[k] = zero
-                        for k in range(4 * CA):
-                            aa[k] = zero
-                        for k in range(4 * CB):
-                            ab[k] = zero
-                        for dx in range(lo, hi + 1):
-                            s2 = np.float32(dy * dy + dx * dx)
-                            if t0min * s2 >= cutoff:
-                                continue
-                            pa = max(0, -dx, min(x0, x0 - dx), c0)
-                            pb = min(w, w - dx, max(x1, x1 - dx), c0 + CA)
-                            if pa >= pb:
-                                continue
-                            ka = ((pa - c0) // _VEC) * _VEC
-                            kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
-                            kb = ka + dx - lo
-                            dk = c0 - cbase + ka
-                            _pair_pass_nlm(ra[ka:], rb[kb:], aa[ka:], ab[kb:], dist_a[dx + radius, dk:],
-                                           dist_b[dx + radius, dk:], kn, s2, cutoff, inv_np)
-                        if a_in:
-                            for x in range(max(c0, x0), min(c0 + CA, x1)):
-                                for c in range(4):
-                                    acc[c, y - y0, x - x0] += aa[c * CA + x - c0]
-                        if b_in:
-                            for x in range(max(qlo, x0), min(qhi, x1)):
-                                for c in range(4):
-                                    acc[c, yb - y0, x - x0] += ab[c * CB + x - boff]
-        for ty in range(th):
-            for tx in range(tw):
-                inv = np.float32(1.0) / acc[0, ty, tx]
-                for c in range(3):
-                    out[y0 + ty, x0 + tx, c] = acc[1 + c, ty, tx] * inv
+                s2 = np.float32(dy * dy + dx * dx)
+                if t0min * s2 >= cutoff:
+                    continue
+                # colour term g(a, a+o) per position a of the tile + patch margin (padded coords)
+                ax0 = x0 - patch_r + pad
+                for gy in range(gh):
+                    ay = y0 - patch_r + gy + pad
+                    grow = g[gy]
+                    for k in range(gw):
+                        grow[k] = zero
+                    for c in range(3):
+                        ua = col_pad[c, ay, ax0:ax0 + gw]
+                        ub = col_pad[c, ay + dy, ax0 + dx:ax0 + dx + gw]
+                        va = var_pad[c, ay, ax0:ax0 + gw]
+                        vb = var_pad[c, ay + dy, ax0 + dx:ax0 + dx + gw]
+                        for k in range(gw):
+                            d = ua[k] - ub[k]
+                            grow[k] += (d * d - (va[k] + min(va[k], vb[k]))) / (eps + va[k] + vb[k])
+                # patch sums: running sums down the columns, then 2·patch_r+1 shifted adds along rows
+                for k in range(gw):
+                    rows[0, k] = zero
+                for gy in range(2 * patch_r + 1):
+                    for k in range(gw):
+                        rows[0, k] += g[gy, k]
+                for ty in range(1, th):
+                    r_prev = rows[ty - 1]
+                    r_cur = rows[ty]
+                    g_in = g[ty + 2 * patch_r]
+                    g_out = g[ty - 1]
+                    for k in range(gw):
+                        r_cur[k] = r_prev[k] + g_in[k] - g_out[k]
+                for ty in range(th):
+                    prow = pdist[ty]
+                    for k in range(tw):
+                        prow[k] = zero
+                    for sx in range(2 * patch_r + 1):
+                        rsh = rows[ty, sx:sx + tw]
+                        for k in range(tw):
+                            prow[k] += rsh[k]
+                n = xb - xa
+                ja, jb = xa + dx, xb + dx
+                for y in range(ya, yb):
+                    yj = y + dy
+                    ty = y - y0
+                    _spatial_feature_term(e, theta0, feat, coef, s2, y, yj, xa, xb, ja, jb)
+                    tn = theta_nlm[y, xa:xb]
+                    pr = pdist[ty, xa - x0:xb - x0]
+                    for k in range(n):
+                        e[k] += tn[k] * max(zero, pr[k] / npatch)
+                    _accumulate(e, col, acc, den, cutoff, ty, yj, xa, xb, ja, jb, x0)
+        _normalise(acc, den, y0, x0, out)
 
 
 def _planar(a: np.ndarray) -> np.ndarray:
@@ -485,8 +441,8 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     """Filter the whole image: (H, W, 3) float32 from ``inputs`` and per-pixel ``theta`` (H, W, K) float32.
 
     K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant), all >= 0.
-    ``tile`` (rows, columns) of the kernel's work items, None: TILE_H × TILE_W; the result does not
-    depend on it (bit for bit).
+    ``tile`` (rows, columns) of the kernel's work items, None: TILE_H × TILE_W (bilateral; the result
+    does not depend on it, bit for bit) or NLM_TILE_H × NLM_TILE_W (nlm).
     Raises ValueError on a shape mismatch, non-finite or negative theta.
     """
     h, w = inputs.height, inputs.width
@@ -503,15 +459,14 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     theta = theta.astype(np.float32, copy=False)
     col, cvar, feat, coef, theta0 = planar_inputs(inputs, theta, config)
     if config.variant == "nlm":
-        tile_h, tile_w = (TILE_H, TILE_W) if tile is None else (int(tile[0]), int(tile[1]))
+        tile_h, tile_w = (NLM_TILE_H, NLM_TILE_W) if tile is None else (int(tile[0]), int(tile[1]))
         pad = config.radius + config.nlm_patch_radius
-        up = np.pad(col, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-        vp = np.pad(cvar, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-        pk = _pack(col, cvar, feat, coef, theta0, theta[..., 6])  # λ's channel holds θ_nlm
-        del col, cvar, feat, coef, theta0
+        col_pad = np.pad(col, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+        var_pad = np.pad(cvar, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+        theta_nlm = np.ascontiguousarray(theta[..., 6])
         out = np.empty((h, w, 3), np.float32)
-        run(_filter_nlm, -(-h // tile_h) * -(-w // tile_w), pk, up, vp, pad, config.radius,
-            config.nlm_patch_radius, np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
+        run(_filter_nlm, -(-h // tile_h) * -(-w // tile_w), col, feat, coef, theta0, theta_nlm, col_pad, var_pad,
+            pad, config.radius, config.nlm_patch_radius, np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
         return out
     pk = _pack(col, cvar, feat, coef, theta0, np.full((h, w), config.color_coefficient, np.float32))
     del col, cvar, feat, coef, theta0  # the packed copy is all the kernel reads
@@ -557,4 +512,5 @@ def pairs(height: int, width: int, radius: int) -> int:
     return one_axis(height) * one_axis(width)
 
 
-__all__ = ["apply_filter", "bilateral", "planar_inputs", "pairs", "exp_neg_array", "TILE_H", "TILE_W"]
+__all__ = ["apply_filter", "bilateral", "planar_inputs", "pairs", "exp_neg_array", "TILE_H", "TILE_W",
+           "NLM_TILE_H", "NLM_TILE_W"]
