@@ -72,17 +72,6 @@ def _exp_neg(d: np.float32) -> np.float32:
 
 
 @nb.njit(**_OPTS)
-def _hbox(src: np.ndarray, k: int, out: np.ndarray) -> None:
-    """out[x] = src[x] + src[x + 1] + ... + src[x + k] (in that order) for x < len(out)."""
-    n = out.shape[0]
-    for x in range(n):
-        out[x] = src[x]
-    for j in range(1, k + 1):
-        for x in range(n):
-            out[x] += src[x + j]
-
-
-@nb.njit(**_OPTS)
 def _accumulate_row(wfin: np.ndarray, s0: int, s1: int, wsum: np.ndarray, acc_m: np.ndarray, acc_v: np.ndarray,
                     m: np.ndarray, v: np.ndarray, g: int, c0: int, c1: int, ty: int, tx0: int, sy: int,
                     sx0: int) -> None:
@@ -104,24 +93,91 @@ def _accumulate_row(wfin: np.ndarray, s0: int, s1: int, wsum: np.ndarray, acc_m:
 
 
 @nb.njit(**_OPTS)
-def _pixel_distance_row(m: np.ndarray, v: np.ndarray, c0: int, c1: int, y: int, oy: int, x0: int, ox: int,
-                        inv_c: np.float32, out: np.ndarray) -> None:
-    """out[x] = inv_c · Σ_c (m[c,y,x0+x] − m[c,y+oy,x0+x+ox])² / (ε + v[c,y,x0+x] + v[c,y+oy,x0+x+ox]), x < len(out)."""
+def _distance_row(m: np.ndarray, v: np.ndarray, c0: int, nch: int, y: int, oy: int, x0: int, ox: int,
+                  inv_c: np.float32, out: np.ndarray) -> None:
+    """out[x] = inv_c · Σ_c (m[c,y,x0+x] − m[c,y+oy,x0+x+ox])² / (ε + v[c,y,x0+x] + v[c,y+oy,x0+x+ox]), x < len(out),
+    channels c0 .. c0 + nch - 1 summed in order (one pass for nch 1 or 3)."""
     nx = out.shape[0]
-    for c in range(c0, c1):
-        ma = m[c, y, x0:x0 + nx]
-        mb = m[c, y + oy, x0 + ox:x0 + nx + ox]
-        va = v[c, y, x0:x0 + nx]
-        vb = v[c, y + oy, x0 + ox:x0 + nx + ox]
+    if nch == 3:
+        ma0 = m[c0, y, x0:x0 + nx]
+        mb0 = m[c0, y + oy, x0 + ox:x0 + nx + ox]
+        va0 = v[c0, y, x0:x0 + nx]
+        vb0 = v[c0, y + oy, x0 + ox:x0 + nx + ox]
+        ma1 = m[c0 + 1, y, x0:x0 + nx]
+        mb1 = m[c0 + 1, y + oy, x0 + ox:x0 + nx + ox]
+        va1 = v[c0 + 1, y, x0:x0 + nx]
+        vb1 = v[c0 + 1, y + oy, x0 + ox:x0 + nx + ox]
+        ma2 = m[c0 + 2, y, x0:x0 + nx]
+        mb2 = m[c0 + 2, y + oy, x0 + ox:x0 + nx + ox]
+        va2 = v[c0 + 2, y, x0:x0 + nx]
+        vb2 = v[c0 + 2, y + oy, x0 + ox:x0 + nx + ox]
         for x in range(nx):
-            diff = ma[x] - mb[x]
-            out[x] += diff * diff / (_EPS + va[x] + vb[x])
-    for x in range(nx):
-        out[x] *= inv_c
+            d0 = ma0[x] - mb0[x]
+            d1 = ma1[x] - mb1[x]
+            d2 = ma2[x] - mb2[x]
+            q = d0 * d0 / (_EPS + va0[x] + vb0[x])
+            q = q + d1 * d1 / (_EPS + va1[x] + vb1[x])
+            q = q + d2 * d2 / (_EPS + va2[x] + vb2[x])
+            out[x] = q * inv_c
+    elif nch == 1:
+        ma0 = m[c0, y, x0:x0 + nx]
+        mb0 = m[c0, y + oy, x0 + ox:x0 + nx + ox]
+        va0 = v[c0, y, x0:x0 + nx]
+        vb0 = v[c0, y + oy, x0 + ox:x0 + nx + ox]
+        for x in range(nx):
+            d0 = ma0[x] - mb0[x]
+            out[x] = d0 * d0 / (_EPS + va0[x] + vb0[x]) * inv_c
+    else:
+        for x in range(nx):
+            out[x] = _F0
+        for c in range(c0, c0 + nch):
+            ma = m[c, y, x0:x0 + nx]
+            mb = m[c, y + oy, x0 + ox:x0 + nx + ox]
+            va = v[c, y, x0:x0 + nx]
+            vb = v[c, y + oy, x0 + ox:x0 + nx + ox]
+            for x in range(nx):
+                diff = ma[x] - mb[x]
+                out[x] += diff * diff / (_EPS + va[x] + vb[x])
+        for x in range(nx):
+            out[x] *= inv_c
 
 
 @nb.njit(**_OPTS)
-def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int, P: int, B: int,
+def _sum7_rows(a: np.ndarray, r: int, c: int, out: np.ndarray) -> None:
+    """out[x] = a[r, c + x] + a[r + 1, c + x] + ... + a[r + 6, c + x] (in that order), x < len(out)."""
+    n = out.shape[0]
+    r0, r1, r2, r3 = a[r, c:c + n], a[r + 1, c:c + n], a[r + 2, c:c + n], a[r + 3, c:c + n]
+    r4, r5, r6 = a[r + 4, c:c + n], a[r + 5, c:c + n], a[r + 6, c:c + n]
+    for x in range(n):
+        out[x] = r0[x] + r1[x] + r2[x] + r3[x] + r4[x] + r5[x] + r6[x]
+
+
+@nb.njit(**_OPTS)
+def _sum5_rows(a: np.ndarray, r: int, out: np.ndarray) -> None:
+    """out[x] = a[r, x] + ... + a[r + 4, x] (in that order), x < len(out)."""
+    n = out.shape[0]
+    r0, r1, r2, r3, r4 = a[r, :n], a[r + 1, :n], a[r + 2, :n], a[r + 3, :n], a[r + 4, :n]
+    for x in range(n):
+        out[x] = r0[x] + r1[x] + r2[x] + r3[x] + r4[x]
+
+
+@nb.njit(**_OPTS)
+def _patch_weight(s: np.ndarray, inv_ny: np.float32, inv_px: np.ndarray, out: np.ndarray) -> None:
+    """out[x] = exp(−max(0, (s[x] + ... + s[x + 6]) · inv_ny · inv_px[x])), x < len(out)."""
+    for x in range(out.shape[0]):
+        t = s[x] + s[x + 1] + s[x + 2] + s[x + 3] + s[x + 4] + s[x + 5] + s[x + 6]
+        out[x] = _exp_neg(max(t * inv_ny * inv_px[x], _F0))
+
+
+@nb.njit(**_OPTS)
+def _box_weight(s: np.ndarray, inv_ny: np.float32, inv_bx: np.ndarray, out: np.ndarray) -> None:
+    """out[x] = (s[x] + ... + s[x + 4]) · inv_ny · inv_bx[x], x < len(out)."""
+    for x in range(out.shape[0]):
+        out[x] = (s[x] + s[x + 1] + s[x + 2] + s[x + 3] + s[x + 4]) * inv_ny * inv_bx[x]
+
+
+@nb.njit(**_OPTS)
+def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int,
          strip: int, block: int, om: np.ndarray, ov: np.ndarray) -> None:
     """Planar (C, H, W) NL-means of work items [start, stop) into om, ov; see the module docstring.
 
@@ -129,12 +185,15 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
     and weight windows are all symmetric), so only half of the offsets are
     evaluated and each W is used for both pixels of the pair. Work items are
     tiles of strip x block output pixels (cache-sized), each computed on a
-    local window with R + B + P columns of context; every sum runs in an order
-    fixed per pixel, which keeps tiled results identical to untiled ones.
+    local window with R + B + P columns of context, one group at a time.
+    Every window sum is one expression over zero-margined row buffers (P rows
+    and columns of zeros around the distances, B around the weights), adding
+    its terms in an order fixed per pixel: tiled results equal untiled ones.
     """
+    P = NLM_PATCH_RADIUS
+    B = NLM_WEIGHT_RADIUS
     nc, h, w = m.shape
     ng = gstart.shape[0] - 1
-    nsy = (h + strip - 1) // strip
     nsx = (w + block - 1) // block
     rows_max = strip + R + 2 * (B + P)
     M = R + B + P
@@ -149,13 +208,11 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
         lw = min(w, x1 + M) - cx0
         bx0 = x0 - cx0
         bx1 = x1 - cx0
-        # dv / wimg / wrow carry zero margins of P / B columns so that horizontal
-        # window sums have a fixed trip count (vectorised; margins add exact zeros)
-        d = np.zeros((ng, rows_max, lw), np.float32)
-        dv = np.zeros((ng, rows_max, lw + 2 * P), np.float32)
-        wimg = np.zeros((ng, rows_max, lw + 2 * B), np.float32)
+        # distances d(p, o) with P zero rows/columns around, patch weights w(p, o) with B around
+        d = np.zeros((rows_max + 2 * P, lw + 2 * P), np.float32)
+        wimg = np.zeros((rows_max + 2 * B, lw + 2 * B), np.float32)
+        vsum = np.zeros(lw + 2 * P, np.float32)
         wrow = np.zeros(lw + 2 * B, np.float32)
-        hacc = np.zeros(lw, np.float32)
         wfin = np.zeros(lw, np.float32)
         inv_px = np.zeros(lw, np.float32)
         inv_bx = np.zeros(lw, np.float32)
@@ -167,9 +224,6 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                 for x in range(bw):
                     acc_m[c, yy, x] = m[c, y0 + yy, x0 + x]
                     acc_v[c, yy, x] = v[c, y0 + yy, x0 + x]
-        inv_c = np.empty(ng, np.float32)
-        for g in range(ng):
-            inv_c[g] = _F1 / np.float32(gstart[g + 1] - gstart[g])
         for oy in range(0, R + 1):
             # p rows whose W(p, o) is needed: p in the tile, or p + o in the tile; p + o inside
             pr0 = max(0, y0 - oy)
@@ -194,67 +248,60 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                 for x in range(lw):
                     inv_px[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, P, gvc0, gvc1)))
                     inv_bx[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, B, gvc0, gvc1)))
-                # 1. pixel distances d(p, o) on rows [dr0, dr1); zero where p + o leaves the image
-                for y in range(dr0, dr1):
-                    for g in range(ng):
-                        drow = d[g, y - dr0]
-                        for x in range(lw):
-                            drow[x] = _F0
-                        if y >= vr1:
-                            continue
-                        _pixel_distance_row(m, v, gstart[g], gstart[g + 1], y, oy, cx0 + lvc0, ox, inv_c[g],
-                                            drow[lvc0:lvc1])
-                # 2. vertical patch sums, rows [wr0, wr1)
-                for y in range(wr0, wr1):
-                    for g in range(ng):
-                        out = dv[g, y - wr0, P:P + lw]
-                        for x in range(lw):
-                            out[x] = _F0
-                        for t in range(max(y - P, dr0), min(y + P + 1, dr1)):
-                            src = d[g, t - dr0]
-                            for x in range(lw):
-                                out[x] += src[x]
-                # 3. horizontal patch sums -> patch mean -> w(p, o); zero for invalid p
-                for y in range(wr0, wr1):
-                    for g in range(ng):
-                        out = wimg[g, y - wr0, B:B + lw]
-                        for x in range(lw):
-                            out[x] = _F0
-                        if y >= vr1:
-                            continue
-                        inv_ny = _F1 / np.float32(_overlap(y, P, 0, vr1))
-                        _hbox(dv[g, y - wr0], 2 * P, hacc)
-                        oseg = out[lvc0:lvc1]
-                        hseg = hacc[lvc0:lvc1]
-                        iseg = inv_px[lvc0:lvc1]
-                        for x in range(nx):
-                            oseg[x] = _exp_neg(max(hseg[x] * inv_ny * iseg[x], _F0))
-                # 4./5. 5x5 box of w -> W(p, o) for p rows [pr0, pr1); accumulate both pixels of each pair
                 a0 = max(lvc0, bx0)  # p in the tile
                 a1 = min(lvc1, bx1)
                 b0 = max(lvc0, bx0 - ox)  # p + o in the tile
                 b1 = min(lvc1, bx1 - ox)
-                for y in range(pr0, pr1):
-                    inv_ny = _F1 / np.float32(_overlap(y, B, 0, vr1))
-                    in_tile = y >= y0 and a1 > a0
-                    pair_in_tile = y + oy < y1 and b1 > b0
-                    if not (in_tile or pair_in_tile):
-                        continue
-                    for g in range(ng):
-                        for x in range(lw + 2 * B):
-                            wrow[x] = _F0
-                        for t in range(max(y - B, wr0), min(y + B + 1, wr1)):
-                            src = wimg[g, t - wr0]
+                for g in range(ng):
+                    c0 = gstart[g]
+                    nch = gstart[g + 1] - c0
+                    inv_c = _F1 / np.float32(nch)
+                    # 1. pixel distances on rows [dr0, dr1) (buffer row y - dr0 + P), zero where p + o is outside
+                    for y in range(dr0, dr1):
+                        drow = d[y - dr0 + P]
+                        if y >= vr1:
+                            for x in range(lw + 2 * P):
+                                drow[x] = _F0
+                            continue
+                        for x in range(P, P + lvc0):
+                            drow[x] = _F0
+                        for x in range(P + lvc1, P + lw):
+                            drow[x] = _F0
+                        _distance_row(m, v, c0, nch, y, oy, cx0 + lvc0, ox, inv_c, drow[P + lvc0:P + lvc1])
+                    for y in range(dr1 - dr0 + P, dr1 - dr0 + 2 * P):  # the zero rows below
+                        for x in range(lw + 2 * P):
+                            d[y, x] = _F0
+                    # 2./3. patch sums (7 rows, then 7 columns) -> w(p, o) on rows [wr0, wr1); zero for invalid p
+                    for y in range(wr0, wr1):
+                        out = wimg[y - wr0 + B]
+                        if y >= vr1:
                             for x in range(lw + 2 * B):
-                                wrow[x] += src[x]
-                        _hbox(wrow, 2 * B, hacc)
-                        for x in range(lw):
-                            wfin[x] = hacc[x] * inv_ny * inv_bx[x]
+                                out[x] = _F0
+                            continue
+                        for x in range(B, B + lvc0):
+                            out[x] = _F0
+                        for x in range(B + lvc1, B + lw):
+                            out[x] = _F0
+                        _sum7_rows(d, y - dr0, P, vsum[P:P + lw])
+                        inv_ny = _F1 / np.float32(_overlap(y, P, 0, vr1))
+                        _patch_weight(vsum[lvc0:lvc1 + 2 * P], inv_ny, inv_px[lvc0:lvc1], out[B + lvc0:B + lvc1])
+                    for y in range(wr1 - wr0 + B, wr1 - wr0 + 2 * B):
+                        for x in range(lw + 2 * B):
+                            wimg[y, x] = _F0
+                    # 4./5. 5x5 box of w -> W(p, o) for p rows [pr0, pr1); accumulate both pixels of each pair
+                    for y in range(pr0, pr1):
+                        in_tile = y >= y0 and a1 > a0
+                        pair_in_tile = y + oy < y1 and b1 > b0
+                        if not (in_tile or pair_in_tile):
+                            continue
+                        inv_ny = _F1 / np.float32(_overlap(y, B, 0, vr1))
+                        _sum5_rows(wimg, y - wr0, wrow)
+                        _box_weight(wrow, inv_ny, inv_bx, wfin)
                         if in_tile:  # p gets w · f(p + o)
-                            _accumulate_row(wfin, a0, a1, wsum, acc_m, acc_v, m, v, g, gstart[g], gstart[g + 1],
+                            _accumulate_row(wfin, a0, a1, wsum, acc_m, acc_v, m, v, g, c0, c0 + nch,
                                             y - y0, a0 - bx0, y + oy, cx0 + a0 + ox)
                         if pair_in_tile:  # p + o gets w · f(p)
-                            _accumulate_row(wfin, b0, b1, wsum, acc_m, acc_v, m, v, g, gstart[g], gstart[g + 1],
+                            _accumulate_row(wfin, b0, b1, wsum, acc_m, acc_v, m, v, g, c0, c0 + nch,
                                             y + oy - y0, b0 + ox - bx0, y, cx0 + b0)
         for g in range(ng):
             for c in range(gstart[g], gstart[g + 1]):
@@ -290,5 +337,5 @@ def nlm_prefilter_planar(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, *, st
     ov = np.empty_like(v)
     h, w = m.shape[1:]
     items = -(-h // strip) * -(-w // block)
-    run(_nlm, items, m, v, gstart, NLM_SEARCH_RADIUS, NLM_PATCH_RADIUS, NLM_WEIGHT_RADIUS, strip, block, om, ov)
+    run(_nlm, items, m, v, gstart, NLM_SEARCH_RADIUS, strip, block, om, ov)
     return om, ov
