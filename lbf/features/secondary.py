@@ -134,32 +134,50 @@ def _mad_raw(a: np.ndarray) -> np.ndarray:
 
 @nb.njit(**_OPTS)
 def _avg2(start: int, stop: int, a: np.ndarray, avg: np.ndarray) -> None:
-    """(G, H, W) rows [start, stop): mean over the truncated 2x2 block [y, y+1] x [x, x+1]."""
+    """(G, H, W) rows [start, stop): mean over the truncated 2x2 block [y, y+1] x [x, x+1], its elements
+    summed row by row, left to right (one pass per row; the 1/n scalings are exact)."""
     ng, h, w = a.shape
+    q = np.float32(0.25)
+    hf = np.float32(0.5)
     for y in range(start, stop):
         for g in range(ng):
-            for x in range(w):
-                s = np.float32(0.0)
-                n = 0
-                for yy in range(y, min(y + 2, h)):
-                    for xx in range(x, min(x + 2, w)):
-                        s += a[g, yy, xx]
-                        n += 1
-                avg[g, y, x] = s / n
+            r0 = a[g, y]
+            dst = avg[g, y]
+            if y + 1 < h:
+                r1 = a[g, y + 1]
+                for x in range(w - 1):
+                    dst[x] = (r0[x] + r0[x + 1] + r1[x] + r1[x + 1]) * q
+                dst[w - 1] = (r0[w - 1] + r1[w - 1]) * hf
+            else:
+                for x in range(w - 1):
+                    dst[x] = (r0[x] + r0[x + 1]) * hf
+                dst[w - 1] = r0[w - 1]
 
 
 @nb.njit(**_OPTS)
 def _dilate3(start: int, stop: int, avg: np.ndarray, out: np.ndarray) -> None:
-    """(G, H, W) rows [start, stop): truncated 3x3 max."""
+    """(G, H, W) rows [start, stop): truncated 3x3 max (the max of the rows' maxima, then of three columns)."""
     ng, h, w = avg.shape
+    col = np.empty(w, np.float32)
     for y in range(start, stop):
+        t0 = max(0, y - 1)
+        t1 = min(h, y + 2)
         for g in range(ng):
+            src = avg[g, t0]
             for x in range(w):
-                mx = avg[g, y, x]
-                for yy in range(max(0, y - 1), min(h, y + 2)):
-                    for xx in range(max(0, x - 1), min(w, x + 2)):
-                        mx = max(mx, avg[g, yy, xx])
-                out[g, y, x] = mx
+                col[x] = src[x]
+            for t in range(t0 + 1, t1):
+                src = avg[g, t]
+                for x in range(w):
+                    col[x] = max(col[x], src[x])
+            dst = out[g, y]
+            if w == 1:
+                dst[0] = col[0]
+                continue
+            dst[0] = max(col[0], col[1])
+            for x in range(1, w - 1):
+                dst[x] = max(max(col[x - 1], col[x]), col[x + 1])
+            dst[w - 1] = max(col[w - 2], col[w - 1])
 
 
 def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
@@ -170,6 +188,60 @@ def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
     run(_avg2, a.shape[1], a, avg)
     run(_dilate3, a.shape[1], avg, out)
     return out
+
+
+@nb.njit(**_OPTS)
+def _hsum(pad: np.ndarray, r: int, acc: np.ndarray) -> None:
+    """acc[x] = pad[x] + pad[x + 1] + ... + pad[x + 2r] (in that order), x < len(acc); one pass for r 1 or 3."""
+    w = acc.shape[0]
+    if r == 3:
+        for x in range(w):
+            acc[x] = pad[x] + pad[x + 1] + pad[x + 2] + pad[x + 3] + pad[x + 4] + pad[x + 5] + pad[x + 6]
+    elif r == 1:
+        for x in range(w):
+            acc[x] = pad[x] + pad[x + 1] + pad[x + 2]
+    else:
+        for x in range(w):
+            acc[x] = pad[x]
+        for k in range(1, 2 * r + 1):
+            for x in range(w):
+                acc[x] += pad[x + k]
+
+
+@nb.njit(**_OPTS)
+def _deviation_row(src: np.ndarray, mu: np.ndarray, r: int, squared: bool, acc: np.ndarray) -> None:
+    """acc[x] += q(src[x + dx] - mu[x]) for dx = -r .. r in that order, x + dx inside the row;
+    q = square (squared) or absolute value. Interior columns in one pass for r 3 (squared) or 1 (absolute)."""
+    w = src.shape[0]
+    lo = min(r, w)
+    hi = max(w - r, lo)
+    fused = (r == 3 and squared) or (r == 1 and not squared)
+    if not fused:
+        lo = w
+        hi = w
+    for x in range(w):  # border columns (all columns when not fused): the valid offsets only
+        if lo <= x < hi:
+            continue
+        m = mu[x]
+        for dx in range(-r, r + 1):
+            if 0 <= x + dx < w:
+                d = src[x + dx] - m
+                acc[x] += d * d if squared else abs(d)
+    if r == 3 and squared:
+        for x in range(lo, hi):
+            m = mu[x]
+            d0 = src[x - 3] - m
+            d1 = src[x - 2] - m
+            d2 = src[x - 1] - m
+            d3 = src[x] - m
+            d4 = src[x + 1] - m
+            d5 = src[x + 2] - m
+            d6 = src[x + 3] - m
+            acc[x] = acc[x] + d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5 + d6 * d6
+    elif r == 1 and not squared:
+        for x in range(lo, hi):
+            m = mu[x]
+            acc[x] = acc[x] + abs(src[x - 1] - m) + abs(src[x] - m) + abs(src[x + 1] - m)
 
 
 @nb.njit(**_OPTS)
@@ -205,31 +277,14 @@ def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, out: 
                         src = a[c, t]
                         for x in range(w):
                             seg[x] += src[x]
-                    for x in range(w):
-                        acc[x] = pad[x]
-                    for k in range(1, 2 * r + 1):
-                        for x in range(w):
-                            acc[x] += pad[x + k]
+                    _hsum(pad, r, acc)
                     for x in range(w):
                         cnt[x] = np.float32((t1 - t0) * (min(x + r, w - 1) - max(x - r, 0) + 1))
                         mu[x] = acc[x] / cnt[x]
                         acc[x] = 0.0
                     # second pass: squared (7x7) or absolute (3x3) deviations from the window mean
                     for t in range(t0, t1):
-                        src = a[c, t]
-                        for dx in range(-r, r + 1):
-                            x0 = max(0, -dx)
-                            x1 = min(w, w - dx)
-                            s_src = src[x0 + dx:x1 + dx]
-                            s_mu = mu[x0:x1]
-                            s_acc = acc[x0:x1]
-                            if kdev == 1:
-                                for x in range(x1 - x0):
-                                    d = s_src[x] - s_mu[x]
-                                    s_acc[x] += d * d
-                            else:
-                                for x in range(x1 - x0):
-                                    s_acc[x] += abs(s_src[x] - s_mu[x])
+                        _deviation_row(a[c, t], mu, r, kdev == 1, acc)
                     dst = out[kdev, g, y]
                     if kdev == 1:
                         dmean = out[0, g, y]
