@@ -25,8 +25,9 @@ def _box_sum3(start: int, stop: int, a: np.ndarray, r: int, out: np.ndarray) -> 
     """(C, H, W) truncated (2r+1)^2 window sums into out, items (channel, row) [start, stop).
 
     Vertical sum of the 2r+1 rows in order, then horizontal sum over a
-    zero-margined row buffer in order: a fixed, position-independent sequence
-    of additions per pixel (adding the margin's exact zeros changes nothing).
+    zero-margined row buffer in order (four terms per pass): a fixed,
+    position-independent sequence of additions per pixel (adding the margin's
+    exact zeros changes nothing).
     """
     nc, h, w = a.shape
     for item in range(start, stop):
@@ -34,14 +35,27 @@ def _box_sum3(start: int, stop: int, a: np.ndarray, r: int, out: np.ndarray) -> 
         y = item % h
         row = np.zeros(w + 2 * r, a.dtype)
         seg = row[r:r + w]
-        for t in range(max(0, y - r), min(h, y + r + 1)):
+        t0 = max(0, y - r)
+        t1 = min(h, y + r + 1)
+        t = t0
+        while t + 4 <= t1:  # four rows per pass, added in order
+            s0, s1, s2, s3 = a[c, t], a[c, t + 1], a[c, t + 2], a[c, t + 3]
+            for x in range(w):
+                seg[x] = seg[x] + s0[x] + s1[x] + s2[x] + s3[x]
+            t += 4
+        for t in range(t, t1):
             src = a[c, t]
             for x in range(w):
                 seg[x] += src[x]
         dst = out[c, y]
         for x in range(w):
             dst[x] = row[x]
-        for k in range(1, 2 * r + 1):
+        k = 1
+        while k + 4 <= 2 * r + 1:  # four columns per pass, added in order
+            for x in range(w):
+                dst[x] = dst[x] + row[x + k] + row[x + k + 1] + row[x + k + 2] + row[x + k + 3]
+            k += 4
+        for k in range(k, 2 * r + 1):
             for x in range(w):
                 dst[x] += row[x + k]
 

@@ -219,29 +219,35 @@ def _deviation_row(src: np.ndarray, mu: np.ndarray, r: int, squared: bool, acc: 
     if not fused:
         lo = w
         hi = w
-    for x in range(w):  # border columns (all columns when not fused): the valid offsets only
-        if lo <= x < hi:
-            continue
-        m = mu[x]
-        for dx in range(-r, r + 1):
-            if 0 <= x + dx < w:
-                d = src[x + dx] - m
-                acc[x] += d * d if squared else abs(d)
+    for part in range(2):  # border columns [0, lo) and [hi, w) (all columns when not fused): valid offsets only
+        for x in range(0 if part == 0 else hi, lo if part == 0 else w):
+            m = mu[x]
+            for dx in range(-r, r + 1):
+                if 0 <= x + dx < w:
+                    d = src[x + dx] - m
+                    acc[x] += d * d if squared else abs(d)
+    n = hi - lo
+    # views indexed from 0 (non-negative, contiguous accesses: LLVM vectorises)
+    acc_i = acc[lo:hi]
+    mu_i = mu[lo:hi]
     if r == 3 and squared:
-        for x in range(lo, hi):
-            m = mu[x]
-            d0 = src[x - 3] - m
-            d1 = src[x - 2] - m
-            d2 = src[x - 1] - m
-            d3 = src[x] - m
-            d4 = src[x + 1] - m
-            d5 = src[x + 2] - m
-            d6 = src[x + 3] - m
-            acc[x] = acc[x] + d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5 + d6 * d6
+        sm3, sm2, sm1, s0 = src[lo - 3:hi - 3], src[lo - 2:hi - 2], src[lo - 1:hi - 1], src[lo:hi]
+        sp1, sp2, sp3 = src[lo + 1:hi + 1], src[lo + 2:hi + 2], src[lo + 3:hi + 3]
+        for i in range(n):
+            m = mu_i[i]
+            d0 = sm3[i] - m
+            d1 = sm2[i] - m
+            d2 = sm1[i] - m
+            d3 = s0[i] - m
+            d4 = sp1[i] - m
+            d5 = sp2[i] - m
+            d6 = sp3[i] - m
+            acc_i[i] = acc_i[i] + d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5 + d6 * d6
     elif r == 1 and not squared:
-        for x in range(lo, hi):
-            m = mu[x]
-            acc[x] = acc[x] + abs(src[x - 1] - m) + abs(src[x] - m) + abs(src[x + 1] - m)
+        sm1, s0, sp1 = src[lo - 1:hi - 1], src[lo:hi], src[lo + 1:hi + 1]
+        for i in range(n):
+            m = mu_i[i]
+            acc_i[i] = acc_i[i] + abs(sm1[i] - m) + abs(s0[i] - m) + abs(sp1[i] - m)
 
 
 @nb.njit(**_OPTS)
