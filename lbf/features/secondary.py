@@ -191,66 +191,6 @@ def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(**_OPTS)
-def _hsum(pad: np.ndarray, r: int, acc: np.ndarray) -> None:
-    """acc[x] = pad[x] + pad[x + 1] + ... + pad[x + 2r] (in that order), x < len(acc); one pass for r 1 or 3."""
-    w = acc.shape[0]
-    if r == 3:
-        for x in range(w):
-            acc[x] = pad[x] + pad[x + 1] + pad[x + 2] + pad[x + 3] + pad[x + 4] + pad[x + 5] + pad[x + 6]
-    elif r == 1:
-        for x in range(w):
-            acc[x] = pad[x] + pad[x + 1] + pad[x + 2]
-    else:
-        for x in range(w):
-            acc[x] = pad[x]
-        for k in range(1, 2 * r + 1):
-            for x in range(w):
-                acc[x] += pad[x + k]
-
-
-@nb.njit(**_OPTS)
-def _deviation_row(src: np.ndarray, mu: np.ndarray, r: int, squared: bool, acc: np.ndarray) -> None:
-    """acc[x] += q(src[x + dx] - mu[x]) for dx = -r .. r in that order, x + dx inside the row;
-    q = square (squared) or absolute value. Interior columns in one pass for r 3 (squared) or 1 (absolute)."""
-    w = src.shape[0]
-    lo = min(r, w)
-    hi = max(w - r, lo)
-    fused = (r == 3 and squared) or (r == 1 and not squared)
-    if not fused:
-        lo = w
-        hi = w
-    for part in range(2):  # border columns [0, lo) and [hi, w) (all columns when not fused): valid offsets only
-        for x in range(0 if part == 0 else hi, lo if part == 0 else w):
-            m = mu[x]
-            for dx in range(-r, r + 1):
-                if 0 <= x + dx < w:
-                    d = src[x + dx] - m
-                    acc[x] += d * d if squared else abs(d)
-    n = hi - lo
-    # views indexed from 0 (non-negative, contiguous accesses: LLVM vectorises)
-    acc_i = acc[lo:hi]
-    mu_i = mu[lo:hi]
-    if r == 3 and squared:
-        sm3, sm2, sm1, s0 = src[lo - 3:hi - 3], src[lo - 2:hi - 2], src[lo - 1:hi - 1], src[lo:hi]
-        sp1, sp2, sp3 = src[lo + 1:hi + 1], src[lo + 2:hi + 2], src[lo + 3:hi + 3]
-        for i in range(n):
-            m = mu_i[i]
-            d0 = sm3[i] - m
-            d1 = sm2[i] - m
-            d2 = sm1[i] - m
-            d3 = s0[i] - m
-            d4 = sp1[i] - m
-            d5 = sp2[i] - m
-            d6 = sp3[i] - m
-            acc_i[i] = acc_i[i] + d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3 + d4 * d4 + d5 * d5 + d6 * d6
-    elif r == 1 and not squared:
-        sm1, s0, sp1 = src[lo - 1:hi - 1], src[lo:hi], src[lo + 1:hi + 1]
-        for i in range(n):
-            m = mu_i[i]
-            acc_i[i] = acc_i[i] + abs(sm1[i] - m) + abs(s0[i] - m) + abs(sp1[i] - m)
-
-
-@nb.njit(**_OPTS)
 def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, out: np.ndarray) -> None:
     """(C, H, W) prefiltered means -> (4, G, H, W) float32 group-averaged local statistics.
 
@@ -283,14 +223,31 @@ def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, out: 
                         src = a[c, t]
                         for x in range(w):
                             seg[x] += src[x]
-                    _hsum(pad, r, acc)
+                    for x in range(w):
+                        acc[x] = pad[x]
+                    for k in range(1, 2 * r + 1):
+                        for x in range(w):
+                            acc[x] += pad[x + k]
                     for x in range(w):
                         cnt[x] = np.float32((t1 - t0) * (min(x + r, w - 1) - max(x - r, 0) + 1))
                         mu[x] = acc[x] / cnt[x]
                         acc[x] = 0.0
                     # second pass: squared (7x7) or absolute (3x3) deviations from the window mean
                     for t in range(t0, t1):
-                        _deviation_row(a[c, t], mu, r, kdev == 1, acc)
+                        src = a[c, t]
+                        for dx in range(-r, r + 1):
+                            x0 = max(0, -dx)
+                            x1 = min(w, w - dx)
+                            s_src = src[x0 + dx:x1 + dx]
+                            s_mu = mu[x0:x1]
+                            s_acc = acc[x0:x1]
+                            if kdev == 1:
+                                for x in range(x1 - x0):
+                                    d = s_src[x] - s_mu[x]
+                                    s_acc[x] += d * d
+                            else:
+                                for x in range(x1 - x0):
+                                    s_acc[x] += abs(s_src[x] - s_mu[x])
                     dst = out[kdev, g, y]
                     if kdev == 1:
                         dmean = out[0, g, y]
