@@ -50,7 +50,10 @@ def main(argv=None) -> int:
                                                       "envmap", "indirect", "motion"])
     ap.add_argument("--xml", nargs="*", default=[str(HERE / "scenes" / "spheres.xml")])
     ap.add_argument("--seed", type=int, default=2000)
-    ap.add_argument("--render-seed", type=int, default=None, help="seed of the noisy renders (default seed + 7)")
+    ap.add_argument("--render-seed", type=int, nargs="*", default=None,
+                    help="seed(s) of the noisy renders (default seed + 7); several share one reference per scene")
+    ap.add_argument("--ref-cache", default=None,
+                    help="folder keeping the references (scene, size, ref spp, seed) for later runs")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--ref-spp", type=int, default=1024)
     ap.add_argument("--budgets", nargs="*", default=["4:8", "4:16", "8:32"])
@@ -69,7 +72,7 @@ def main(argv=None) -> int:
         print(json.dumps(summarize(rows, args), indent=1))
         print(per_scene_table(rows, args))
         return 0
-    rseed = args.seed + 7 if args.render_seed is None else args.render_seed
+    rseeds = [args.seed + 7] if not args.render_seed else [int(v) for v in args.render_seed]
 
     from lbf.datagen.mitsuba_setup import init_mitsuba
 
@@ -93,10 +96,10 @@ def main(argv=None) -> int:
     print(f"load before: {os.getloadavg()}", flush=True)
     for name, scene, set_time, strata in _scenes(args):
         t0 = time.perf_counter()
-        ref = render_reference(scene, args.ref_spp, args.seed + 1, set_time=set_time, time_strata=strata,
-                               progress=False).mean
+        ref = _reference(args, name, lambda: render_reference(scene, args.ref_spp, args.seed + 1, set_time=set_time,
+                                                               time_strata=strata, progress=False).mean)
         print(f"{name}: reference {time.perf_counter() - t0:.1f} s", flush=True)
-        for b in args.budgets:
+        for rseed, b in [(r, b) for r in rseeds for b in args.budgets]:
             init, budget = (int(v) for v in b.split(":"))
             for strat in args.strategies:
                 t0 = time.perf_counter()
@@ -117,17 +120,50 @@ def main(argv=None) -> int:
                     row[f"{dn}_s"] = time.perf_counter() - t1
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+        if args.out:  # after every scene, so an interrupted run keeps what it measured
+            _write_json(args.out, {"rows": rows, "partial": True})
     summary = summarize(rows, args)
     overhead = measure_overhead(args, estimators) if args.overhead_size else None
     print(json.dumps(summary, indent=1))
     if overhead:
         print(json.dumps(overhead, indent=1))
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"rows": rows, "summary": summary, "overhead": overhead,
-                                              "load_after": os.getloadavg()}, indent=1))
+        _write_json(args.out, {"rows": rows, "summary": summary, "overhead": overhead,
+                               "load_after": os.getloadavg()})
     print(f"load after: {os.getloadavg()}")
     return 0
+
+
+def _write_json(path, obj) -> None:
+    """Write ``obj`` as JSON through a temporary file and a rename."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, p)
+
+
+def _reference(args, name, render):
+    """The scene's reference colour, from ``--ref-cache`` when it is there (another run may be rendering it)."""
+    if not args.ref_cache:
+        return render()
+    d = Path(args.ref_cache)
+    d.mkdir(parents=True, exist_ok=True)
+    f = d / f"{name}_{args.size}_{args.ref_spp}_{args.seed + 1}.npy"
+    lock = f.with_suffix(".lock")
+    while not f.exists() and lock.exists():  # a concurrent run is rendering it
+        time.sleep(5)
+    if f.exists():
+        return np.load(f)
+    lock.touch()
+    try:
+        ref = render()
+        tmp = f.with_name(f.stem + ".tmp.npy")
+        np.save(tmp, ref)
+        os.replace(tmp, f)
+    finally:
+        lock.unlink(missing_ok=True)
+    return ref
 
 
 def summarize(rows, args) -> dict:
@@ -136,14 +172,18 @@ def summarize(rows, args) -> dict:
     for b in args.budgets:
         init, budget = (int(v) for v in b.split(":"))
         sel = [r for r in rows if r["budget"] == budget and r["initial"] == init]
-        uni = {r["scene"]: r for r in sel if r["strategy"] == "uniform"}
+        key = lambda r: (r["scene"], r.get("render_seed"))  # noqa: E731
+        uni = {key(r): r for r in sel if r["strategy"] == "uniform"}
         for strat in args.strategies:
             for dn in args.denoisers:
-                ratios = [r[dn] / uni[r["scene"]][dn] for r in sel if r["strategy"] == strat and r["scene"] in uni]
+                ratios = [r[dn] / uni[key(r)][dn] for r in sel if r["strategy"] == strat and key(r) in uni]
                 if ratios:
-                    out[f"{init}->{budget} {strat}+{dn} / uniform+{dn}"] = math.exp(float(np.mean(np.log(ratios))))
-            ratios = [r["lbf"] / uni[r["scene"]]["oidn"] for r in sel if r["strategy"] == strat
-                      and "lbf" in r and "oidn" in r and r["scene"] in uni]
+                    k = f"{init}->{budget} {strat}+{dn} / uniform+{dn}"
+                    out[k] = math.exp(float(np.mean(np.log(ratios))))
+                    out[k + " (median, wins/pairs)"] = [float(np.median(ratios)), int(sum(q < 1 for q in ratios)),
+                                                        len(ratios)]
+            ratios = [r["lbf"] / uni[key(r)]["oidn"] for r in sel if r["strategy"] == strat
+                      and "lbf" in r and "oidn" in r and key(r) in uni]
             if ratios:
                 out[f"{init}->{budget} {strat}+lbf / uniform+oidn"] = math.exp(float(np.mean(np.log(ratios))))
     return out
@@ -154,9 +194,10 @@ def per_scene_table(rows, args, budget: int = 8, initial: int = 4) -> str:
     sel = [r for r in rows if r["budget"] == budget and r["initial"] == initial]
     cols = [(s, d) for d in args.denoisers for s in args.strategies]
     lines = ["| scene | " + " | ".join(f"{s}+{d}" for s, d in cols) + " |", "|---" * (len(cols) + 1) + "|"]
-    for scene in dict.fromkeys(r["scene"] for r in sel):
-        by = {r["strategy"]: r for r in sel if r["scene"] == scene}
-        lines.append(f"| {scene} | " + " | ".join(f"{by[s][d]:.4g}" if s in by else "–" for s, d in cols) + " |")
+    for scene, seed in dict.fromkeys((r["scene"], r.get("render_seed")) for r in sel):
+        by = {r["strategy"]: r for r in sel if r["scene"] == scene and r.get("render_seed") == seed}
+        label = scene if "@" in scene else f"{scene}@{seed}"
+        lines.append(f"| {label} | " + " | ".join(f"{by[s][d]:.4g}" if s in by else "–" for s, d in cols) + " |")
     return "\n".join(lines)
 
 
