@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     dens = {n: create_method(n) for n in args.denoisers}
     estimators = {}
     for n in args.strategies:
-        base, _, scale = n.partition("@")
+        base, _, scale = _variant(n)[0].partition("@")
         if base in ("uniform", "threshold"):
             continue
         estimators[n] = create_method(base) if scale or base not in dens else dens[base]
@@ -107,9 +107,10 @@ def main(argv=None) -> int:
                     bufs = render_buffers(scene, budget, rseed, set_time=set_time, time_strata=strata)
                     t_render, t_est = time.perf_counter() - t0, 0.0
                 else:
-                    res = render_adaptive(scene, budget, rseed, strategy=strat.partition("@")[0], initial_spp=init,
-                                          iterations=args.iterations, set_time=set_time, time_strata=strata,
-                                          method=estimators.get(strat))
+                    sname, opts = _variant(strat)
+                    res = render_adaptive(scene, budget, rseed, strategy=sname.partition("@")[0], initial_spp=init,
+                                          **{"iterations": args.iterations, **opts}, set_time=set_time,
+                                          time_strata=strata, method=estimators.get(strat))
                     bufs, t_render, t_est = res.buffers, res.render_seconds, res.estimate_seconds
                 row = {"scene": name, "render_seed": rseed, "initial": init, "budget": budget, "strategy": strat,
                        "render_s": t_render, "estimate_s": t_est,
@@ -132,6 +133,13 @@ def main(argv=None) -> int:
                                "load_after": os.getloadavg()})
     print(f"load after: {os.getloadavg()}")
     return 0
+
+
+def _variant(strat: str) -> tuple[str, dict]:
+    """``lbf~r4~i2`` -> ("lbf", {smoothing radius 4, 2 iterations}); a plain name has no options."""
+    name, *opts = strat.split("~")
+    keys = {"r": "smooth_radius", "i": "iterations"}
+    return name, {keys[o[0]]: int(o[1:]) for o in opts}
 
 
 def _write_json(path, obj) -> None:
@@ -222,8 +230,9 @@ def measure_overhead(args, estimators, repeats: int = 3) -> dict:
             m.error_estimate(warm)  # warm-up of the estimate's kernels
         runs = []
         for k in range(repeats):
-            res = render_adaptive(scene, 8, 3 + k, strategy=strat.partition("@")[0], initial_spp=4,
-                                  iterations=args.iterations, method=m)
+            sname, opts = _variant(strat)
+            res = render_adaptive(scene, 8, 3 + k, strategy=sname.partition("@")[0], initial_spp=4,
+                                  **{"iterations": args.iterations, **opts}, method=m)
             runs.append({"render_s": res.render_seconds, "estimate_s": res.estimate_seconds,
                          "overhead": res.estimate_seconds / res.render_seconds})
         out[strat] = {"median_overhead": float(np.median([r["overhead"] for r in runs])), "runs": runs}
