@@ -27,6 +27,11 @@ def test_adaptive_render_writes_buffers_with_counts_and_a_sample_map(mitsuba_var
 
 @pytest.mark.parametrize("extra,expect", [
     (["--spp", "7", "--adaptive", "lbf"], "even"),
+    (["--spp", "2", "--adaptive", "lbf", "--initial-spp", "2"], "even mean count >= 4"),
+    (["--spp", "8", "--adaptive", "lbf", "--initial-spp", "3"], "--initial-spp 3"),
+    (["--spp", "8", "--adaptive", "lbf", "--initial-spp", "12"], "below the budget"),
+    (["--spp", "8", "--adaptive", "lbf", "--iterations", "0"], "--iterations 0"),
+    (["--spp", "8", "--adaptive", "lbf", "--max-spp", "6"], "--max-spp 6"),
     (["--spp", "8", "--adaptive", "lbf", "--initial-spp", "8"], "below the budget"),
     (["--spp", "8", "--adaptive", "magic"], "unknown --adaptive strategy 'magic'"),
     (["--spp", "8", "--adaptive", "nlm"], "no error estimate"),
@@ -64,6 +69,21 @@ def test_interrupted_adaptive_render_leaves_no_output(mitsuba_variant, tmp_path,
                    "--out", str(tmp_path / "o.exr"), "--sample-map", str(tmp_path / "m.png")])
     assert rc != 0 and len(calls) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.xml"]
+
+
+@pytest.mark.parametrize("extra,expect", [
+    (["--adaptive", "magic"], "unknown --adaptive strategy 'magic'"),
+    (["--adaptive", "nlm"], "no error estimate"),
+    (["--adaptive", "lbf", "--spp", "2", "8"], "--spp level 2"),
+    (["--adaptive", "lbf", "--spp", "8", "--samples-spp", "8"], "--samples-spp must be 0"),
+])
+def test_datagen_adaptive_bad_input_is_one_line_exit_2(tmp_path, capsys, extra, expect):
+    out = tmp_path / "ds"
+    rc = lbf_main(["datagen", "--out", str(out), "--scenes", "1", "--res", "16", "16", "--ref-spp", "8",
+                   "--no-progress"] + extra)
+    err = capsys.readouterr().err
+    assert rc == 2 and expect in err and err.count("\n") == 1, err
+    assert not out.exists() or not any(out.rglob("*.exr"))
 
 
 def _datagen_adaptive(tmp_path, families):
