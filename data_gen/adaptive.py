@@ -126,14 +126,13 @@ class AdaptiveResult:
 def render_adaptive(scene, budget: int, seed: int, *, strategy: str = "lbf", initial_spp: int = 4,
                     iterations: int = 1, max_spp: int | None = None, max_depth: int = 8,
                     set_time: SetTime | None = None, time_strata: int = 1, method: Any = None,
-                    smooth_radius: int | None = None, threshold: float | None = None,
+                    smooth_radius: int = 2, threshold: float | None = None,
                     progress: Callable[[str], None] | None = None, sensor: int = 0) -> AdaptiveResult:
     """Adaptively sampled buffers with a mean of exactly ``budget`` samples per pixel.
 
     strategy: see lbf.sampling (uniform, threshold, or a method with error_estimate; ``method``
     may pass an instance, else it is created with default options). max_spp: per-pixel cap
-    (default 4 x budget). smooth_radius: box radius of the error map (None: by image size,
-    lbf.sampling.default_smooth_radius). Raises lbf.errors.UsageError on a bad budget or strategy.
+    (default 4 x budget). Raises lbf.errors.UsageError on a bad budget or strategy.
     """
     from lbf import sampling
     from lbf.methods import create_method

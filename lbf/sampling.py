@@ -14,8 +14,7 @@ Strategies (``STRATEGIES`` plus every method of lbf.methods.METHODS that has an
   pixel and share the new samples equally; converged ones get samples only when every
   unconverged pixel has reached the per-pixel maximum;
 - a method name: the method's own ``error_estimate(buffers)`` (expected relative squared
-  error of its output), box-smoothed so one noisy estimate does not starve its neighbours
-  (radius ``default_smooth_radius``: 2 px below 256 px, 4 px from 256 px).
+  error of its output), box-smoothed so one noisy estimate does not starve its neighbours.
 """
 from __future__ import annotations
 
@@ -179,23 +178,11 @@ def upsample_map(coarse: np.ndarray, factor: int, shape: tuple[int, int]) -> np.
     return map_coordinates(np.asarray(coarse, np.float64), [yy, xx], order=1, mode="nearest").astype(np.float32)
 
 
-def default_smooth_radius(height: int, width: int) -> int:
-    """Box radius (px) smoothing a method's error map: max(2, auto_estimate_scale) -> 2 below 256 px, 4 from 256.
-
-    The smoothing grows with the block size of the cheap LBF estimate, so it spans about the same
-    number of estimate blocks (and the same fraction of a 128 or 256 px image) at every size; with a
-    fixed 2 px the 256 px maps were barely smoothed beyond the bilinear interpolation
-    (docs/benchmarks.md, issue 11 tuning on scene seed 3000).
-    """
-    return max(2, auto_estimate_scale(height, width))
-
-
-def strategy_weights(strategy: str, buffers: PixelBuffers, method: Any = None, *, smooth_radius: int | None = None,
+def strategy_weights(strategy: str, buffers: PixelBuffers, method: Any = None, *, smooth_radius: int = 2,
                      threshold: float = DEFAULT_THRESHOLD) -> np.ndarray:
     """(H, W) float64 weights >= 0 of ``strategy`` for the next samples.
 
-    ``method`` is the instantiated denoiser for a method strategy (its ``error_estimate`` is used);
-    ``smooth_radius`` None: default_smooth_radius of the image size.
+    ``method`` is the instantiated denoiser for a method strategy (its ``error_estimate`` is used).
     """
     if strategy == UNIFORM:
         return np.ones((buffers.height, buffers.width))
@@ -203,8 +190,7 @@ def strategy_weights(strategy: str, buffers: PixelBuffers, method: Any = None, *
         return ThresholdSampler(threshold).weights(buffers)
     if method is None or not callable(getattr(method, "error_estimate", None)):
         raise UsageError(f"strategy {strategy!r} needs a method with error_estimate")
-    r = default_smooth_radius(buffers.height, buffers.width) if smooth_radius is None else int(smooth_radius)
-    return smooth_error(method.error_estimate(buffers), r)
+    return smooth_error(method.error_estimate(buffers), smooth_radius)
 
 
 def _fill(weights: np.ndarray, total: int, caps: np.ndarray) -> np.ndarray:

@@ -144,25 +144,6 @@ def test_auto_estimate_scale_keeps_64_pixels():
     assert sampling.auto_estimate_scale(128, 512) == 2
 
 
-def test_smoothing_radius_grows_with_the_image():
-    assert [sampling.default_smooth_radius(n, n) for n in (32, 128, 255, 256, 1024)] == [2, 2, 2, 4, 4]
-    assert sampling.default_smooth_radius(200, 512) == 2
-
-
-def test_strategy_weights_smooth_the_estimate_by_image_size():
-    from types import SimpleNamespace
-
-    for n, r in ((64, 2), (256, 4)):
-        est = np.zeros((n, n), np.float32)
-        est[n // 2, n // 2] = 1.0  # one spike: a (2r+1)^2 box of equal weights after smoothing
-        bufs = SimpleNamespace(height=n, width=n)
-        method = SimpleNamespace(error_estimate=lambda b, e=est: e)
-        w = sampling.strategy_weights("lbf", bufs, method)
-        assert (w > 0).sum() == (2 * r + 1) ** 2 and w.max() == pytest.approx(1.0 / (2 * r + 1) ** 2)
-        w1 = sampling.strategy_weights("lbf", bufs, method, smooth_radius=1)
-        assert (w1 > 0).sum() == 9
-
-
 def test_lbf_coarse_estimate_is_the_upsampled_estimate_of_the_merged_buffers(tiny_buffers):
     from dataclasses import replace
 
