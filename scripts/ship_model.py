@@ -41,13 +41,22 @@ def main(argv: list[str] | None = None) -> int:
     from lbf.train.checkpoint import load_checkpoint
 
     ck = load_checkpoint(args.run / "checkpoints" / "best.pt")
-    info = {"run": str(args.run), "train_command": args.command, "epoch": ck["epoch"],
-            "validation": ck["metrics"], "train_config": ck["train_config"],
+    info = {"run": _portable(str(args.run)), "train_command": args.command, "epoch": ck["epoch"],
+            "validation": ck["metrics"],
+            "train_config": {k: _portable(v) for k, v in ck["train_config"].items()},
             "filter_config": ck["filter_config"], "feature_fingerprint": feature_fingerprint(),
             "fingerprint_input": "lbf.synthetic.synthetic_buffers(48, 48, 8, seed=0) -> prepare_inputs -> secondary.mean(0)"}
     write_json_atomic(MODELS / "default.json", info)
     print(f"installed {onnx_path} ({onnx_path.stat().st_size} bytes) and default.json")
     return 0
+
+
+def _portable(value):
+    """A path of the machine that trained the model becomes its last two parts (the file ships; the machine's
+    folder layout means nothing elsewhere); other values pass through."""
+    if isinstance(value, str) and Path(value).is_absolute():
+        return str(Path(*Path(value).parts[-2:]))
+    return value
 
 
 if __name__ == "__main__":
