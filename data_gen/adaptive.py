@@ -67,14 +67,15 @@ class ProgressiveRender:
             raise ValueError("counts must be an (H, W) array of even non-negative integers")
         half = counts // 2
         it = self.iteration
+        strata = min(self.strata, max(1, int(half.max(initial=0))))  # at most one instant per sample pass
         for h in (0, 1):
-            per_stratum = self._split_strata(half, it, h)
-            times = np.random.default_rng(pass_seed(self.seed, _KEY_TIME, it, h)).random(self.strata)
+            per_stratum = self._split_strata(half, it, h, strata)
+            times = np.random.default_rng(pass_seed(self.seed, _KEY_TIME, it, h)).random(strata)
             for k, m in enumerate(per_stratum):
                 pix = np.flatnonzero(m)
                 if pix.size == 0:
                     continue
-                t_k = (k + float(times[k])) / self.strata if self.set_time is not None else None
+                t_k = (k + float(times[k])) / strata if self.set_time is not None else None
                 if t_k is not None:
                     self.set_time(float(t_k))
                 for c, sel in enumerate(_chunks(m[pix], MAX_SAMPLES_PER_PASS)):
@@ -83,9 +84,8 @@ class ProgressiveRender:
                     self.acc[h].add_at(pix[sel], m[pix[sel]], mean_b, m2_b)
         self.iteration += 1
 
-    def _split_strata(self, half: np.ndarray, it: int, h: int) -> list[np.ndarray]:
-        """Per-pixel counts of each time stratum; the remainder samples go to a random rotation of strata."""
-        k = self.strata
+    def _split_strata(self, half: np.ndarray, it: int, h: int, k: int) -> list[np.ndarray]:
+        """Per-pixel counts of each of k time strata; the remainder samples go to a random rotation of strata."""
         if k == 1:
             return [half]
         rot = np.random.default_rng(pass_seed(self.seed, _KEY_ROTATE, it, h)).integers(0, k, half.shape[0])

@@ -31,6 +31,10 @@ from lbf.stats import (REL_ERROR_EPSILON, PixelMoments, error_summary, half_buff
 #: Upper bound of samples traced in one integrator call.
 MAX_SAMPLES_PER_PASS = 1 << 21  # bounds Dr.Jit's per-lane state (and the per-sample arrays with records)
 DEFAULT_REF_PASS_SPP = 128  # per-pass overhead ~60 ms: bigger passes, fewer of them
+#: Samples per pixel traced at one shutter instant in a reference of a moving scene: its time strata grow
+#: with its spp (spp / 8 instants, capped by the scene's time_strata), so the time quadrature converges
+#: with the sample count. Each instant is one pass (~36 ms of overhead at 128x128).
+REF_SPP_PER_INSTANT = 8
 
 SetTime = Callable[[float], None]
 
@@ -259,6 +263,13 @@ def _strata_plan(n: int, strata: int, rng_seed: int, key: int) -> list[tuple[int
     return [(c, (k + float(jitter[k])) / k_eff) for k, c in enumerate(split_count(n, k_eff)) if c > 0]
 
 
+def reference_strata(spp: int, time_strata: int, timed: bool) -> int:
+    """Time strata of a ``spp`` reference: min(time_strata, ceil(spp / REF_SPP_PER_INSTANT)), 1 if static."""
+    if not timed:
+        return 1
+    return max(1, min(int(time_strata), math.ceil(int(spp) / REF_SPP_PER_INSTANT)))
+
+
 def _check_common(spp: int, time_strata: int, max_depth: int) -> None:
     if time_strata < 1:
         raise ValueError(f"time_strata must be >= 1, got {time_strata}")
@@ -276,8 +287,9 @@ def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_sam
     ``record_samples`` also SampleRecords (H, W, spp, len(SAMPLE_CHANNELS)),
     the first spp/2 samples of a pixel being half buffer 0. ``set_time(t)``
     moves the scene to time t in [0, 1): each half buffer is then rendered as
-    min(time_strata, spp/2) passes at jittered-stratified times. ``sensor``:
-    index into ``scene.sensors()``.
+    min(time_strata, spp/2) passes at jittered-stratified times (the motion
+    family's time_strata is unbounded in practice: one instant per 1-spp pass,
+    spp instants in all). ``sensor``: index into ``scene.sensors()``.
     """
     spp = validate_spp(spp, "render_buffers")
     _check_common(spp, time_strata, max_depth)
@@ -313,7 +325,7 @@ def render_buffers(scene, spp: int, seed: int, *, max_depth: int = 8, record_sam
 
     arrays = feature_arrays(half_buffer_stats(acc[0], acc[1]), h, w)
     attrs = {"seed": int(seed), "renderer": renderer_name(), "max_depth": int(max_depth),
-             "time_strata": int(strata)}
+             "time_strata": int(min(strata, half_n))}
     samples = None if records is None else records.reshape(h, w, spp, _NCH)
     return buffers_from_arrays(arrays, spp, attrs, samples)
 
@@ -322,16 +334,17 @@ def reference_plan(spp: int, seed: int, *, pass_spp: int = DEFAULT_REF_PASS_SPP,
                    timed: bool = False) -> list[tuple[int, float | None]]:
     """(samples per pixel, time or None) of every pass of a ``spp`` reference, in merge order.
 
-    The samples are split evenly over K = min(time_strata, spp) strata when
-    ``timed`` (a scene with motion), each stratum into passes of at most
-    ``pass_spp``; every pass of stratum k runs at its own jittered time (k + u)/K.
+    The samples are split evenly over K = reference_strata(spp, time_strata)
+    strata when ``timed`` (a scene with motion: min(time_strata, ceil(spp / 8))),
+    each stratum into passes of at most ``pass_spp``; every pass of stratum k runs
+    at its own jittered time (k + u)/K.
     """
     spp = int(spp)
     if spp < 1:
         raise ValueError(f"reference spp must be >= 1, got {spp}")
     if pass_spp < 1:
         raise ValueError(f"pass_spp must be >= 1, got {pass_spp}")
-    strata = min(time_strata, spp) if timed else 1
+    strata = reference_strata(spp, time_strata, timed)
     plan: list[tuple[int, float | None]] = []
     rng = np.random.default_rng(pass_seed(seed, 9))
     for k, n_k in enumerate(split_count(spp, strata)):
@@ -425,7 +438,7 @@ def render_reference(scene, spp: int, seed: int, *, max_depth: int = 8, pass_spp
         chunks = _trace_reference(runner, plan, range(len(plan)), seed, set_time, bar)
     finally:
         bar.close()
-    strata = min(time_strata, spp) if set_time is not None else 1
+    strata = reference_strata(spp, time_strata, set_time is not None)
     return merge_reference(runner.width, runner.height, spp, chunks,
                            reference_attributes(seed, max_depth, strata, len(plan)))
 
@@ -491,13 +504,13 @@ def render_reference_converged(scene, start_spp: int, seed: int, target: float, 
     acc = PixelMoments(npix, 3)
     timed = set_time is not None
     total, n_pass, rounds, totals, n_round = 0, 0, 0, [], start_spp
-    strata = 1
+    strata = 0
     while True:
         rs = round_seed(seed, rounds)
         plan = reference_plan(n_round, rs, pass_spp=pass_spp, time_strata=time_strata, timed=timed)
         for _p, p0, p1, n, mean_b, m2_b in _trace_reference(runner, plan, range(len(plan)), rs, set_time, _NoBar()):
             acc.add(p0, p1, n, mean_b, m2_b)
-        strata = max(strata, min(time_strata, n_round) if timed else 1)
+        strata = strata + reference_strata(n_round, time_strata, timed) if timed else 1  # instants, all rounds
         total += n_round
         n_pass += len(plan)
         rounds += 1

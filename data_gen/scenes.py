@@ -13,8 +13,9 @@ textured floors, a touch of depth of field or environment light):
 - ``textured``: numpy-generated bitmap textures and checkerboards at varied scales;
 - ``envmap``: lighting from a procedural float32 lat-long sky (sun, clouds, ground);
 - ``indirect``: a closed room lit by a light hidden behind a partition (bounces only);
-- ``motion``: moving objects; rendered in ``time_strata`` passes, each at one
-  shutter time set through ``make_set_time(scene)`` (mi.traverse parameters);
+- ``motion``: moving objects; rendered in passes, each at one shutter time set
+  through ``make_set_time(scene)`` (mi.traverse parameters), as many instants as
+  1-spp passes (noisy) or 8-spp passes (references);
 - ``thin``: a lattice of bars and loose wires a pixel wide or less;
 - ``many_lights``: 8-40 small coloured spherical lights;
 - ``hifreq``: checkerboards and bitmaps at high uv scales on every surface, grazing views;
@@ -50,8 +51,11 @@ HELDOUT_FAMILIES: tuple[str, ...] = ("mixed", "hard_lights")
 #: The families of a training set (``lbf datagen``'s default): every family but HELDOUT_FAMILIES, in FAMILIES order.
 TRAIN_FAMILIES: tuple[str, ...] = tuple(f for f in FAMILIES if f not in HELDOUT_FAMILIES)
 
-#: Number of time-stratified passes of the motion family (divides every spp in 4 8 16 32 64).
-MOTION_TIME_STRATA = 4
+#: Time strata (shutter instants) of the motion family: a cap no render reaches, so the instants follow the
+#: sample count (issue 12: with 4, every render, references included, integrated the shutter at 4 instants
+#: and two 2048-spp references disagreed by 7x their variance). A noisy render at spp N traces N passes of
+#: 1 spp, each at its own jittered instant; a reference one instant per renderer.REF_SPP_PER_INSTANT spp.
+MOTION_TIME_STRATA = 1 << 16
 
 _CONDUCTORS = ("Au", "Cu", "Al", "Ag", "Cr", "Ir", "Rh", "W")
 

@@ -169,7 +169,7 @@ def run_items(cfg: Any, todo: list[tuple[int, list[str | int]]], record: Callabl
     from lbf import exr
     from lbf.dataset import REFERENCE_NAME, SCENES_DIR, buffer_filename
     from lbf.datagen.datagen import REFERENCE_ITEM, reference_info, scene_plan
-    from lbf.datagen.renderer import merge_reference, reference_attributes
+    from lbf.datagen.renderer import merge_reference, reference_attributes, reference_strata
 
     tasks = plan_tasks(cfg, todo)
     if not tasks:
@@ -213,7 +213,7 @@ def run_items(cfg: Any, todo: list[tuple[int, list[str | int]]], record: Callabl
             else:
                 parts.sort(key=lambda m: m["passes"][0])
                 chunks = [c for m in parts for c in m["result"]]
-                strata = min(int(msg["time_strata"]), cfg.ref_spp) if msg["timed"] else 1
+                strata = reference_strata(cfg.ref_spp, int(msg["time_strata"]), msg["timed"])
                 n_pass = sum(len(m["passes"]) for m in parts)
                 ref = merge_reference(cfg.width, cfg.height, cfg.ref_spp, chunks,
                                       {**reference_attributes(msg["seed"], cfg.max_depth, strata, n_pass), **attrs})

@@ -257,12 +257,59 @@ def test_time_strata(mi):
     # 10 samples per stratum, each in ceil(10/8) = 2 passes of 5, each pass at its own time in its stratum.
     assert len(rcalls) == 4 and ref.attributes["passes"] == 4 and ref.attributes["time_strata"] == 2
     assert [int(t * 2) for t in rcalls] == [0, 0, 1, 1] and len(set(rcalls)) == 4
-    # Fewer samples than strata: the strata shrink to the sample count and still cover [0, 1).
+    # Fewer instants than strata (one per REF_SPP_PER_INSTANT = 8 spp): the strata shrink and still cover [0, 1).
     rcalls.clear()
-    ref = render_reference(scene, 2, seed=1, pass_spp=8, set_time=rcalls.append, time_strata=4, progress=False)
+    ref = render_reference(scene, 16, seed=1, pass_spp=8, set_time=rcalls.append, time_strata=4, progress=False)
     assert [int(t * 2) for t in rcalls] == [0, 1] and ref.attributes["time_strata"] == 2
     # Without set_time the scene is static: one stratum.
     assert render_buffers(scene, 4, seed=1, time_strata=3).attributes["time_strata"] == 1
+
+
+def test_motion_time_instants_follow_spp(mi):
+    """Issue 12: a motion render's shutter instants grow with its sample count (they were fixed at 4)."""
+    from lbf.datagen.renderer import REF_SPP_PER_INSTANT, reference_plan, render_buffers
+    from lbf.datagen.scenes import MOTION_TIME_STRATA, make_scene
+
+    assert make_scene("motion", 3, 16, 16).time_strata == MOTION_TIME_STRATA
+    scene = _cornell(mi, 8)
+    for spp in (4, 16, 32):
+        calls = []
+        b = render_buffers(scene, spp, seed=spp, set_time=calls.append, time_strata=MOTION_TIME_STRATA)
+        # one 1-spp pass per instant: spp/2 jittered strata in each half buffer, each covering [0, 1)
+        assert len(calls) == spp and len(set(calls)) == spp and b.attributes["time_strata"] == spp // 2
+        for half in (0, 1):
+            ts = calls[half * spp // 2: (half + 1) * spp // 2]
+            assert sorted(int(t * spp // 2) for t in ts) == list(range(spp // 2))
+    assert REF_SPP_PER_INSTANT == 8
+    for spp, instants in ((1024, 128), (4096, 512), (100, 13)):
+        plan = reference_plan(spp, 7, time_strata=MOTION_TIME_STRATA, timed=True)
+        times = [t for _n, t in plan]
+        assert len(plan) == instants and len(set(times)) == instants and sum(n for n, _t in plan) == spp
+        assert sorted(int(t * instants) for t in times) == list(range(instants))
+        assert max(n for n, _t in plan) <= REF_SPP_PER_INSTANT
+    # a static scene keeps its 128-spp passes
+    assert [n for n, t in reference_plan(1024, 7, time_strata=MOTION_TIME_STRATA)] == [128] * 8
+
+
+@pytest.mark.slow
+def test_motion_references_agree_within_their_variance(mi):
+    """Two references of a moving scene with different seeds differ by their noise alone: the mean over
+    pixels of (A - B)^2 / (var A + var B) is ~1 (chi-square); with the old 4 shutter instants it was ~2."""
+    from lbf.datagen.renderer import render_reference
+    from lbf.datagen.scenes import make_scene
+
+    spec = make_scene("motion", 2, 32, 32)  # three moving objects
+    scene = spec.load()
+    set_time = spec.make_set_time(scene)
+
+    def ratio(strata: int) -> float:
+        a, b = (render_reference(scene, 512, seed=s, set_time=set_time, time_strata=strata, max_depth=2,
+                                 progress=False) for s in (3, 4))
+        v = a.var + b.var
+        return float(np.mean(np.where(v > 0, (a.mean - b.mean) ** 2 / np.maximum(v, 1e-30), 0.0)))
+
+    assert 0.8 < ratio(spec.time_strata) < 1.2
+    assert ratio(4) > 1.5  # the control: the test fails on the old time sampling
 
 
 def test_reference_passes_and_variance(mi):
