@@ -86,6 +86,8 @@ def run_rows(cfg: EvaluateConfig, tasks: list[tuple[SceneEntry, int, str]], say:
 
     out = Path(cfg.out)
     blob = Path(cfg.model).read_bytes() if cfg.model and Path(cfg.model).exists() else None
+    paths = cfg.named_models()  # --models rows: the lbf method with their own model bytes
+    named = {n: Path(p).read_bytes() if Path(p).is_file() else None for n, p in paths.items()}
     refs: dict[str, Any] = {}
 
     def reference(scene: SceneEntry) -> Any:
@@ -156,7 +158,13 @@ def run_rows(cfg: EvaluateConfig, tasks: list[tuple[SceneEntry, int, str]], say:
             except Exception as exc:  # noqa: BLE001 - that row's failure; the task gets no input
                 failed_input[k] = _error_text(exc)
                 bufs = None
-            yield (name, blob, bufs, cfg.warmup)
+            if name in named:
+                if named[name] is None:
+                    failed_input[k] = f"could not create method: model file not found: {paths[name]}"
+                    bufs = None
+                yield ("lbf", named[name], bufs, cfg.warmup)
+            else:
+                yield (name, blob, bufs, cfg.warmup)
 
     own = executor is None
     if own:

@@ -1,6 +1,7 @@
 """EvaluateConfig: every option of ``lbf evaluate``, a command-line flag and a field of REPORT/config.json."""
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -12,6 +13,9 @@ DEFAULT_METHODS = ("lbf", "nfor", "rdfc", "rpf", "rhf", "sure", "lwr", "amld", "
 class EvaluateConfigError(UsageError, ValueError):
     """An option of ``lbf evaluate`` out of range (one line, exit 2)."""
 
+
+#: Allowed row names of --models entries.
+_MODEL_NAME = re.compile(r"[A-Za-z0-9_.+-]+")
 
 #: Pseudo-method name of the equal-time row (noisy input at a higher spp).
 EQUAL_TIME = "equal_time"
@@ -32,6 +36,9 @@ class EvaluateConfig:
         "help": "scene ids to evaluate (None: every scene of the manifest)"})
     model: Optional[str] = field(default=None, metadata={
         "help": "ONNX model for the 'lbf' method (passed to it as the 'model' option)"})
+    models: tuple[str, ...] = field(default=(), metadata={
+        "help": "extra rows NAME=MODEL.onnx (e.g. ablations): each runs the 'lbf' method with that model file, "
+                "under the method name NAME (after --methods in the tables)"})
     equal_time: bool = field(default=True, metadata={
         "help": "add the 'equal_time' row: the noisy input at the spp the peer method's time would buy"})
     equal_time_peer: str = field(default="lbf", metadata={
@@ -74,6 +81,23 @@ class EvaluateConfig:
             raise EvaluateConfigError(f"{EQUAL_TIME!r} is not a method; it is added by --equal-time")
         if not self.spp or any(s < 2 or s % 2 for s in self.spp):
             raise EvaluateConfigError(f"spp levels must be even integers >= 2, got {self.spp}")
+        self.named_models()  # checks the NAME=PATH entries
+
+    def named_models(self) -> dict[str, str]:
+        """``--models`` as {row name: model path}, in the given order (EvaluateConfigError on a bad entry)."""
+        from lbf.methods import METHODS
+
+        out: dict[str, str] = {}
+        for entry in self.models:
+            name, sep, path = entry.partition("=")
+            if not sep or not path or not _MODEL_NAME.fullmatch(name):
+                raise EvaluateConfigError(f"--models {entry!r}: expected NAME=MODEL.onnx, NAME of letters, digits, "
+                                          "'_', '-', '.' and '+'")
+            if name in METHODS or name == EQUAL_TIME or name in out:
+                what = "a method name" if name in METHODS else "taken"
+                raise EvaluateConfigError(f"--models {entry!r}: the name {name!r} is {what}; choose another")
+            out[name] = path
+        return out
 
 
     def _check_sampling(self) -> None:

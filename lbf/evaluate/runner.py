@@ -163,7 +163,7 @@ class Evaluation:
 
     @property
     def method_order(self) -> list[str]:
-        names = list(self.config.methods)
+        names = list(self.config.methods) + list(self.config.named_models())
         if self.config.equal_time:
             names.append(EQUAL_TIME)
         return names
@@ -186,6 +186,12 @@ def _check_report_folder(out: Path, cfg: EvaluateConfig) -> None:
         return {k: (str(Path(d[k]).resolve()) if k in ("data", "model") and d.get(k) else d.get(k)) for k in keys}
 
     check_same_config(canonical(old), canonical(new), (), str(out))
+    # a --models name keeps its model file; new names may be added to a folder
+    old_models = {n: p for n, _, p in (e.partition("=") for e in old.get("models") or ())}
+    for name, path in cfg.named_models().items():
+        if name in old_models and Path(old_models[name]).resolve() != Path(path).resolve():
+            raise EvaluateError(f"{out}: --models {name} was {old_models[name]} there, now {path}; "
+                                "use another name or a fresh --out")
 
 
 def _check_border(cfg: EvaluateConfig, scenes: list[SceneEntry]) -> None:
@@ -341,9 +347,13 @@ class _EvalRun:
         for name in dict.fromkeys(t[2] for t in self.pending):
             if name == EQUAL_TIME:
                 continue
+            named = self.cfg.named_models()
             options = {"model": self.cfg.model} if (name == "lbf" and self.cfg.model) else {}
             try:
-                self.methods[name] = create_method(name, **options)
+                if name in named:  # a --models row: the lbf method with its own model file
+                    self.methods[name] = create_method("lbf", model=named[name])
+                else:
+                    self.methods[name] = create_method(name, **options)
             except Exception as exc:  # noqa: BLE001 - ImportError, TypeError, missing model file...: row data
                 self.methods[name] = f"could not create method: {_error_text(exc)}"
                 self.say(f"method {name}: {self.methods[name]}")
