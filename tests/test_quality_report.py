@@ -164,3 +164,27 @@ def test_quality_report_cli_errors(tmp_path, capsys):
 
     with pytest.raises(UsageError, match="quality-report:begin"):
         replace_marked_block(docs.read_text(), "x", str(docs))
+
+
+def test_named_models_as_cluster_tasks(tmp_path, registry, monkeypatch):
+    """--models rows through lbf.evaluate.cluster (in-process executor): the model bytes travel with the task."""
+    import lbf.executor
+    from lbf.executor import LocalExecutor
+
+    monkeypatch.setattr(lbf.executor, "make_executor", lambda *a, **k: LocalExecutor(1))
+    data = make_dataset(tmp_path / "data")
+    a = _model(tmp_path, "a", 0.5)
+
+    def run(out: str, ray: str = ""):
+        cfg = EvaluateConfig(data=str(data.root), out=str(tmp_path / out), methods=("noisy",), spp=(4,), border=4,
+                             progress=False, equal_time=False, warmup=False, ray_address=ray,
+                             models=(f"half={a}", f"gone={tmp_path / 'missing.onnx'}"))
+        return {r.key: r for r in run_evaluation(cfg).rows}
+
+    local, remote = run("local"), run("ray", "fake:1")
+    for s in data.scenes:
+        assert remote[(s.id, 4, "half")].status == "ok"
+        assert remote[(s.id, 4, "half")].relmse == local[(s.id, 4, "half")].relmse
+        assert remote[(s.id, 4, "half")].relmse != remote[(s.id, 4, "noisy")].relmse
+        assert local[(s.id, 4, "gone")].status == remote[(s.id, 4, "gone")].status == "failed"
+        assert "missing.onnx" in remote[(s.id, 4, "gone")].error
