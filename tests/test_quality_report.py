@@ -188,3 +188,27 @@ def test_named_models_as_cluster_tasks(tmp_path, registry, monkeypatch):
         assert remote[(s.id, 4, "half")].relmse != remote[(s.id, 4, "noisy")].relmse
         assert local[(s.id, 4, "gone")].status == remote[(s.id, 4, "gone")].status == "failed"
         assert "missing.onnx" in remote[(s.id, 4, "gone")].error
+
+
+def test_markdown_oracle_columns_use_the_grid_peer():
+    """Oracle columns come from lbf.train.oracle rows (relmse_a, stride grid) and divide by the peer's grid score."""
+    from lbf.evaluate.quality import markdown_report
+    from lbf.evaluate.results import ResultRow
+
+    rows = [ResultRow("s0", "f", 4, "oidn", "ok", relmse=0.01, psnr=30.0, ssim=0.9),
+            ResultRow("s1", "f", 4, "oidn", "ok", relmse=0.04, psnr=31.0, ssim=0.8),
+            ResultRow("s0", "f", 4, "lbf", "ok", relmse=0.02, psnr=29.0, ssim=0.85),
+            ResultRow("s1", "f", 4, "lbf", "failed")]
+    grid = [{"scene": "s0", "spp": "4", "method": "oidn", "relmse_a": "0.02"},
+            {"scene": "s1", "spp": "4", "method": "oidn", "relmse_a": "0.05"},
+            {"scene": "s0", "spp": "4", "method": "oracle-bilateral", "relmse_a": "0.005"},
+            {"scene": "s1", "spp": "4", "method": "oracle-bilateral", "relmse_a": "0.0125"},
+            {"scene": "s0", "spp": "4", "method": "lbf", "relmse_a": "0.03"}]
+    md = markdown_report(rows, ["lbf", "oidn"], ["s0", "s1"], [4], "oidn", grid)
+    header, table = _table(md, "4 spp, relMSE (ε = 0.01)")
+    assert header == ["lbf", "oidn", "oracle-bilateral"]
+    assert table["s0"] == ["0.0200", "0.0100", "0.0050"] and table["s1"] == ["–", "0.0400", "0.0125"]
+    # lbf: one scene (2.0); oracle: 0.005/0.02 and 0.0125/0.05 = 0.25 on the grid, not 0.5 against the full crop
+    assert table["geo-mean ratio to oidn"] == ["2.000 (1/2)", "1.000", "0.250"]
+    _h, psnr = _table(md, "4 spp, PSNR (dB, tonemapped)")
+    assert psnr["mean"] == ["29.00 (1/2)", "30.50"]

@@ -51,6 +51,8 @@ class QualityConfig:
         "help": "extra LBF rows NAME=MODEL.onnx (ablations, the paper preset's model, ...)"})
     model: Optional[str] = field(default=None, metadata={"help": "ONNX model of the 'lbf' row (default: shipped)"})
     spp: tuple[int, ...] = field(default=(4, 8, 16, 32), metadata={"help": "spp levels"})
+    scenes: Optional[tuple[str, ...]] = field(default=None, metadata={
+        "help": "scene ids to report (None: every scene of the manifest)"})
     border: int = field(default=8, metadata={"help": "pixels cropped on every side before every metric"})
     peer: str = field(default="oidn", metadata={"help": "method of the ratio column (geometric mean of ratios)"})
     oracle: bool = field(default=False, metadata={"help": "also fit the oracle-θ ceiling (slow: minutes per image)"})
@@ -260,7 +262,7 @@ def run_quality_report(cfg: QualityConfig, command: str = "", log: Callable[[str
 
     out = Path(cfg.out)
     ecfg = EvaluateConfig(data=cfg.data, out=str(cfg_eval_out(cfg)), methods=tuple(cfg.methods), models=cfg.models,
-                          model=cfg.model, spp=tuple(cfg.spp), border=cfg.border, equal_time=False,
+                          model=cfg.model, spp=tuple(cfg.spp), border=cfg.border, equal_time=False, scenes=cfg.scenes,
                           compare_spp=(cfg.example_spp,), progress=cfg.progress)
     ev = run_evaluation(ecfg, log=lambda m: log(f"evaluate: {m}"))
     build_report(ev)
@@ -270,6 +272,7 @@ def run_quality_report(cfg: QualityConfig, command: str = "", log: Callable[[str
         from lbf.train.oracle import OracleConfig, run as run_oracle
 
         ocfg = OracleConfig(data=cfg.data, out=str(out / "oracle"), spp=tuple(cfg.spp), border=cfg.border,
+                            scenes=tuple(cfg.scenes or ()),
                             stride=cfg.oracle_stride, iterations=cfg.oracle_iterations, lr=cfg.oracle_lr,
                             model=cfg.model or "")
         run_oracle(ocfg, log=lambda m: log(f"oracle: {m}"))
