@@ -212,3 +212,32 @@ def test_markdown_oracle_columns_use_the_grid_peer():
     assert table["geo-mean ratio to oidn"] == ["2.000 (1/2)", "1.000", "0.250"]
     _h, psnr = _table(md, "4 spp, PSNR (dB, tonemapped)")
     assert psnr["mean"] == ["29.00 (1/2)", "30.50"]
+
+
+def test_a_changed_model_file_recomputes_its_rows(tmp_path, registry, monkeypatch):
+    """Rows of a model-backed method (lbf with --model or the shipped default, --models rows) are tied to the
+    model file's bytes: a newly shipped default or an edited --model file recomputes exactly those rows."""
+    import lbf.inference.method as inference_method
+
+    data = make_dataset(tmp_path / "data")
+    shipped = tmp_path / "shipped.onnx"
+    shipped.write_text("1.0")
+    monkeypatch.setattr(inference_method, "DEFAULT_MODEL", shipped)
+    cfg = EvaluateConfig(data=str(data.root), out=str(tmp_path / "ev"), methods=("noisy", "lbf"), spp=SPPS,
+                         border=4, progress=False, equal_time=False)
+    rows_per_method = len(data.scenes) * len(SPPS)
+    assert run_evaluation(cfg).ran == 2 * rows_per_method
+    assert run_evaluation(cfg).ran == 0  # nothing changed: every row kept
+    shipped.write_text("1.00")  # same meaning, other bytes: a new default model was shipped
+    ev = run_evaluation(cfg)
+    assert (ev.ran, ev.kept) == (rows_per_method, rows_per_method)
+    # an explicit --model: editing the file recomputes, and the new output is what the new file gives
+    mine = Path(_model(tmp_path, "mine", 0.5))
+    other = str(tmp_path / "ev2")
+    run_evaluation(EvaluateConfig(**{**cfg.__dict__, "out": other, "model": str(mine)}))
+    mine.write_text("0.25")
+    assert run_evaluation(EvaluateConfig(**{**cfg.__dict__, "out": other, "model": str(mine)})).ran == rows_per_method
+    s = data.scenes[0]
+    noisy = read_rgb(Path(other) / "outputs" / s.id / "spp0004" / "noisy.exr")
+    np.testing.assert_allclose(read_rgb(Path(other) / "outputs" / s.id / "spp0004" / "lbf.exr"), noisy * 0.25,
+                               rtol=1e-6)

@@ -78,10 +78,10 @@ def denoise_task(name: str, model_blob: bytes | None, buffers: Any, warmup: bool
 
 
 def run_rows(cfg: EvaluateConfig, tasks: list[tuple[SceneEntry, int, str]], say: Callable[[str], None],
-             digest: Callable[[SceneEntry, int], str], executor: Any = None) -> Iterator[ResultRow]:
+             digest: Callable[[SceneEntry, int, str], str], executor: Any = None) -> Iterator[ResultRow]:
     """Compute the rows of ``tasks`` (no equal-time rows) on ``executor`` (default: Ray at cfg.ray_address);
     yields each finished ResultRow (cached ones first, then in completion order) with its ``input_sha256``
-    (``digest(scene, spp)``, as runner.input_digest) set; the caller sets ``dataset``."""
+    (``digest(scene, spp, name)``, as the runner's row digest) set; the caller sets ``dataset``."""
     from lbf.executor import make_executor
 
     out = Path(cfg.out)
@@ -102,7 +102,7 @@ def run_rows(cfg: EvaluateConfig, tasks: list[tuple[SceneEntry, int, str]], say:
 
     def new_row(scene: SceneEntry, spp: int, name: str) -> ResultRow:
         return ResultRow(scene.id, scene.family, spp, name, FAILED, render_time_s=render_time(scene, spp),
-                         input_spp=spp, input_sha256=digest(scene, spp))
+                         input_spp=spp, input_sha256=digest(scene, spp, name))
 
     def finish(row: ResultRow, ref: Any, image: np.ndarray, wall: float) -> ResultRow:
         row.relmse, row.psnr, row.ssim = score(image, ref.mean, cfg.border)  # --border was checked up front
@@ -111,7 +111,7 @@ def run_rows(cfg: EvaluateConfig, tasks: list[tuple[SceneEntry, int, str]], say:
 
     remote: list[tuple[SceneEntry, int, str]] = []
     for scene, spp, name in tasks:
-        got = _cached_output(output_path(out, scene.id, spp, name), digest(scene, spp))
+        got = _cached_output(output_path(out, scene.id, spp, name), digest(scene, spp, name))
         if got is None:
             remote.append((scene, spp, name))
             continue

@@ -289,6 +289,7 @@ class _EvalRun:
         self.dataset = dataset_digest(manifest)
         self.results_path = out / RESULTS_NAME
         self.digests: dict[tuple[str, int], str] = {}
+        self.model_digests: dict[str, str] = {}
         self.tasks: list[tuple[SceneEntry, int, str]] = []
         self.pending: list[tuple[SceneEntry, int, str]] = []
         self.remote: list[tuple[SceneEntry, int, str]] = []  # rows for Ray tasks (--ray-address)
@@ -311,12 +312,35 @@ class _EvalRun:
                      "they are dropped and recomputed")
         return {r.key: r for r in rows if r.dataset == self.dataset}
 
-    def digest(self, scene: SceneEntry, spp: int) -> str:
-        """input_digest of (scene, spp), computed once per run."""
+    def digest(self, scene: SceneEntry, spp: int, name: str = "") -> str:
+        """input_digest of (scene, spp), computed once per run; for a row that runs a model file (lbf, --models)
+        it also covers that file's bytes, so a changed model (e.g. a newly shipped default) is recomputed."""
         key = (scene.id, spp)
         if key not in self.digests:
             self.digests[key] = input_digest(scene, spp)
-        return self.digests[key]
+        model = self._model_digest(name)
+        if not model:
+            return self.digests[key]
+        return hashlib.sha256((self.digests[key] + model).encode()).hexdigest()[:16]
+
+    def _model_digest(self, name: str) -> str:
+        """sha256 of the model file row ``name`` runs ('' for rows without one or a missing file)."""
+        if name in self.model_digests:
+            return self.model_digests[name]
+        path: str | Path | None = self.cfg.named_models().get(name)
+        if name == "lbf":
+            path = self.cfg.model
+            if not path:
+                from lbf.inference.method import DEFAULT_MODEL
+
+                path = DEFAULT_MODEL
+        h = hashlib.sha256()
+        if path is not None and Path(path).is_file():
+            _file_sha256(h, Path(path))
+            self.model_digests[name] = h.hexdigest()
+        else:
+            self.model_digests[name] = ""
+        return self.model_digests[name]
 
     def plan(self) -> None:
         """The (scene, spp, method) rows wanted, and which of them must be computed."""
@@ -340,7 +364,7 @@ class _EvalRun:
         row = self.rows.get((scene.id, spp, name))
         if row is None or (row.status != OK and self.cfg.retry_failed):
             return False
-        return row.input_sha256 == self.digest(scene, spp)
+        return row.input_sha256 == self.digest(scene, spp, name)
 
     def build_methods(self) -> None:
         """Build the methods that have work; a failure is that method's rows, not the run's."""
@@ -382,7 +406,7 @@ class _EvalRun:
                 bar.set_postfix_str(f"{scene.id} {spp}spp {name}", refresh=False)
                 if si is None or si.scene.id != scene.id:
                     si = _SceneInputs(scene)  # tasks come scene by scene: hold one scene's buffers at a time
-                digest = self.digest(scene, spp)
+                digest = self.digest(scene, spp, name)
                 if name == EQUAL_TIME:
                     row = _equal_time_row(si, spp, self.rows.get((scene.id, spp, self.cfg.equal_time_peer)),
                                           self.cfg, self.out, digest)
