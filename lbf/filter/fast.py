@@ -179,6 +179,15 @@ def _pair_pass(ra, rb, aa, ab, n, s2, cutoff):
             ab[(1 + c) * CB + k] += wb * ra[(_C + c) * CA + k]
 
 
+@njit(inline="always", error_model="numpy")
+def _tile_box(tile, ntx, tile_h, tile_w, h, w):
+    """(y0, x0, y1, x1): rows [y0, y1) and columns [x0, x1) of work item ``tile`` in a row-major grid of
+    tile_h × tile_w tiles, ntx per row, over an h × w image (edge tiles are cut at the image)."""
+    y0 = (tile // ntx) * tile_h
+    x0 = (tile % ntx) * tile_w
+    return y0, x0, min(h, y0 + tile_h), min(w, x0 + tile_w)
+
+
 @njit(**_KERNEL_OPTS)
 def _filter_bilateral(start, stop, pk, radius, cutoff, tile_h, tile_w, out):
     """"bilateral" variant, tiles [start, stop) (row-major over the image's tile grid) into out (H, W, 3).
@@ -198,10 +207,7 @@ def _filter_bilateral(start, stop, pk, radius, cutoff, tile_h, tile_w, out):
     aa = np.zeros(4 * CA, np.float32)
     ab = np.zeros(4 * CB, np.float32)
     for tile in range(start, stop):
-        y0 = (tile // ntx) * tile_h
-        x0 = (tile % ntx) * tile_w
-        y1 = min(h, y0 + tile_h)
-        x1 = min(w, x0 + tile_w)
+        y0, x0, y1, x1 = _tile_box(tile, ntx, tile_h, tile_w, h, w)
         th, tw = y1 - y0, x1 - x0
         acc = np.empty((4, th, tw), np.float32)
         t0min = np.float32(np.inf)
@@ -340,10 +346,7 @@ def _filter_nlm(start, stop, col, feat, coef, theta0, theta_nlm, col_pad, var_pa
     zero = np.float32(0.0)
     npatch = np.float32((2 * patch_r + 1) * (2 * patch_r + 1) * 3)
     for tile in range(start, stop):
-        y0 = (tile // ntx) * tile_h
-        x0 = (tile % ntx) * tile_w
-        y1 = min(h, y0 + tile_h)
-        x1 = min(w, x0 + tile_w)
+        y0, x0, y1, x1 = _tile_box(tile, ntx, tile_h, tile_w, h, w)
         th, tw = y1 - y0, x1 - x0
         acc = np.zeros((3, th, tw), np.float32)
         den = np.zeros((th, tw), np.float32)
