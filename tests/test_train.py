@@ -561,6 +561,15 @@ def test_exclude_families(dataset, tmp_path):
                                    SimpleNamespace(id="0002_glass", family="glass")])
     cfg = _cfg(dataset, tmp_path / "x", exclude_families=("motion", "nothing"))
     assert used_scene_ids(cfg, fake) == ["0000_dof", "0002_glass"]
+    # by default no family is excluded, but a scene whose shutter had fewer instants than its reference has
+    # samples (motion rendered before the datagen fix: time_strata 4) is left out and named
+    old, new = ({"time_strata": 4}, 4096), ({"time_strata": 1 << 16}, 4096)
+    fake = SimpleNamespace(scenes=[SimpleNamespace(id="0000_dof", family="dof", params={"time_strata": 1}, ref_spp=1024),
+                                   SimpleNamespace(id="0001_motion", family="motion", params=old[0], ref_spp=old[1]),
+                                   SimpleNamespace(id="0002_motion", family="motion", params=new[0], ref_spp=new[1])])
+    said = []
+    assert used_scene_ids(_cfg(dataset, tmp_path / "z"), fake, said.append) == ["0000_dof", "0002_motion"]
+    assert len(said) == 1 and "0001_motion" in said[0] and "0002_motion" not in said[0]
     # the synthetic dataset's scenes are all of family 'synthetic': excluding it leaves none to train on
     with pytest.raises(UsageError, match="0 scene"):
         train(_cfg(dataset, tmp_path / "y", exclude_families=("synthetic",), val_scenes=0), log=lambda s: None)

@@ -21,9 +21,10 @@ class TrainConfig:
     out: str = field(default="runs/default", metadata=_h("run folder (the unit of work; reruns resume it)"))
     spp: tuple[int, ...] = field(default=(4, 8, 16, 32),
                                  metadata=_h("spp levels to train on, sampled in equal proportion"))
-    exclude_families: tuple[str, ...] = field(default=("motion",), metadata=_h(
-        "scene families of the dataset not to train or validate on (default motion: its references integrate the "
-        "shutter at only 4 instants in the datasets made so far, docs/training.md)"))
+    exclude_families: tuple[str, ...] = field(default=(), metadata=_h(
+        "scene families of the dataset not to train or validate on (scenes whose shutter was integrated at fewer "
+        "instants than their reference has samples, i.e. motion scenes rendered before the fix, are always left "
+        "out and named; docs/training.md)"))
     val_scenes: int = field(default=8, metadata=_h("scenes held out for validation (chosen by seed)"))
     epochs: int = field(default=30, metadata=_h("training epochs (may be raised when resuming)"))
     steps_per_epoch: int = field(default=100, metadata=_h("optimiser steps per epoch"))

@@ -255,9 +255,21 @@ def check_run_folder(cfg: TrainConfig) -> RunPaths:
     return paths
 
 
-def used_scene_ids(cfg: TrainConfig, manifest: Manifest) -> list[str]:
-    """Ids of the dataset's scenes outside ``--exclude-families``."""
-    return [s.id for s in manifest.scenes if s.family not in cfg.exclude_families]
+def coarse_shutter(scene: Any) -> bool:
+    """True for a scene whose renders integrated the shutter at fewer instants than its reference has samples
+    (manifest ``params.time_strata`` > 1 and < ``ref_spp``): motion scenes rendered before lbf's datagen took one
+    instant per sample pass, whose references carry a time-quadrature error that more samples do not remove."""
+    strata = int(getattr(scene, "params", {}).get("time_strata", 1) or 1)
+    return 1 < strata < int(getattr(scene, "ref_spp", 0) or 0)
+
+
+def used_scene_ids(cfg: TrainConfig, manifest: Manifest, log: Callable[[str], None] | None = None) -> list[str]:
+    """Ids of the dataset's scenes outside ``--exclude-families`` and without a coarse shutter (named via log)."""
+    coarse = [s.id for s in manifest.scenes if s.family not in cfg.exclude_families and coarse_shutter(s)]
+    if coarse and log is not None:
+        log(f"left out {len(coarse)} scene(s) whose shutter was integrated at too few instants (rendered before "
+            f"the datagen fix; re-render them to use them): {' '.join(coarse)}")
+    return [s.id for s in manifest.scenes if s.family not in cfg.exclude_families and s.id not in coarse]
 
 
 def load_data(cfg: TrainConfig, manifest: Manifest, paths: RunPaths, log: Callable[[str], None],
@@ -267,7 +279,7 @@ def load_data(cfg: TrainConfig, manifest: Manifest, paths: RunPaths, log: Callab
     Under torchrun rank 0 builds the feature cache first and the other ranks read it
     after a barrier; rank 0 alone loads the validation images and writes skipped.txt.
     """
-    train_ids, val_ids = split_scenes(used_scene_ids(cfg, manifest), cfg.val_scenes, cfg.seed)
+    train_ids, val_ids = split_scenes(used_scene_ids(cfg, manifest, log), cfg.val_scenes, cfg.seed)
     cache = cache_dir_for(cfg.data, cfg.cache)
     show = cfg.progress and dctx.is_rank0
     with dctx.rank0_first():  # the feature cache is built once, by rank 0
