@@ -265,11 +265,12 @@ def coarse_shutter(scene: Any) -> bool:
 
 def used_scene_ids(cfg: TrainConfig, manifest: Manifest, log: Callable[[str], None] | None = None) -> list[str]:
     """Ids of the dataset's scenes outside ``--exclude-families`` and without a coarse shutter (named via log)."""
-    coarse = [s.id for s in manifest.scenes if s.family not in cfg.exclude_families and coarse_shutter(s)]
+    kept = [s for s in manifest.scenes if s.family not in cfg.exclude_families]
+    coarse = [s.id for s in kept if coarse_shutter(s)]
     if coarse and log is not None:
         log(f"left out {len(coarse)} scene(s) whose shutter was integrated at too few instants (rendered before "
             f"the datagen fix; re-render them to use them): {' '.join(coarse)}")
-    return [s.id for s in manifest.scenes if s.family not in cfg.exclude_families and s.id not in coarse]
+    return [s.id for s in kept if s.id not in coarse]
 
 
 def load_data(cfg: TrainConfig, manifest: Manifest, paths: RunPaths, log: Callable[[str], None],

@@ -83,6 +83,13 @@ class EvaluateConfig:
             raise EvaluateConfigError(f"spp levels must be even integers >= 2, got {self.spp}")
         self.named_models()  # checks the NAME=PATH entries
 
+    def model_file(self, name: str) -> str | None:
+        """The model file row ``name`` is given: its --models path, --model for 'lbf', else None (for 'lbf' the
+        shipped default then)."""
+        if name == "lbf":
+            return self.model or None
+        return self.named_models().get(name)
+
     def named_models(self) -> dict[str, str]:
         """``--models`` as {row name: model path}, in the given order (EvaluateConfigError on a bad entry)."""
         from lbf.methods import METHODS

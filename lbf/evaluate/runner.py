@@ -327,13 +327,11 @@ class _EvalRun:
         """sha256 of the model file row ``name`` runs ('' for rows without one or a missing file)."""
         if name in self.model_digests:
             return self.model_digests[name]
-        path: str | Path | None = self.cfg.named_models().get(name)
-        if name == "lbf":
-            path = self.cfg.model
-            if not path:
-                from lbf.inference.method import DEFAULT_MODEL
+        path: str | Path | None = self.cfg.model_file(name)
+        if name == "lbf" and path is None:
+            from lbf.inference.method import DEFAULT_MODEL
 
-                path = DEFAULT_MODEL
+            path = DEFAULT_MODEL
         h = hashlib.sha256()
         if path is not None and Path(path).is_file():
             _file_sha256(h, Path(path))
@@ -371,13 +369,12 @@ class _EvalRun:
         for name in dict.fromkeys(t[2] for t in self.pending):
             if name == EQUAL_TIME:
                 continue
-            named = self.cfg.named_models()
-            options = {"model": self.cfg.model} if (name == "lbf" and self.cfg.model) else {}
+            model = self.cfg.model_file(name)
             try:
-                if name in named:  # a --models row: the lbf method with its own model file
-                    self.methods[name] = create_method("lbf", model=named[name])
+                if name in self.cfg.named_models():  # a --models row: the lbf method with its own model file
+                    self.methods[name] = create_method("lbf", model=model)
                 else:
-                    self.methods[name] = create_method(name, **options)
+                    self.methods[name] = create_method(name, **({"model": model} if model else {}))
             except Exception as exc:  # noqa: BLE001 - ImportError, TypeError, missing model file...: row data
                 self.methods[name] = f"could not create method: {_error_text(exc)}"
                 self.say(f"method {name}: {self.methods[name]}")
