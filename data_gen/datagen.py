@@ -50,7 +50,13 @@ from lbf.fsutil import check_result_folder, is_temporary_of
 RESUMABLE_FIELDS = ("out", "workers", "progress", "ray_address", "ref_task_spp")
 
 #: Fields added after datasets were first made: a manifest without them was made with these values.
-NEW_FIELD_DEFAULTS = {"ref_target_error": 0.0, "ref_max_spp": 16384, "ref_error_epsilon": 0.01}
+NEW_FIELD_DEFAULTS = {"ref_target_error": 0.0, "ref_max_spp": 16384, "ref_error_epsilon": 0.01,
+                      "references_from": ""}
+
+#: Config fields that define a scene and its reference: a dataset whose references another one reuses
+#: (--references-from) must have the same values.
+REFERENCE_FIELDS = ("seed", "families", "res", "max_depth", "ref_spp", "ref_target_error", "ref_max_spp",
+                    "ref_error_epsilon")
 
 REFERENCE_ITEM = "reference"
 #: Lock file in the dataset folder while a datagen process writes it.
@@ -92,6 +98,11 @@ class DatagenConfig:
     adaptive: Optional[str] = field(default=None, metadata=_h(
         "render every noisy level adaptively with this strategy (lbf.sampling: uniform, threshold, lbf, sure, "
         "...): the level is the mean budget, half of it the uniform first pass, one iteration"))
+    references_from: str = field(default="", metadata=_h(
+        "copy each scene's reference from this dataset folder (made by 'lbf datagen' with the same --seed, "
+        "--families, --res, --max-depth and reference flags) instead of rendering it, and render only the noisy "
+        "levels, e.g. adaptively sampled levels of an existing dataset's scenes (docs/datagen.md); "
+        "'': render the references"))
     progress: bool = field(default=True, metadata=_h("show a progress bar over items"))
     ray_address: str = field(default="", metadata=_h(
         "render on the Ray cluster at this address (host:port of the head, or 'auto'); every (scene, spp "
@@ -138,6 +149,8 @@ class DatagenConfig:
             raise UsageError(f"--ref-error-epsilon must be > 0, got {self.ref_error_epsilon}")
         if self.ref_task_spp < 0:
             raise UsageError(f"--ref-task-spp must be >= 0, got {self.ref_task_spp}")
+        if self.references_from and Path(self.references_from).resolve() == Path(self.out).resolve():
+            raise UsageError(f"--references-from {self.references_from} is the --out folder itself")
         if self.adaptive is not None:
             from lbf.datagen.adaptive import check_datagen_adaptive
 
@@ -239,6 +252,50 @@ def reference_info(cfg: DatagenConfig, ref: Any) -> dict[str, Any]:
             if key in ref.attributes:
                 info[key[4:]] = ref.attributes[key]
     return info
+
+
+# ----------------------------------------------------------------- references of another dataset
+
+def open_reference_source(cfg: DatagenConfig) -> Manifest | None:
+    """The manifest of ``cfg.references_from`` (None when unset), checked to define the same scenes and
+    references as ``cfg`` (REFERENCE_FIELDS); DatagenError names the first difference."""
+    if not cfg.references_from:
+        return None
+    src = Path(cfg.references_from)
+    try:
+        manifest = load_manifest(src)
+    except DatasetError as exc:
+        raise DatagenError(f"--references-from: {exc}") from None
+    saved = {**NEW_FIELD_DEFAULTS, **manifest.config}
+    mine = config_to_dict(cfg)
+    for key in REFERENCE_FIELDS:
+        if saved.get(key) != mine[key]:
+            raise DatagenError(f"--references-from {src}: its --{key.replace('_', '-')} is {saved.get(key)!r}, "
+                               f"this run's is {mine[key]!r} (its references are other scenes or settings)")
+    return manifest
+
+
+def copy_reference(cfg: DatagenConfig, source: Manifest, index: int, folder: Path) -> SceneEntry:
+    """Copy scene ``index``'s reference file from ``source`` into ``folder`` (temporary file + rename);
+    returns the source's scene entry. DatagenError if the source has no fitting reference for it."""
+    from lbf import exr
+    from lbf.fsutil import atomic_path
+
+    sid, _family, seed = scene_plan(cfg, index)
+    entry = next((e for e in source.scenes if e.id == sid), None)
+    if entry is None or entry.seed != seed:
+        raise DatagenError(f"--references-from {source.root}: no scene {sid} with seed {seed} in its manifest")
+    try:
+        ok = reference_fits(cfg, exr.read_reference(entry.reference_path))
+    except (BufferError, OSError):
+        ok = False
+    if not ok:
+        raise DatagenError(f"--references-from {source.root}: {entry.reference_path} is missing, unreadable or "
+                           "does not fit this config")
+    folder.mkdir(parents=True, exist_ok=True)
+    with atomic_path(folder / REFERENCE_NAME, suffix=".exr") as tmp:
+        Path(tmp).write_bytes(entry.reference_path.read_bytes())
+    return entry
 
 
 # ----------------------------------------------------------------- versions (rendering: lbf.datagen.tasks)
@@ -392,6 +449,9 @@ class _Run:
         self.kept_levels: dict[int, list[int]] = {}
         self.kept_timings: dict[int, dict[str, float]] = {}
         self.todo: list[tuple[int, list[str | int]]] = []
+        self.source = open_reference_source(cfg)
+        #: Scene entries of --references-from whose reference was copied in this run, by scene index.
+        self.copied: dict[int, SceneEntry] = {}
         self.skipped = 0
         self.rendered = 0
         self.bar: Any = None
@@ -404,6 +464,8 @@ class _Run:
             folder = self.root / SCENES_DIR / sid
             old = self.old_entries.get(sid)
             items: list[str | int] = [REFERENCE_ITEM, *sorted(cfg.spp)]
+            if self.source is not None and not item_is_valid(cfg, folder, REFERENCE_ITEM):
+                self.copied[i] = copy_reference(cfg, self.source, i, folder)
             valid = {it for it in items if item_is_valid(cfg, folder, it)}
             pending = [it for it in items if it not in valid]
             self.skipped += len(valid)
@@ -412,10 +474,17 @@ class _Run:
                                     if k in {item_key(it) for it in valid}}
             if REFERENCE_ITEM in valid:
                 params = dict(old.params) if old else {}
+                if i in self.copied:  # the source's scene parameters describe its reference
+                    params = {k: v for k, v in self.copied[i].params.items() if k != "item_seeds"}
+                    seeds = self.copied[i].params.get("item_seeds", {})
+                    if REFERENCE_ITEM in seeds:
+                        params["item_seeds"] = {REFERENCE_ITEM: seeds[REFERENCE_ITEM]}
                 if not params:
                     spec = make_scene(family, seed, cfg.width, cfg.height)
                     params = {**spec.params, "time_strata": spec.time_strata}
                 info = dict(old.reference) if old and old.reference else {}
+                if i in self.copied:
+                    info = {**self.copied[i].reference, "copied_from": str(self.copied[i].reference_path)}
                 if not info:  # a manifest from before the entry existed (or lost): measure the file
                     from lbf import exr
 

@@ -241,3 +241,41 @@ def test_cli_subprocess_killed_then_resumed(tmp_path, mitsuba_variant):
     assert m.extra["complete"] is True and len(m.scenes) == 3
     assert json.loads((out / "manifest.json").read_text())["config"]["workers"] == 1
     assert np.isfinite(exr.read_reference(m.scenes[0].reference_path).mean).all()
+
+
+def test_references_from_copies_references_and_renders_only_levels(tmp_path, mitsuba_variant):
+    src = tmp_path / "src"
+    generate(_cfg(src, spp=(2,), samples_spp=(0,)))
+    out = tmp_path / "new"
+    cfg = _cfg(out, spp=(4,), samples_spp=(0,), references_from=str(src))
+    summary = generate(cfg)
+    assert summary.rendered == 2  # one level per scene; no reference rendered
+    m, ms = load_manifest(out), load_manifest(src)
+    assert m.extra["complete"] is True and m.config["references_from"] == str(src)
+    for s, t in zip(m.scenes, ms.scenes):
+        assert s.id == t.id and s.seed == t.seed and s.spp == [4]
+        assert s.reference_path.read_bytes() == t.reference_path.read_bytes()
+        assert s.ref_spp == t.ref_spp == 16
+        assert s.reference["copied_from"] == str(t.reference_path)
+        assert s.params["time_strata"] == t.params["time_strata"]
+        assert s.params["item_seeds"] == {"reference": t.params["item_seeds"]["reference"],
+                                          "spp4": datagen.item_seed(s.seed, 4)}
+        assert "reference" not in s.timings and "spp4" in s.timings
+        assert exr.read_buffers(s.buffer_path(4)).spp == 4
+    assert not (src / "scenes" / "0000_motion" / "spp0004.exr").exists()  # the source is left as it was
+    again = generate(cfg)
+    assert again.rendered == 0 and again.skipped == 4
+    assert load_manifest(out).scenes[0].reference["copied_from"] == str(ms.scenes[0].reference_path)
+
+
+def test_references_from_refuses_other_scenes(tmp_path, mitsuba_variant):
+    src = tmp_path / "src"
+    generate(_cfg(src, spp=(2,), samples_spp=(0,), scenes=1))
+    with pytest.raises(DatagenError, match="--seed is 3, this run's is 4"):
+        generate(_cfg(tmp_path / "a", spp=(4,), samples_spp=(0,), seed=4, references_from=str(src)))
+    with pytest.raises(DatagenError, match="no scene 0001_glass"):
+        generate(_cfg(tmp_path / "b", spp=(4,), samples_spp=(0,), references_from=str(src)))
+    with pytest.raises(DatagenError, match="no manifest.json"):
+        generate(_cfg(tmp_path / "c", spp=(4,), samples_spp=(0,), references_from=str(tmp_path / "none")))
+    rc = lbf_main(["datagen", "--out", str(src), "--references-from", str(src), "--no-progress"])
+    assert rc == 2
