@@ -56,6 +56,8 @@ def _portable(value):
     folder layout means nothing elsewhere); other values pass through."""
     if isinstance(value, str) and Path(value).is_absolute():
         return str(Path(*Path(value).parts[-2:]))
+    if isinstance(value, list):
+        return [_portable(v) for v in value]
     return value
 
 

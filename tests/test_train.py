@@ -574,3 +574,54 @@ def test_exclude_families(dataset, tmp_path):
     with pytest.raises(UsageError, match="0 scene"):
         train(_cfg(dataset, tmp_path / "y", exclude_families=("synthetic",), val_scenes=0), log=lambda s: None)
     assert not (tmp_path / "y" / "config.json").exists()
+
+
+def _extra_dataset(root, seed=0):
+    """A dataset of the fixture's scene ids with only the 8-spp level (its config says so)."""
+    from lbf.dataset import load_manifest, save_manifest
+
+    write_synthetic_dataset(root, scenes=3, size=20, spp_levels=(8,), seed=seed)
+    m = load_manifest(root)
+    m.config = {"spp": [8]}
+    save_manifest(m)
+    return root
+
+
+def test_extra_data_adds_the_same_scenes_on_the_same_side(dataset, tmp_path):
+    from pathlib import Path
+
+    from lbf.dataset import load_manifest
+    from lbf.train.loop import RunPaths, load_data, train
+
+    extra = _extra_dataset(tmp_path / "extra")
+    cfg = _cfg(dataset, tmp_path / "run", extra_data=(str(extra),), epochs=1)
+    (tmp_path / "run").mkdir()
+    data = load_data(cfg, load_manifest(dataset), RunPaths(tmp_path / "run"), lambda s: None)
+    assert data.problems == []
+    tag = str(Path(extra).resolve())
+    train_keys = sorted((im.scene_id, im.spp, im.source) for im in data.train_images)
+    val_keys = sorted((im.scene_id, im.spp, im.source) for im in data.val_images)
+    assert train_keys == sorted([(s, n, "") for s in data.train_ids for n in (4, 8)] +
+                                [(s, 8, tag) for s in data.train_ids])
+    assert val_keys == sorted([(s, n, "") for s in data.val_ids for n in (4, 8)] + [(s, 8, tag) for s in data.val_ids])
+    logs = []
+    train(cfg, log=logs.append)
+    assert any("training on 6 images" in s and "validating on 3" in s for s in logs)
+
+
+def test_extra_data_of_other_scenes_is_refused(dataset, tmp_path, capsys):
+    extra = _extra_dataset(tmp_path / "other", seed=5)  # same ids, other seeds
+    rc, err = _lbf(_argv(dataset, tmp_path / "run", **{"--extra-data": extra}), capsys)
+    assert rc == 2 and "not the same scenes" in err and err.count("\n") == 1
+
+
+def test_image_weights_keep_sources_apart(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    from lbf.train import weighting
+
+    errs = {"": 0.04, "/x": 0.01}
+    monkeypatch.setattr(weighting, "baseline_error", lambda im, r, e: errs[im.source])
+    ims = [SimpleNamespace(scene_id="a", spp=4, source=s) for s in errs]
+    assert weighting.image_weights(ims, "baseline", 3, 0.01, tmp_path) == pytest.approx([0.5, 2.0])
+    assert weighting.image_weights(ims, "baseline", 3, 0.01, tmp_path) == pytest.approx([0.5, 2.0])  # cached apart

@@ -18,6 +18,10 @@ def _h(text: str, **extra) -> dict:
 @dataclass(frozen=True)
 class TrainConfig:
     data: str = field(default="data/train", metadata=_h("dataset folder made by 'lbf datagen'"))
+    extra_data: tuple[str, ...] = field(default=(), metadata=_h(
+        "more dataset folders of --data's scenes (same ids and seeds, e.g. adaptively sampled levels made with "
+        "'lbf datagen --references-from DATA --adaptive lbf'): their images of the training and validation scenes "
+        "are added at the --spp levels each one has, so a scene stays on one side of the split"))
     out: str = field(default="runs/default", metadata=_h("run folder (the unit of work; reruns resume it)"))
     spp: tuple[int, ...] = field(default=(4, 8, 16, 32),
                                  metadata=_h("spp levels to train on, sampled in equal proportion"))

@@ -35,6 +35,9 @@ class TrainingImage:
     reference: np.ndarray
     #: Variance of the reference's mean (H, W, 3) float32 (every lbf reference file stores it).
     reference_var: np.ndarray | None = None
+    #: Which dataset the image came from: "" for --data, else the resolved folder of an --extra-data set
+    #: (images of one scene and spp from two datasets differ by it).
+    source: str = ""
 
 
 class DataProblem(Exception):
@@ -158,6 +161,32 @@ def load_images(manifest: Manifest, scene_ids: list[str], spp_levels: tuple[int,
     return images, problems
 
 
+def extra_images(primary: Manifest, extra: Manifest, scene_ids: list[str], spp_levels: tuple[int, ...],
+                 cache_dir: Path, progress: bool = True) -> tuple[list[TrainingImage], list[str]]:
+    """The images of ``scene_ids`` in another dataset of the same scenes (``lbf train --extra-data``), at the
+    levels of ``spp_levels`` it was made with; each image's ``source`` is that folder (resolved).
+
+    A scene id of both datasets must have the same family and seed (UsageError otherwise); scenes the
+    extra dataset lacks are skipped and named in the problems.
+    """
+    mine = {s.id: s for s in primary.scenes}
+    theirs = {s.id: s for s in extra.scenes}
+    for sid in scene_ids:
+        a, b = mine.get(sid), theirs.get(sid)
+        if a is not None and b is not None and (a.family, a.seed) != (b.family, b.seed):
+            raise UsageError(f"--extra-data {extra.root}: scene {sid} is {b.family} seed {b.seed} there but "
+                             f"{a.family} seed {a.seed} in {primary.root}; not the same scenes")
+    made = extra.config.get("spp")
+    levels = tuple(s for s in spp_levels if made is None or s in made)
+    present = [sid for sid in scene_ids if sid in theirs]
+    problems = [f"--extra-data {extra.root}: no scene {sid}" for sid in scene_ids if sid not in theirs]
+    images, more = load_images(extra, present, levels, cache_dir, progress)
+    tag = str(Path(extra.root).resolve())
+    for im in images:
+        im.source = tag
+    return images, problems + more
+
+
 def split_scenes(scene_ids: list[str], val_count: int, seed: int) -> tuple[list[str], list[str]]:
     """Seeded split of scene ids into (train, validation); UsageError unless a training scene stays."""
     ids = sorted(scene_ids)
@@ -189,4 +218,4 @@ def cache_dir_for(data: str, cache: str) -> Path:
     return Path(cache) if cache else Path(data) / ".lbf_cache"
 
 
-__all__ = ["TrainingImage", "DataProblem", "load_images", "reference_weights", "split_scenes", "fit_standardisation", "cache_dir_for"]
+__all__ = ["TrainingImage", "DataProblem", "load_images", "extra_images", "reference_weights", "split_scenes", "fit_standardisation", "cache_dir_for"]

@@ -45,7 +45,8 @@ from lbf.train.checkpoint import (CheckpointError, check_resumable, config_diges
                                   write_bytes_atomic)
 from lbf.train.config import RESUMABLE_FIELDS, TrainConfig
 from lbf.train.distributed import DistContext
-from lbf.train.data import TrainingImage, cache_dir_for, fit_standardisation, load_images, split_scenes
+from lbf.train.data import (TrainingImage, cache_dir_for, extra_images, fit_standardisation, load_images,
+                             split_scenes)
 
 METRIC_FIELDS = ("epoch", "train_loss", "val_relmse", "val_psnr", "val_ssim", "epoch_seconds", "pixels_per_second",
                  "grad_norm_max", "clipped_steps", "val_relmse_geo")
@@ -288,6 +289,15 @@ def load_data(cfg: TrainConfig, manifest: Manifest, paths: RunPaths, log: Callab
         val_images, val_problems = (load_images(manifest, val_ids, cfg.spp, cache, show) if dctx.is_rank0
                                     else ([], []))
     problems += val_problems
+    for folder in cfg.extra_data:  # the same scenes from other datasets (e.g. adaptively sampled levels)
+        extra = load_manifest(folder)
+        with dctx.rank0_first():
+            more, more_problems = extra_images(manifest, extra, train_ids, cfg.spp, cache, show)
+            more_val, more_val_problems = (extra_images(manifest, extra, val_ids, cfg.spp, cache, show)
+                                           if dctx.is_rank0 else ([], []))
+        train_images += more
+        val_images += more_val
+        problems += more_problems + more_val_problems
     if dctx.is_rank0:
         with naming_full_disk(paths.skipped):
             write_bytes_atomic(paths.skipped, "".join(p + "\n" for p in problems).encode())

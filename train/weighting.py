@@ -57,8 +57,8 @@ def baseline_error(image, radius: int, eps: float) -> float:
 
 def image_weights(images: list, mode: str, radius: int, eps: float, cache_dir: Path | None = None) -> list[float]:
     """One loss weight per image (mode 'none': all 1; 'baseline': G / b_i, b_i = baseline_error, G their
-    geometric mean). The baselines are cached in ``cache_dir`` (JSON keyed by scene, spp, radius, ε and the
-    feature-cache digest), so a rerun does not filter the images again."""
+    geometric mean). The baselines are cached in ``cache_dir`` (JSON keyed by scene, spp, source dataset of an
+    --extra-data image, radius, ε and the feature-cache digest), so a rerun does not filter the images again."""
     if mode == "none" or not images:
         return [1.0] * len(images)
     if mode not in IMAGE_WEIGHT_MODES:
@@ -75,7 +75,7 @@ def image_weights(images: list, mode: str, radius: int, eps: float, cache_dir: P
             known = {}
     base = []
     for im in images:
-        key = f"{im.scene_id}@{im.spp}"
+        key = f"{im.scene_id}@{im.spp}" + (f"@{im.source}" if getattr(im, "source", "") else "")
         if key not in known:
             known[key] = baseline_error(im, radius, eps)
         base.append(known[key])
