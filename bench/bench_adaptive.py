@@ -60,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--strategies", nargs="*", default=["uniform", "threshold", "lbf", "sure"])
     ap.add_argument("--denoisers", nargs="*", default=["lbf", "sure", "oidn"])
     ap.add_argument("--iterations", type=int, default=1)
+    ap.add_argument("--model", default=None,
+                    help="LBF model file of the lbf denoiser and of the lbf error estimate (default: the shipped one)")
     ap.add_argument("--overhead-size", type=int, default=0, help="also time the loop at this size (e.g. 256)")
     ap.add_argument("--out", default=None, help="JSON results file")
     ap.add_argument("--combine", nargs="*", default=None,
@@ -83,17 +85,20 @@ def main(argv=None) -> int:
     from lbf.methods import create_method
     from lbf.metrics import relmse
 
-    dens = {n: create_method(n) for n in args.denoisers}
+    def opts(name: str) -> dict:
+        return {"model": args.model} if name == "lbf" and args.model else {}
+
+    dens = {n: create_method(n, **opts(n)) for n in args.denoisers}
     estimators = {}
     for n in args.strategies:
         base, _, scale = _variant(n)[0].partition("@")
         if base in ("uniform", "threshold"):
             continue
-        estimators[n] = create_method(base) if scale or base not in dens else dens[base]
+        estimators[n] = create_method(base, **opts(base)) if scale or base not in dens else dens[base]
         if scale:
             estimators[n].estimate_scale = int(scale)
     rows = []
-    print(f"load before: {os.getloadavg()}", flush=True)
+    print(f"load before: {os.getloadavg()}; lbf model: {args.model or 'shipped'}", flush=True)
     for name, scene, set_time, strata in _scenes(args):
         t0 = time.perf_counter()
         ref = _reference(args, name, lambda: render_reference(scene, args.ref_spp, args.seed + 1, set_time=set_time,
@@ -129,7 +134,7 @@ def main(argv=None) -> int:
     if overhead:
         print(json.dumps(overhead, indent=1))
     if args.out:
-        _write_json(args.out, {"rows": rows, "summary": summary, "overhead": overhead,
+        _write_json(args.out, {"rows": rows, "summary": summary, "overhead": overhead, "model": args.model,
                                "load_after": os.getloadavg()})
     print(f"load after: {os.getloadavg()}")
     return 0
