@@ -18,15 +18,15 @@ import numpy as np
 
 @contextlib.contextmanager
 def variance_spikes_off():
-    """prepare_inputs without its variance-spike step (identity in place of remove_variance_spikes_planar)."""
+    """prepare_inputs without its variance-spike step (lbf.features.variance_spike_mask gives no mask)."""
     import lbf.features as feats
 
-    saved = feats.remove_variance_spikes_planar
-    feats.remove_variance_spikes_planar = lambda raw_var, color_var: (color_var, None)
+    saved = feats.variance_spike_mask
+    feats.variance_spike_mask = lambda raw_var, out=None: None
     try:
         yield
     finally:
-        feats.remove_variance_spikes_planar = saved
+        feats.variance_spike_mask = saved
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,12 +18,14 @@ from lbf.buffers import PixelBuffers
 from lbf.features._kernels import stack_planar, to_hwc
 from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
 from lbf.features.secondary import MAD_REACH, SECONDARY_REACH, secondary_planar
-from lbf.features.spikes import (COLOR_SPIKE_RADIUS, VARIANCE_SPIKE_RADIUS, remove_color_spikes_planar,
-                                 remove_output_spikes, remove_variance_spikes_planar)
+from lbf.features.spikes import (COLOR_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS, VARIANCE_SPIKE_RADIUS, hwc_with_medians,
+                                 remove_color_spikes_planar, remove_output_spikes, remove_variance_spikes_planar,
+                                 spike_mask_planar)
+from lbf.features._workspace import Workspace, borrowed, release_workspace
 from lbf.features.variance import VARIANCE_BOX_RADIUS, robust_variance, robust_variance_planar
 from lbf.filter_inputs import FilterInputs
 
-__all__ = ["PREPROCESS_HALO", "prepare_inputs", "remove_output_spikes", "robust_variance"]
+__all__ = ["PREPROCESS_HALO", "prepare_inputs", "release_workspace", "remove_output_spikes", "robust_variance"]
 
 #: Pixels of context preprocessing reads around a pixel: the variance-spike
 #: test (its 26-pixel window on the robust variance, itself a 10-pixel box)
@@ -39,12 +41,22 @@ PREPROCESS_HALO: int = max(
 
 _GROUP_SIZES = tuple(len(ch.PRIMARY_FEATURES[g]) for g in ch.SECONDARY_GROUPS)
 _GSTART = np.concatenate([[0], np.cumsum(_GROUP_SIZES)]).astype(np.int64)
+_NC = 3 + int(_GSTART[-1])  # colour + the five groups' channels (16)
+_NG = len(_GROUP_SIZES)
 
 
-def _stack_planar(buffers: PixelBuffers, stat: str) -> np.ndarray:
-    """(16, H, W) float32: colour then the five groups' channels of one statistic."""
+def _stack_planar(buffers: PixelBuffers, stat: str, out: np.ndarray | None = None) -> np.ndarray:
+    """(16, H, W) float32: colour then the five groups' channels of one statistic (into ``out`` if given).
+
+    The statistics may be views (tiles of lbf denoise): they are read in place, not copied first."""
     feats = (ch.COLOR,) + ch.SECONDARY_GROUPS
-    return stack_planar(tuple(np.ascontiguousarray(buffers[f].stat(stat), dtype=np.float32) for f in feats))
+    return stack_planar(tuple(np.asarray(buffers[f].stat(stat), dtype=np.float32) for f in feats), out=out)
+
+
+def variance_spike_mask(raw_var: np.ndarray, out: np.ndarray | None = None) -> np.ndarray | None:
+    """(H, W) bool pixels whose colour variance is a spike (spikes.remove_variance_spikes_planar's test) of
+    planar (3, H, W) float32 robust colour variance; None: no variance-spike step (benches switch it off)."""
+    return spike_mask_planar(raw_var, VARIANCE_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS, out=out)
 
 
 def prepare_inputs(buffers: PixelBuffers) -> FilterInputs:
@@ -55,16 +67,40 @@ def prepare_inputs(buffers: PixelBuffers) -> FilterInputs:
        on the colour variance alone (a surviving firefly's variance is replaced by its 3x3 median);
     3. NL-means prefilter of the five feature groups (means and variances);
     4. the 36 secondary features (MAD from raw means, the rest from prefiltered ones).
-    Returns FilterInputs with float32 (H, W, C) arrays. Work is planar (C, H, W) inside.
+    Returns FilterInputs with float32 (H, W, C) arrays (new arrays). Work is planar (C, H, W) inside, in
+    the process-wide scratch of lbf.features._workspace (reused by the next call: no fresh pages).
     """
-    mean = _stack_planar(buffers, ch.MEAN)
-    var = robust_variance_planar(_stack_planar(buffers, ch.VAR), _stack_planar(buffers, ch.HALF0),
-                                 _stack_planar(buffers, ch.HALF1))
-    color, color_var, _ = remove_color_spikes_planar(mean[:3], var[:3])
-    color_var, _ = remove_variance_spikes_planar(var[:3], color_var)
-    raw = np.ascontiguousarray(mean[3:])
-    feats, feat_var = nlm_prefilter_planar(raw, np.ascontiguousarray(var[3:]), _GSTART)
+    with borrowed() as ws:
+        return _prepare(buffers, ws)
+
+
+def _prepare(buffers: PixelBuffers, ws: Workspace) -> FilterInputs:
+    """prepare_inputs with scratch from ``ws``.
+
+    Slots and what they hold in turn (a slot is reused once its contents are dead):
+    A: means (16); B: sample variances (16), then prefiltered means (13); C: half-buffer 0, then the
+    half-buffer variance (16), then prefiltered variances (13); D: half-buffer 1 (16), then robust
+    variances (16), then the MAD scratch (18); S: the 36 secondary features.
+    """
+    h, w = buffers.height, buffers.width
+    nf = _NC - 3
+    mean = _stack_planar(buffers, ch.MEAN, ws.planar("A", _NC, h, w))
+    var = _stack_planar(buffers, ch.VAR, ws.planar("B", _NC, h, w))
+    half0 = _stack_planar(buffers, ch.HALF0, ws.planar("C", _NC, h, w))
+    d_slot = ws.planar("D", nf + _NG, h, w)  # its largest use first: the later views share these pages
+    half1 = _stack_planar(buffers, ch.HALF1, d_slot[:_NC])
+    rvar = robust_variance_planar(var, half0, half1, out=d_slot[:_NC], half_var=half0)
+    # colour: spikes of the mean (window test) -> median of mean and variance; variance spikes -> median variance
+    spikes = spike_mask_planar(mean[:3], COLOR_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS)
+    vspikes = variance_spike_mask(rvar[:3])
+    color = hwc_with_medians(mean[:3], spikes)
+    color_var = hwc_with_medians(rvar[:3], spikes if vspikes is None else spikes | vspikes)
+    raw = mean[3:]
+    feats = ws.planar("B", nf, h, w)
+    feat_var = ws.planar("C", nf, h, w)
+    nlm_prefilter_planar(raw, rvar[3:], _GSTART, out=(feats, feat_var))
     # the sampling-rate feature is per pixel (1/n of each pixel's own count; constant when uniform)
-    secondary = secondary_planar(raw, feats, feat_var, buffers.pixel_spp, _GSTART)
-    return FilterInputs(color=to_hwc(color), color_var=to_hwc(color_var), features=to_hwc(feats),
-                        feature_var=to_hwc(feat_var), secondary=to_hwc(secondary), spp=buffers.spp)
+    secondary = secondary_planar(raw, feats, feat_var, buffers.pixel_spp, _GSTART,
+                                 out=ws.planar("S", 36, h, w), scratch=d_slot)
+    return FilterInputs(color=color, color_var=color_var, features=to_hwc(feats), feature_var=to_hwc(feat_var),
+                        secondary=to_hwc(secondary), spp=buffers.spp)

@@ -21,43 +21,48 @@ _OPTS = dict(fastmath={"nnan", "ninf", "nsz"}, cache=True, nogil=True, error_mod
 
 
 @nb.njit(**_OPTS)
-def _box_sum3(start: int, stop: int, a: np.ndarray, r: int, out: np.ndarray) -> None:
-    """(C, H, W) truncated (2r+1)^2 window sums into out, items (channel, row) [start, stop).
+def box_row(a: np.ndarray, c: int, y: int, r: int, row: np.ndarray, dst: np.ndarray) -> None:
+    """dst (W,) = truncated (2r+1)^2 window sums of channel c of planar a around row y.
 
-    Vertical sum of the 2r+1 rows in order, then horizontal sum over a
-    zero-margined row buffer in order (four terms per pass): a fixed,
-    position-independent sequence of additions per pixel (adding the margin's
-    exact zeros changes nothing).
+    row: (W + 2r,) scratch of a's dtype. Vertical sum of the 2r+1 rows in order, then horizontal sum
+    over the zero-margined row buffer in order (four terms per pass): a fixed, position-independent
+    sequence of additions per pixel (adding the margin's exact zeros changes nothing).
     """
-    nc, h, w = a.shape
-    for item in range(start, stop):
-        c = item // h
-        y = item % h
-        row = np.zeros(w + 2 * r, a.dtype)
-        seg = row[r:r + w]
-        t0 = max(0, y - r)
-        t1 = min(h, y + r + 1)
-        t = t0
-        while t + 4 <= t1:  # four rows per pass, added in order
-            s0, s1, s2, s3 = a[c, t], a[c, t + 1], a[c, t + 2], a[c, t + 3]
-            for x in range(w):
-                seg[x] = seg[x] + s0[x] + s1[x] + s2[x] + s3[x]
-            t += 4
-        for t in range(t, t1):
-            src = a[c, t]
-            for x in range(w):
-                seg[x] += src[x]
-        dst = out[c, y]
+    h, w = a.shape[1], a.shape[2]
+    for x in range(w + 2 * r):
+        row[x] = 0
+    seg = row[r:r + w]
+    t0 = max(0, y - r)
+    t1 = min(h, y + r + 1)
+    t = t0
+    while t + 4 <= t1:  # four rows per pass, added in order
+        s0, s1, s2, s3 = a[c, t], a[c, t + 1], a[c, t + 2], a[c, t + 3]
         for x in range(w):
-            dst[x] = row[x]
-        k = 1
-        while k + 4 <= 2 * r + 1:  # four columns per pass, added in order
-            for x in range(w):
-                dst[x] = dst[x] + row[x + k] + row[x + k + 1] + row[x + k + 2] + row[x + k + 3]
-            k += 4
-        for k in range(k, 2 * r + 1):
-            for x in range(w):
-                dst[x] += row[x + k]
+            seg[x] = seg[x] + s0[x] + s1[x] + s2[x] + s3[x]
+        t += 4
+    for t in range(t, t1):
+        src = a[c, t]
+        for x in range(w):
+            seg[x] += src[x]
+    for x in range(w):
+        dst[x] = row[x]
+    k = 1
+    while k + 4 <= 2 * r + 1:  # four columns per pass, added in order
+        for x in range(w):
+            dst[x] = dst[x] + row[x + k] + row[x + k + 1] + row[x + k + 2] + row[x + k + 3]
+        k += 4
+    for k in range(k, 2 * r + 1):
+        for x in range(w):
+            dst[x] += row[x + k]
+
+
+@nb.njit(**_OPTS)
+def _box_sum3(start: int, stop: int, a: np.ndarray, r: int, out: np.ndarray) -> None:
+    """(C, H, W) truncated (2r+1)^2 window sums into out, items (channel, row) [start, stop); see box_row."""
+    nc, h, w = a.shape
+    row = np.zeros(w + 2 * r, a.dtype)
+    for item in range(start, stop):
+        box_row(a, item // h, item % h, r, row, out[item // h, item % h])
 
 
 def window_counts(n: int, r: int) -> np.ndarray:
@@ -136,7 +141,7 @@ def _to_hwc(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
 
 
 def to_hwc(a: np.ndarray, dtype=np.float32) -> np.ndarray:
-    """(C, H, W) -> contiguous (H, W, C) of ``dtype``.
+    """(C, H, W) -> a new contiguous (H, W, C) of ``dtype``.
 
     A numba kernel: numpy's copy into a few-channel innermost axis takes 2-3x the CPU time."""
     a = np.ascontiguousarray(a, dtype=dtype)
@@ -145,12 +150,17 @@ def to_hwc(a: np.ndarray, dtype=np.float32) -> np.ndarray:
     return out
 
 
-def stack_planar(arrays: tuple[np.ndarray, ...]) -> np.ndarray:
-    """Tuple of (H, W, C_i) float32 arrays -> (sum C_i, H, W) float32, channels concatenated in order."""
+def stack_planar(arrays: tuple[np.ndarray, ...], out: np.ndarray | None = None) -> np.ndarray:
+    """Tuple of (H, W, C_i) arrays (any strides) -> (sum C_i, H, W) float32, channels concatenated in order.
+
+    ``out``: a (sum C_i, H, W) float32 array to write into (returned), else a new one."""
     arrays = tuple(np.asarray(a) for a in arrays)
     h, w = arrays[0].shape[:2]
     starts = np.cumsum([0] + [a.shape[2] for a in arrays])
-    out = np.empty((int(starts[-1]), h, w), np.float32)
+    if out is None:
+        out = np.empty((int(starts[-1]), h, w), np.float32)
+    elif out.shape != (int(starts[-1]), h, w) or out.dtype != np.float32:
+        raise ValueError(f"out {out.shape} {out.dtype} does not fit {(int(starts[-1]), h, w)} float32")
 
     def rows(start: int, stop: int) -> None:
         for a, c0, c1 in zip(arrays, starts[:-1], starts[1:]):

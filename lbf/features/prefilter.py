@@ -197,6 +197,19 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
     nsx = (w + block - 1) // block
     rows_max = strip + R + 2 * (B + P)
     M = R + B + P
+    # scratch for every item of this call, sized for the largest tile (allocated once: fresh memory per
+    # item cost page faults); each item sets what it uses to what a fresh allocation held
+    lw_max = min(w, block + 2 * M)
+    d = np.empty((rows_max + 2 * P, lw_max + 2 * P), np.float32)
+    wimg = np.empty((rows_max + 2 * B, lw_max + 2 * B), np.float32)
+    vsum = np.empty(lw_max + 2 * P, np.float32)
+    wrow = np.empty(lw_max + 2 * B, np.float32)
+    wfin = np.empty(lw_max, np.float32)
+    inv_px = np.empty(lw_max, np.float32)
+    inv_bx = np.empty(lw_max, np.float32)
+    acc_m = np.empty((nc, strip, block), np.float32)
+    acc_v = np.empty((nc, strip, block), np.float32)
+    wsum = np.empty((ng, strip, block), np.float32)
     for item in range(start, stop):
         y0 = (item // nsx) * strip
         y1 = min(h, y0 + strip)
@@ -209,16 +222,12 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
         bx0 = x0 - cx0
         bx1 = x1 - cx0
         # distances d(p, o) with P zero rows/columns around, patch weights w(p, o) with B around
-        d = np.zeros((rows_max + 2 * P, lw + 2 * P), np.float32)
-        wimg = np.zeros((rows_max + 2 * B, lw + 2 * B), np.float32)
-        vsum = np.zeros(lw + 2 * P, np.float32)
-        wrow = np.zeros(lw + 2 * B, np.float32)
-        wfin = np.zeros(lw, np.float32)
-        inv_px = np.zeros(lw, np.float32)
-        inv_bx = np.zeros(lw, np.float32)
-        acc_m = np.empty((nc, sh, bw), np.float32)
-        acc_v = np.empty((nc, sh, bw), np.float32)
-        wsum = np.ones((ng, sh, bw), np.float32)  # the centre offset: weight exactly 1
+        d.fill(_F0)
+        wimg.fill(_F0)
+        vsum.fill(_F0)
+        wrow.fill(_F0)
+        wfin.fill(_F0)
+        wsum.fill(_F1)  # the centre offset: weight exactly 1
         for c in range(nc):
             for yy in range(sh):
                 for x in range(bw):
@@ -295,8 +304,8 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                         if not (in_tile or pair_in_tile):
                             continue
                         inv_ny = _F1 / np.float32(_overlap(y, B, 0, vr1))
-                        _sum5_rows(wimg, y - wr0, wrow)
-                        _box_weight(wrow, inv_ny, inv_bx, wfin)
+                        _sum5_rows(wimg, y - wr0, wrow[:lw + 2 * B])
+                        _box_weight(wrow[:lw + 2 * B], inv_ny, inv_bx[:lw], wfin[:lw])
                         if in_tile:  # p gets w · f(p + o)
                             _accumulate_row(wfin, a0, a1, wsum, acc_m, acc_v, m, v, g, c0, c0 + nch,
                                             y - y0, a0 - bx0, y + oy, cx0 + a0 + ox)
@@ -326,15 +335,21 @@ def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...
 
 
 def nlm_prefilter_planar(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, *, strip: int = _STRIP,
-                         block: int = _BLOCK) -> tuple[np.ndarray, np.ndarray]:
+                         block: int = _BLOCK, out: tuple[np.ndarray, np.ndarray] | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Planar (C, H, W) float32 version; gstart (G+1,) int64 first channel of each group.
 
-    Work items are tiles of ``strip`` x ``block`` output pixels (the result does not depend on them)."""
+    Work items are tiles of ``strip`` x ``block`` output pixels (the result does not depend on them).
+    ``out``: (mean, var) C-contiguous (C, H, W) float32 arrays to write into (not overlapping m, v)."""
     m = np.ascontiguousarray(m, dtype=np.float32)
     v = np.ascontiguousarray(v, dtype=np.float32)
     gstart = np.ascontiguousarray(gstart, dtype=np.int64)
-    om = np.empty_like(m)
-    ov = np.empty_like(v)
+    if out is None:
+        om, ov = np.empty_like(m), np.empty_like(v)
+    else:
+        om, ov = out
+        if om.shape != m.shape or ov.shape != v.shape or not (om.flags.c_contiguous and ov.flags.c_contiguous):
+            raise ValueError(f"out arrays {om.shape}/{ov.shape} do not fit {m.shape}")
     h, w = m.shape[1:]
     items = -(-h // strip) * -(-w // block)
     run(_nlm, items, m, v, gstart, NLM_SEARCH_RADIUS, strip, block, om, ov)

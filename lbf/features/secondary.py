@@ -45,19 +45,19 @@ def _mad16(start: int, stop: int, a: np.ndarray, net: np.ndarray, out: np.ndarra
     sorted by a comparator network (elementwise min/max across the pixels of a row, so it vectorises)."""
     nc, h, w = a.shape
     half = MAD_BLOCK // 2
+    hh = np.zeros((4, w), np.float32)  # column w - 1 stays 0 (never written)
+    buf = np.empty((16, w), np.float32)  # every element written per item
     for item in range(start, stop):
         c = item // h
         y = item % h
         by = min(max(y - half, 0), h - MAD_BLOCK)
         # |HH| of the 2x2 cells starting on the block's four cell rows, every column
-        hh = np.zeros((4, w), np.float32)
         for i in range(4):
             r0 = a[c, by + 2 * i]
             r1 = a[c, by + 2 * i + 1]
             dst = hh[i]
             for x in range(w - 1):
                 dst[x] = abs(np.float32(0.5) * (r0[x] - r0[x + 1] - r1[x] + r1[x + 1]))
-        buf = np.empty((16, w), np.float32)
         # interior columns: block origin x - 4, a shifted copy per cell (vectorises)
         xa = half
         xb = w - half + 1
@@ -115,8 +115,8 @@ def _mad_small(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
                 out[c, y, x] = _median(vals, n) / _MAD_SCALE
 
 
-def _mad_raw(a: np.ndarray) -> np.ndarray:
-    """(C, H, W) -> (C, H, W) float32 median(|HH|)/0.6745 over the 8x8 block of each pixel.
+def _mad_raw(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(C, H, W) -> (C, H, W) float32 median(|HH|)/0.6745 over the 8x8 block of each pixel (into ``out``).
 
     The block spans rows y-4..y+3 (cols likewise), shifted inside the image at
     borders; its 2x2 cells start at the block origin. HH = (a00 - a01 - a10 + a11) / 2.
@@ -124,10 +124,12 @@ def _mad_raw(a: np.ndarray) -> np.ndarray:
     """
     a = np.ascontiguousarray(a, dtype=np.float32)
     nc, h, w = a.shape
-    out = np.zeros((nc, h, w), np.float32)
+    if out is None:
+        out = np.zeros((nc, h, w), np.float32)
     if h >= MAD_BLOCK and w >= MAD_BLOCK:
         run(_mad16, nc * h, a, _NET16, out)
     else:
+        out[...] = 0.0
         run(_mad_small, h, a, out)
     return out
 
@@ -162,19 +164,22 @@ def _dilate3(start: int, stop: int, avg: np.ndarray, out: np.ndarray) -> None:
                 out[g, y, x] = mx
 
 
-def _avg2_dilate3(a: np.ndarray) -> np.ndarray:
-    """(G, H, W) float32: mean over the truncated 2x2 block [y, y+1] x [x, x+1], then truncated 3x3 max."""
+def _avg2_dilate3(a: np.ndarray, out: np.ndarray | None = None, scratch: np.ndarray | None = None) -> np.ndarray:
+    """(G, H, W) float32: mean over the truncated 2x2 block [y, y+1] x [x, x+1], then truncated 3x3 max
+    (into ``out``; ``scratch``: a (G, H, W) float32 array for the means, may be ``a`` itself)."""
     a = np.ascontiguousarray(a, dtype=np.float32)
-    avg = np.empty_like(a)
-    out = np.empty_like(a)
+    avg = np.empty_like(a) if scratch is None or scratch is a else scratch
+    if out is None:
+        out = np.empty_like(a)
     run(_avg2, a.shape[1], a, avg)
     run(_dilate3, a.shape[1], avg, out)
     return out
 
 
 @nb.njit(**_OPTS)
-def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, out: np.ndarray) -> None:
-    """(C, H, W) prefiltered means -> (4, G, H, W) float32 group-averaged local statistics.
+def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, base: np.ndarray, out: np.ndarray) -> None:
+    """(C, H, W) prefiltered means -> group-averaged local statistics k = 0..3 added to channels
+    base[k] + g of out (N, H, W) float32 (zeroed):
 
     [0] mean over the truncated 7x7 window; [1] its unbiased (n-1) std, two-pass
     (deviations from the window mean, accurate for large world coordinates);
@@ -230,9 +235,9 @@ def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, out: 
                             else:
                                 for x in range(x1 - x0):
                                     s_acc[x] += abs(s_src[x] - s_mu[x])
-                    dst = out[kdev, g, y]
+                    dst = out[base[kdev] + g, y]
                     if kdev == 1:
-                        dmean = out[0, g, y]
+                        dmean = out[base[0] + g, y]
                         for x in range(w):
                             dmean[x] += mu[x] * inv_c
                             dst[x] += np.sqrt(acc[x] / max(cnt[x] - np.float32(1.0), np.float32(1.0))) * inv_c
@@ -255,7 +260,7 @@ def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, out: 
                 rb = a[c, ym]
                 for x in range(w):
                     dr[x] = ra[x] - rb[x]
-                dst = out[3, g, y]
+                dst = out[base[3] + g, y]
                 for x in range(w):
                     gy = (dr[max(x - 1, 0)] + dr[x]) + dr[min(x + 1, w - 1)]
                     gx = acc[x] / np.float32(9.0)
@@ -263,12 +268,8 @@ def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, out: 
                     dst[x] += np.float32(0.5) * (gx * gx + gy * gy) * inv_c
 
 
-def _block_stats_planar(a: np.ndarray, gstart: np.ndarray) -> np.ndarray:
-    """(C, H, W) prefiltered means -> (4, G, H, W) float32; see _block_stats."""
-    a = np.ascontiguousarray(a, dtype=np.float32)
-    out = np.zeros((4, gstart.shape[0] - 1) + a.shape[1:], np.float32)
-    run(_block_stats, a.shape[1], a, np.ascontiguousarray(gstart, dtype=np.int64), out)
-    return out
+#: First channel of each _block_stats statistic in the 36 secondary features (mean, std, 3x3 deviation, gradient)
+_BLOCK_BASE = np.array([15, 20, 25, 31], np.int64)
 
 
 @nb.njit(**_OPTS)
@@ -292,11 +293,15 @@ def _group_mean(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, take_s
                     dst[x] += src[x] * inv_c
 
 
-def _group_mean_planar(a: np.ndarray, gstart: np.ndarray, take_sqrt: bool) -> np.ndarray:
-    """(C, H, W) -> (G, H, W) float32: mean over each group's channels (of sqrt(max(a, 0)) if take_sqrt)."""
+def _group_mean_planar(a: np.ndarray, gstart: np.ndarray, take_sqrt: bool, out: np.ndarray | None = None) -> np.ndarray:
+    """(C, H, W) -> (G, H, W) float32: mean over each group's channels (of sqrt(max(a, 0)) if take_sqrt),
+    into ``out`` (any contents) if given."""
     a = np.ascontiguousarray(a, dtype=np.float32)
     ng = gstart.shape[0] - 1
-    out = np.zeros((ng,) + a.shape[1:], np.float32)
+    if out is None:
+        out = np.zeros((ng,) + a.shape[1:], np.float32)
+    else:
+        out[...] = 0.0
     run(_group_mean, ng * a.shape[1], a, np.ascontiguousarray(gstart, dtype=np.int64), bool(take_sqrt), out)
     return out
 
@@ -307,23 +312,31 @@ def sampling_rate(spp: float | np.ndarray) -> np.ndarray | np.float32:
 
 
 def secondary_planar(raw: np.ndarray, m: np.ndarray, v: np.ndarray, spp: float | np.ndarray,
-                     gstart: np.ndarray) -> np.ndarray:
+                     gstart: np.ndarray, out: np.ndarray | None = None, scratch: np.ndarray | None = None
+                     ) -> np.ndarray:
     """Planar version of secondary_features: (C, H, W) float32 inputs -> (36, H, W) float32.
 
     ``spp``: samples per pixel, a number (uniform) or an (H, W) per-pixel count map.
+    ``out``: a C-contiguous (36, H, W) float32 array to write into; ``scratch``: a C-contiguous
+    (>= C + G, H, W) float32 array for the MAD estimate (any contents, overwritten).
     """
-    h, w = m.shape[1:]
-    out = np.empty((36, h, w), np.float32)
+    nc, h, w = m.shape
+    ng = gstart.shape[0] - 1
+    if out is None:
+        out = np.empty((36, h, w), np.float32)
+    if scratch is None:
+        scratch = np.empty((nc + ng, h, w), np.float32)
+    gstart = np.ascontiguousarray(gstart, dtype=np.int64)
     wait_for("secondary")  # a cold cache's compile helper may be compiling these kernels
-    out[0:5] = _avg2_dilate3(_group_mean_planar(_mad_raw(raw), gstart, False))
-    out[5:10] = _group_mean_planar(m, gstart, False)
-    out[10:15] = _group_mean_planar(v, gstart, True)
-    block = _block_stats_planar(m, gstart)
-    out[15:20] = block[0]
-    out[20:25] = block[1]
-    out[25:30] = block[2]
+    mad, gm = scratch[:nc], scratch[nc:nc + ng]
+    _group_mean_planar(_mad_raw(raw, out=mad), gstart, False, out=gm)
+    _avg2_dilate3(gm, out=out[0:5], scratch=scratch[:ng])  # the MAD channels are free again
+    _group_mean_planar(m, gstart, False, out=out[5:10])
+    _group_mean_planar(v, gstart, True, out=out[10:15])
+    out[15:30] = 0.0
+    out[31:36] = 0.0
+    run(_block_stats, h, np.ascontiguousarray(m, dtype=np.float32), gstart, _BLOCK_BASE, out)
     out[30] = sampling_rate(spp)
-    out[31:36] = block[3]
     return out
 
 

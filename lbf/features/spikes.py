@@ -14,7 +14,7 @@ import numpy as np
 
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
-from lbf.features._kernels import _OPTS, box_sum, median3x3_at, to_hwc, to_planar, window_counts
+from lbf.features._kernels import _OPTS, median3x3_at, to_hwc, to_planar
 
 #: Half width of the pre-filter colour-spike window (55x55, centre excluded).
 COLOR_SPIKE_RADIUS = 27
@@ -40,20 +40,68 @@ _hwc = to_hwc
 
 
 @nb.njit(**_OPTS)
-def _flag_window_rows(start: int, stop: int, c: np.ndarray, s: np.ndarray, q: np.ndarray, cnt: np.ndarray,
-                      k: float, flag: np.ndarray) -> None:
-    """Rows [start, stop) of flag (H, W) bool, zeroed: any channel |c - mu| > k * sigma + tol; mu/sigma
-    from window sums s, q minus the centre."""
-    nc, h, w = c.shape
-    for y in range(start, stop):
+def _box_row64(a: np.ndarray, c: int, y: int, r: int, square: bool, row: np.ndarray, dst: np.ndarray) -> None:
+    """_kernels.box_row of float64(a[c]) (or of its square) for float32 a: the same additions in the same order
+    as box_row on the float64 array, without making it."""
+    h, w = a.shape[1], a.shape[2]
+    for x in range(w + 2 * r):
+        row[x] = 0.0
+    seg = row[r:r + w]
+    t0 = max(0, y - r)
+    t1 = min(h, y + r + 1)
+    t = t0
+    while t + 4 <= t1:
+        s0, s1, s2, s3 = a[c, t], a[c, t + 1], a[c, t + 2], a[c, t + 3]
+        if square:
+            for x in range(w):
+                v0, v1, v2, v3 = np.float64(s0[x]), np.float64(s1[x]), np.float64(s2[x]), np.float64(s3[x])
+                seg[x] = seg[x] + v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
+        else:
+            for x in range(w):
+                seg[x] = seg[x] + np.float64(s0[x]) + np.float64(s1[x]) + np.float64(s2[x]) + np.float64(s3[x])
+        t += 4
+    for t in range(t, t1):
+        src = a[c, t]
+        if square:
+            for x in range(w):
+                v = np.float64(src[x])
+                seg[x] += v * v
+        else:
+            for x in range(w):
+                seg[x] += np.float64(src[x])
+    for x in range(w):
+        dst[x] = row[x]
+    k = 1
+    while k + 4 <= 2 * r + 1:
         for x in range(w):
-            n = cnt[y, x] - 1.0
+            dst[x] = dst[x] + row[x + k] + row[x + k + 1] + row[x + k + 2] + row[x + k + 3]
+        k += 4
+    for k in range(k, 2 * r + 1):
+        for x in range(w):
+            dst[x] += row[x + k]
+
+
+@nb.njit(**_OPTS)
+def _spike_rows(start: int, stop: int, c: np.ndarray, r: int, k: float, flag: np.ndarray) -> None:
+    """Rows [start, stop) of flag (H, W) bool, zeroed: the window test of _flag_window_rows with the float64
+    (2r+1)^2 window sums of c (float32 (C, H, W)) and c^2 computed per row (no full-size sums)."""
+    nc, h, w = c.shape
+    row = np.empty(w + 2 * r, np.float64)
+    s = np.empty((nc, w), np.float64)
+    q = np.empty((nc, w), np.float64)
+    for y in range(start, stop):
+        for ch in range(nc):
+            _box_row64(c, ch, y, r, False, row, s[ch])
+            _box_row64(c, ch, y, r, True, row, q[ch])
+        ny = np.float64(min(h, y + r + 1) - max(0, y - r))
+        for x in range(w):
+            n = ny * np.float64(min(x + r, w - 1) - max(x - r, 0) + 1) - 1.0
             if n < 1.0:
                 continue
             for ch in range(nc):
                 v = np.float64(c[ch, y, x])
-                mu = (s[ch, y, x] - v) / n
-                var = (q[ch, y, x] - v * v) / n - mu * mu
+                mu = (s[ch, x] - v) / n
+                var = (q[ch, x] - v * v) / n - mu * mu
                 sigma = np.sqrt(var) if var > 0.0 else 0.0
                 dev = abs(v - mu)
                 if dev > k * sigma + _REL_TOL * abs(mu):
@@ -61,11 +109,43 @@ def _flag_window_rows(start: int, stop: int, c: np.ndarray, s: np.ndarray, q: np
                     break
 
 
-def _flag_window(c: np.ndarray, s: np.ndarray, q: np.ndarray, cnt: np.ndarray, k: float) -> np.ndarray:
-    """(H, W) bool: any channel |c - mu| > k * sigma + tol; mu/sigma from window sums s, q minus the centre."""
-    flag = np.zeros(c.shape[1:], np.bool_)
-    run(_flag_window_rows, c.shape[1], c, s, q, cnt, float(k), flag)
-    return flag
+def spike_mask_planar(c: np.ndarray, radius: int, sigmas: float, out: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) bool: pixels of planar float32 c (C, H, W) more than ``sigmas`` population std of the (2r+1)^2
+    window without the centre away from the window mean, in any channel (float64 window sums).
+    ``out``: an (H, W) bool array to write into."""
+    c = np.ascontiguousarray(c, dtype=np.float32)
+    if out is None:
+        out = np.zeros(c.shape[1:], np.bool_)
+    else:
+        out[...] = False
+    run(_spike_rows, c.shape[1], c, int(radius), float(sigmas), out)
+    return out
+
+
+@nb.njit(**_OPTS)
+def _hwc_median_rows(start: int, stop: int, a: np.ndarray, flag: np.ndarray, out: np.ndarray) -> None:
+    """Rows [start, stop) of out (H, W, C) = planar a (C, H, W), every channel of flagged pixels replaced by
+    its truncated 3x3 median of a."""
+    nc, h, w = a.shape
+    vals = np.empty(9, a.dtype)
+    for y in range(start, stop):
+        fl = flag[y]
+        for x in range(w):
+            if fl[x]:
+                for ch in range(nc):
+                    out[y, x, ch] = median3x3_at(a, ch, y, x, vals)
+            else:
+                for ch in range(nc):
+                    out[y, x, ch] = a[ch, y, x]
+
+
+def hwc_with_medians(a: np.ndarray, flag: np.ndarray) -> np.ndarray:
+    """New (H, W, C) float32 of planar float32 a (C, H, W), flagged pixels (flag (H, W) bool) replaced in
+    every channel by their truncated 3x3 median of a: to_hwc(_replace_flagged(a, flag)) in one pass."""
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    out = np.empty((a.shape[1], a.shape[2], a.shape[0]), np.float32)
+    run(_hwc_median_rows, a.shape[1], a, np.ascontiguousarray(flag), out)
+    return out
 
 
 @nb.njit(**_OPTS)
@@ -129,18 +209,13 @@ def color_spike_mask(color: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,
                      sigmas: float = COLOR_SPIKE_SIGMAS) -> np.ndarray:
     """(H, W) bool spikes of a (H, W, 3) float32 colour: > sigmas * std of the (2r+1)^2 window minus the centre.
 
-    Window mean and std come from float64 box sums of c and c^2 (O(1) per pixel).
+    Window mean and std come from float64 window sums of c and c^2.
     """
     return _color_spike_mask_planar(_planar(color), radius, sigmas)
 
 
 def _color_spike_mask_planar(color: np.ndarray, radius: int, sigmas: float) -> np.ndarray:
-    c = color.astype(np.float64)
-    s = box_sum(c, radius)
-    q = box_sum(c * c, radius)
-    h, w = color.shape[1:]
-    cnt = window_counts(h, radius)[:, None] * window_counts(w, radius)[None, :]
-    return _flag_window(c, s, q, cnt, float(sigmas))
+    return spike_mask_planar(color, radius, sigmas)
 
 
 def remove_color_spikes(color: np.ndarray, color_var: np.ndarray, radius: int = COLOR_SPIKE_RADIUS,

@@ -6,7 +6,7 @@ import numpy as np
 
 from lbf._parallel import run
 from lbf.buffers import FeatureStats
-from lbf.features._kernels import _OPTS, box_sum, to_hwc, to_planar, window_counts
+from lbf.features._kernels import _OPTS, box_row, to_hwc, to_planar
 
 #: Radius of the box filter applied to both variance estimates (21x21 window).
 VARIANCE_BOX_RADIUS = 10
@@ -25,30 +25,42 @@ def _half_var(start: int, stop: int, h0: np.ndarray, h1: np.ndarray, out: np.nda
 
 
 @nb.njit(**_OPTS)
-def _rescale(start: int, stop: int, var: np.ndarray, sbuf: np.ndarray, svar: np.ndarray, inv_cnt: np.ndarray,
-             out: np.ndarray) -> None:
+def _robust_rows(start: int, stop: int, var: np.ndarray, hv: np.ndarray, r: int, out: np.ndarray) -> None:
+    """Items (channel, row) [start, stop) of out = var * box(hv) / (box(var) + eps), >= 0 (box = window mean)."""
+    nc, h, w = var.shape
+    row = np.empty(w + 2 * r, np.float32)
+    sb = np.empty(w, np.float32)
+    sv = np.empty(w, np.float32)
+    ic = np.empty(w, np.float32)
     for item in range(start, stop):
-        c = item // var.shape[1]
-        y = item % var.shape[1]
-        v, sb, sv, ic, o = var[c, y], sbuf[c, y], svar[c, y], inv_cnt[y], out[c, y]
-        for x in range(v.shape[0]):
+        c = item // h
+        y = item % h
+        box_row(hv, c, y, r, row, sb)
+        box_row(var, c, y, r, row, sv)
+        ny = np.float64(min(h, y + r + 1) - max(0, y - r))
+        for x in range(w):  # 1 / window count, in float64 then rounded once
+            ic[x] = np.float32(1.0 / (ny * np.float64(min(x + r, w - 1) - max(x - r, 0) + 1)))
+        v, o = var[c, y], out[c, y]
+        for x in range(w):
             # box means: sums times 1/count (the same count for both, only the epsilon sees it)
-            r = v[x] * (sb[x] * ic[x]) / (sv[x] * ic[x] + _EPS)
-            o[x] = max(r, np.float32(0.0))
+            q = v[x] * (sb[x] * ic[x]) / (sv[x] * ic[x] + _EPS)
+            o[x] = max(q, np.float32(0.0))
 
 
 def robust_variance_planar(var: np.ndarray, half0: np.ndarray, half1: np.ndarray,
-                           radius: int = VARIANCE_BOX_RADIUS) -> np.ndarray:
-    """Planar (C, H, W) float32 version of robust_variance."""
+                           radius: int = VARIANCE_BOX_RADIUS, out: np.ndarray | None = None,
+                           half_var: np.ndarray | None = None) -> np.ndarray:
+    """Planar (C, H, W) float32 version of robust_variance, into ``out`` if given.
+
+    ``half_var``: (C, H, W) float32 scratch for (half1 - half0)^2 / 4; it may be ``half0`` itself
+    (overwritten). Without it a new array is used."""
     var, half0, half1 = (np.ascontiguousarray(a, dtype=np.float32) for a in (var, half0, half1))
     nc, h, w = var.shape
-    inv_cnt = (1.0 / (window_counts(h, radius)[:, None] * window_counts(w, radius)[None, :])).astype(np.float32)
-    hv = np.empty_like(half0)
+    hv = np.empty_like(half0) if half_var is None else half_var
     run(_half_var, nc * h, half0, half1, hv)
-    sbuf = box_sum(hv, radius)
-    svar = box_sum(var, radius)
-    out = np.empty_like(var)
-    run(_rescale, nc * h, var, sbuf, svar, inv_cnt, out)
+    if out is None:
+        out = np.empty_like(var)
+    run(_robust_rows, nc * h, var, hv, int(radius), out)
     return out
 
 
