@@ -457,6 +457,28 @@ def _base(integrator_depth: int = 8) -> dict[str, Any]:
     return {"type": "scene", "integrator": {"type": "path", "max_depth": integrator_depth}}
 
 
+def _floored(rng: np.random.Generator, textured_prob: float, backdrop_prob: float = 0.0,
+             backdrop_z: float = -3.5) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A new (scene, params) pair with a floor and, with probability ``backdrop_prob``, a backdrop at ``backdrop_z``.
+
+    A probability of 1 (always) or 0 (never) draws no random number for the choice, so every family keeps the
+    random stream it was written with.
+    """
+    scene, params = _base(), {}
+    scene["floor"], params["floor"] = _floor(rng, textured_prob=textured_prob)
+    if backdrop_prob > 0.0 and (backdrop_prob >= 1.0 or rng.random() < backdrop_prob):
+        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=backdrop_z)
+    return scene, params
+
+
+def _square_area_light(rng: np.random.Generator, low, high, target, size: tuple[float, float],
+                       power: tuple[float, float]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """_area_light at a position drawn uniformly in the box [low, high] (x, y, z drawn in that order), facing
+    ``target``, square with a half side drawn from ``size``, power drawn from ``power``."""
+    pos = np.array([rng.uniform(lo, hi) for lo, hi in zip(low, high)])
+    return _area_light(rng, pos, target, (rng.uniform(*size),) * 2, power=rng.uniform(*power))
+
+
 def _fill_light(rng: np.random.Generator, scene: dict[str, Any], params: dict[str, Any], prob: float,
                 scale: tuple[float, float] = (0.05, 0.3)) -> None:
     """With probability ``prob``, add a dim environment (sky or constant) so shadows are not pitch black."""
@@ -481,10 +503,7 @@ def _maybe_dof(rng: np.random.Generator, prob: float, focus: float) -> dict[str,
 # ----------------------------------------------------------------- families
 
 def _family_dof(rng, w, h):
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.85)
-    if rng.random() < 0.6:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-6.0)
+    scene, params = _floored(rng, 0.85, 0.6, backdrop_z=-6.0)
     # objects spread in depth along the view axis
     n = int(rng.integers(4, 8))
     zs = np.linspace(2.5, -4.5, n) + rng.uniform(-0.4, 0.4, n)
@@ -500,18 +519,13 @@ def _family_dof(rng, w, h):
     fov = float(rng.uniform(30, 45))
     scene["sensor"] = _sensor(w, h, origin, target, fov, lens)
     params["camera"] = {"origin": _f(origin), "target": _f(target), "fov": fov, "focus_object": focus_obj, **lens}
-    pos = np.array([rng.uniform(-4, 4), rng.uniform(4, 7), rng.uniform(-2, 4)])
-    scene["light"], params["light"] = _area_light(rng, pos, [0, 0, 0], (rng.uniform(0.5, 1.5),) * 2,
-                                                   power=rng.uniform(0.8, 1.5))
+    scene["light"], params["light"] = _square_area_light(rng, [-4, 4, -2], [4, 7, 4], [0, 0, 0], (0.5, 1.5), (0.8, 1.5))
     _fill_light(rng, scene, params, 0.6)
     return scene, params
 
 
 def _family_soft_shadows(rng, w, h):
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.3)
-    if rng.random() < 0.5:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    scene, params = _floored(rng, 0.3, 0.5)
     objs = []
     pts = _place(rng, int(rng.integers(2, 5)), 1.6, 1.2)
     for p in pts:
@@ -540,17 +554,13 @@ def _family_soft_shadows(rng, w, h):
 
 
 def _family_glossy(rng, w, h):
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.6)
-    if rng.random() < 0.6:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    scene, params = _floored(rng, 0.6, 0.6)
     weights = {"roughconductor": 0.5, "conductor": 0.1, "roughplastic": 0.25, "principled": 0.15}
     objs = [_object(rng, p, *_material(rng, weights=weights)) for p in _place(rng, int(rng.integers(3, 6)), 1.8, 1.3)]
     params["objects"] = _add_objects(scene, objs)
     for i in range(int(rng.integers(1, 3))):
-        pos = np.array([rng.uniform(-4, 4), rng.uniform(3, 6), rng.uniform(-3, 4)])
-        scene[f"light{i}"], params[f"light{i}"] = _area_light(rng, pos, [0, 0.5, 0], (rng.uniform(0.3, 1.2),) * 2,
-                                                              power=rng.uniform(0.5, 1.2))
+        scene[f"light{i}"], params[f"light{i}"] = _square_area_light(rng, [-4, 3, -3], [4, 6, 4], [0, 0.5, 0],
+                                                                     (0.3, 1.2), (0.5, 1.2))
     _fill_light(rng, scene, params, 0.7, (0.1, 0.5))
     scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.5, 0], (5, 8), (10, 40),
                                                 thinlens=_maybe_dof(rng, 0.15, 6.5))
@@ -558,10 +568,7 @@ def _family_glossy(rng, w, h):
 
 
 def _family_glass(rng, w, h):
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
-    if rng.random() < 0.5:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    scene, params = _floored(rng, 0.5, 0.5)
     pts = _place(rng, int(rng.integers(2, 4)), 1.5, 1.4)
     objs = []
     for p in pts:
@@ -581,9 +588,7 @@ def _family_glass(rng, w, h):
 
 
 def _family_textured(rng, w, h):
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=1.0)
-    scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.0)
+    scene, params = _floored(rng, 1.0, 1.0, backdrop_z=-3.0)
     objs = []
     for p in _place(rng, int(rng.integers(3, 6)), 1.8, 1.2):
         bsdf, bp = _material(rng, "textured")
@@ -593,9 +598,7 @@ def _family_textured(rng, w, h):
             bp["bsdf"] = "roughplastic"
         objs.append(_object(rng, p, bsdf, bp, shape=str(rng.choice(["sphere", "cube", "cube"]))))
     params["objects"] = _add_objects(scene, objs)
-    pos = np.array([rng.uniform(-4, 4), rng.uniform(4, 6), rng.uniform(0, 4)])
-    scene["light"], params["light"] = _area_light(rng, pos, [0, 0, 0], (rng.uniform(0.5, 2.0),) * 2,
-                                                   power=rng.uniform(0.8, 1.3))
+    scene["light"], params["light"] = _square_area_light(rng, [-4, 4, 0], [4, 6, 4], [0, 0, 0], (0.5, 2.0), (0.8, 1.3))
     _fill_light(rng, scene, params, 0.6, (0.1, 0.4))
     scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.6, 0], (5.5, 9), (10, 45),
                                                 thinlens=_maybe_dof(rng, 0.2, 7.0))
@@ -603,8 +606,7 @@ def _family_textured(rng, w, h):
 
 
 def _family_envmap(rng, w, h):
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
+    scene, params = _floored(rng, 0.5)
     objs = [_object(rng, p, *_material(rng)) for p in _place(rng, int(rng.integers(3, 7)), 2.0, 1.1)]
     params["objects"] = _add_objects(scene, objs)
     scene["env"], params["env"] = _envmap_emitter(rng, float(rng.uniform(0.6, 1.5)))
@@ -660,10 +662,7 @@ def _family_indirect(rng, w, h):
 
 
 def _family_motion(rng, w, h):
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.6)
-    if rng.random() < 0.5:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    scene, params = _floored(rng, 0.6, 0.5)
     pts = _place(rng, int(rng.integers(2, 5)), 1.8, 1.3)
     objs, motion = [], []
     n_moving = max(1, int(rng.integers(1, len(pts) + 1)))
@@ -680,9 +679,7 @@ def _family_motion(rng, w, h):
                            "center": op["center"], "radius": op.get("radius"), "half_size": op.get("half_size"),
                            "rotate_y": op.get("rotate_y", 0.0)})
     params["objects"] = _add_objects(scene, objs)
-    pos = np.array([rng.uniform(-4, 4), rng.uniform(4, 6), rng.uniform(-1, 4)])
-    scene["light"], params["light"] = _area_light(rng, pos, [0, 0, 0], (rng.uniform(0.5, 1.5),) * 2,
-                                                   power=rng.uniform(0.8, 1.3))
+    scene["light"], params["light"] = _square_area_light(rng, [-4, 4, -1], [4, 6, 4], [0, 0, 0], (0.5, 1.5), (0.8, 1.3))
     _fill_light(rng, scene, params, 0.6, (0.05, 0.3))
     scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.5, 0], (5.5, 8), (10, 35), azimuth_deg=(-25, 25))
     params["motion"] = motion
@@ -693,10 +690,7 @@ def _family_motion(rng, w, h):
 
 def _family_thin(rng, w, h):
     """Thin geometry: a lattice of bars (a fence or grid) and loose wires, some of them in front of objects."""
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
-    if rng.random() < 0.7:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    scene, params = _floored(rng, 0.5, 0.7)
     objs = [_object(rng, p, *_material(rng)) for p in _place(rng, int(rng.integers(1, 4)), 1.6, 1.3)]
     params["objects"] = _add_objects(scene, objs)
     bar_bsdf, bar_p = _material(rng, weights={"diffuse": 0.5, "roughconductor": 0.3, "roughplastic": 0.2})
@@ -725,9 +719,8 @@ def _family_thin(rng, w, h):
         scene[f"wire{k}"] = {"type": "cylinder", "p0": _f(p0), "p1": _f(p1), "radius": r, "bsdf": wire_bsdf}
         wires.append({"p0": _f(p0), "p1": _f(p1), "radius": r})
     params["wires"] = {"wires": wires, "material": wire_p}
-    pos = np.array([rng.uniform(-3, 3), rng.uniform(4, 6.5), rng.uniform(-2, 3)])
-    scene["light"], params["light"] = _area_light(rng, pos, [0, 0, 0], (rng.uniform(0.3, 1.5),) * 2,
-                                                   power=rng.uniform(0.8, 1.4))
+    scene["light"], params["light"] = _square_area_light(rng, [-3, 4, -2], [3, 6.5, 3], [0, 0, 0],
+                                                         (0.3, 1.5), (0.8, 1.4))
     _fill_light(rng, scene, params, 0.8, (0.1, 0.5))
     scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.7, 0], (5.5, 8.5), (8, 35),
                                                 thinlens=_maybe_dof(rng, 0.15, 6.0))
@@ -736,10 +729,7 @@ def _family_thin(rng, w, h):
 
 def _family_many_lights(rng, w, h):
     """Many small coloured spherical lights (8-40) and at most a dim fill: light-selection noise."""
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
-    if rng.random() < 0.6:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    scene, params = _floored(rng, 0.5, 0.6)
     pts = _place(rng, int(rng.integers(2, 6)), 1.8, 1.2)
     objs = [_object(rng, p, *_material(rng)) for p in pts]
     params["objects"] = _add_objects(scene, objs)
@@ -789,9 +779,7 @@ def _family_hifreq(rng, w, h):
             bsdf = {"type": "roughplastic", "diffuse_reflectance": tex, "alpha": float(rng.uniform(0.05, 0.3))}
         objs.append(_object(rng, p, bsdf, {"bsdf": bsdf["type"], **tp}, shape=str(rng.choice(["sphere", "cube"]))))
     params["objects"] = _add_objects(scene, objs)
-    pos = np.array([rng.uniform(-4, 4), rng.uniform(4, 6), rng.uniform(0, 4)])
-    scene["light"], params["light"] = _area_light(rng, pos, [0, 0, 0], (rng.uniform(0.5, 2.0),) * 2,
-                                                   power=rng.uniform(0.8, 1.3))
+    scene["light"], params["light"] = _square_area_light(rng, [-4, 4, 0], [4, 6, 4], [0, 0, 0], (0.5, 2.0), (0.8, 1.3))
     _fill_light(rng, scene, params, 0.7, (0.1, 0.4))
     scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.4, 0], (5, 10), (3, 20), fov=(30, 55),
                                                 thinlens=_maybe_dof(rng, 0.15, 7.0))
@@ -800,10 +788,7 @@ def _family_hifreq(rng, w, h):
 
 def _family_mixed(rng, w, h):
     """Mixed materials in one scene: at least one rough conductor, one dielectric and one diffuse object."""
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
-    if rng.random() < 0.6:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    scene, params = _floored(rng, 0.5, 0.6)
     pts = _place(rng, int(rng.integers(4, 8)), 2.0, 1.1)
     kinds = ["roughconductor", str(rng.choice(["dielectric", "roughdielectric"])), "diffuse"]
     kinds += [str(k) for k in rng.choice(["roughplastic", "principled", "textured", "conductor", "roughconductor",
@@ -812,9 +797,8 @@ def _family_mixed(rng, w, h):
     objs = [_object(rng, pts[int(i)], *_material(rng, kinds[k])) for k, i in enumerate(order)]
     params["objects"] = _add_objects(scene, objs)
     for i in range(int(rng.integers(1, 3))):
-        pos = np.array([rng.uniform(-4, 4), rng.uniform(3.5, 6), rng.uniform(-3, 4)])
-        scene[f"light{i}"], params[f"light{i}"] = _area_light(rng, pos, [0, 0.5, 0], (rng.uniform(0.3, 1.2),) * 2,
-                                                              power=rng.uniform(0.6, 1.2))
+        scene[f"light{i}"], params[f"light{i}"] = _square_area_light(rng, [-4, 3.5, -3], [4, 6, 4], [0, 0.5, 0],
+                                                                     (0.3, 1.2), (0.6, 1.2))
     _fill_light(rng, scene, params, 0.8, (0.1, 0.4))
     scene["sensor"], params["camera"] = _camera(rng, w, h, [0, 0.5, 0], (5, 8.5), (10, 40),
                                                 thinlens=_maybe_dof(rng, 0.15, 6.5))
@@ -823,10 +807,7 @@ def _family_mixed(rng, w, h):
 
 def _family_hard_lights(rng, w, h):
     """Delta lights only (a directional sun and 0-2 spot lights) plus a fill: hard-edged shadows and light pools."""
-    scene, params = _base(), {}
-    scene["floor"], params["floor"] = _floor(rng, textured_prob=0.5)
-    if rng.random() < 0.6:
-        scene["backdrop"], params["backdrop"] = _backdrop(rng, z=-3.5)
+    scene, params = _floored(rng, 0.5, 0.6)
     pts = _place(rng, int(rng.integers(2, 5)), 1.7, 1.2)
     objs = [_object(rng, p, *_material(rng)) for p in pts]
     for p in _place(rng, int(rng.integers(0, 4)), 2.0, 0.5, pts):  # posts: long shadows
