@@ -384,27 +384,60 @@ def test_fast_bilateral_per_pixel_lambda_matches_torch(rng, h, w, radius):
     assert np.abs(got - _bilateral_with_lambda(inp, theta, cfg, np.full((h, w), 0.1, np.float32))).max() > 1e-3
 
 
+def test_fast_exp2_accuracy():
+    """The bilateral kernel's base-2 exponential 2^(−e) on the exponents it sees (0 .. cutoff·log2 e)."""
+    e = np.linspace(0.0, 30.0 * np.log2(np.e), 20001).astype(np.float32)
+    approx = fast.exp2_neg_array(e).astype(np.float64)
+    exact = np.exp2(-e.astype(np.float64))
+    assert np.max(np.abs(approx / exact - 1)) < 5e-7
+
+
+@pytest.mark.parametrize("band_h", [1, 4, 7])
+def test_fast_bilateral_bands_match_torch(rng, band_h):
+    """Bands shorter than the radius: a row receives partial sums from up to radius / band_h + 1 bands above
+    it; the result is still the filter (against torch), and the same bits on 1 or 2 threads."""
+    h, w, r = 23, 70, 5
+    inp = random_inputs(rng, h, w)
+    cfg = FilterConfig(radius=r, color_coefficient=0.3)
+    theta = (0.05 * rng.random((h, w, 6))).astype(np.float32)
+    theta[-4:, :3, 0] = 5.0  # the cutoff and the offset skip in the last band
+    lam = np.full((h, w), 0.3, np.float32)
+    got = _bilateral_with_lambda(inp, theta, cfg, lam, band_h=band_h)
+    np.testing.assert_allclose(got, torch_at(inp, theta, cfg), rtol=1e-4, atol=1e-6)
+    try:
+        for n in (1, 2):
+            _parallel.set_num_threads(n)
+            np.testing.assert_array_equal(_bilateral_with_lambda(inp, theta, cfg, lam, band_h=band_h), got)
+    finally:
+        _parallel.set_num_threads(None)
+
+
 def test_fast_bilateral_independent_of_tiles_threads_and_aligned_crops(rng):
-    """Same bits for any tile shape, 1 or 2 threads, and a crop starting at a multiple of 64 columns
-    (as lbf.inference.tiling cuts them) for the pixels whose window lies inside the crop."""
-    h, w, r = 21, 200, 5
+    """Same bits for any tile argument, 1 or 2 threads, and a crop starting at a multiple of 64 columns or
+    rows (as lbf.inference.tiling cuts them) for the pixels whose window lies inside the crop."""
+    h, w, r = 90, 200, 5
     inp = random_inputs(rng, h, w)
     cfg = FilterConfig(radius=r, color_coefficient=0.3)
     theta = (0.05 * rng.random((h, w, 6))).astype(np.float32)
     lam = (0.5 * rng.random((h, w))).astype(np.float32)
     full = _bilateral_with_lambda(inp, theta, cfg, lam)
-    for tile in [(8, 16), (3, 70), (64, 64), (21, 200)]:
+    assert h > 2 * fast.BAND_H  # several bands
+    for tile in [(8, 16), (3, 70), (64, 64)]:
         np.testing.assert_array_equal(_bilateral_with_lambda(inp, theta, cfg, lam, tile=tile), full)
     try:
         for n in (1, 2):
             _parallel.set_num_threads(n)
-            np.testing.assert_array_equal(_bilateral_with_lambda(inp, theta, cfg, lam, tile=(8, 32)), full)
+            np.testing.assert_array_equal(_bilateral_with_lambda(inp, theta, cfg, lam), full)
     finally:
         _parallel.set_num_threads(None)
     x0 = 64
     crop = _bilateral_with_lambda(inp.crop(0, h, x0, w), theta[:, x0:], cfg, lam[:, x0:])
     np.testing.assert_array_equal(crop[:, r:], full[:, x0 + r:])
     assert np.abs(crop[:, :r] - full[:, x0:x0 + r]).max() > 0  # the crop's own border pixels do differ
+    y0 = 64
+    crop = _bilateral_with_lambda(inp.crop(y0, h, 0, w), theta[y0:], cfg, lam[y0:])
+    np.testing.assert_array_equal(crop[r:], full[y0 + r:])
+    assert np.abs(crop[:r] - full[y0:y0 + r]).max() > 0
     # apply_filter is this filter with a constant λ
     np.testing.assert_array_equal(fast.apply_filter(inp, theta, cfg, tile=(8, 32)),
                                   _bilateral_with_lambda(inp, theta, cfg, np.full((h, w), 0.3, np.float32)))

@@ -109,26 +109,43 @@ def exp_neg_array(e: np.ndarray) -> np.ndarray:
 
 
 _KERNEL_OPTS = dict(fastmath=True, cache=True, nogil=True, error_model="numpy")
+#: The bilateral kernel: fastmath without "reassoc", so LLVM keeps the independent partial sums of the pair
+#: loop (with reassoc it folds them into one 14-FMA dependency chain per exponent: 1.16-1.28x slower).
+#: Contraction (FMA) and reciprocal estimates (arcp) stay.
+_BILATERAL_OPTS = dict(_KERNEL_OPTS, fastmath={"nnan", "ninf", "nsz", "arcp", "contract", "afn"})
 
 
 # ---------------------------------------------------------------- bilateral: symmetric row-pair kernel
 
 #: Packed per-pixel channels of the bilateral kernel (first axis of ``pk``): features, their per-centre
-#: coefficients θ_k/max(floor, σ²), colour, colour variance, θ0, λ, and 1 (0 in scratch columns outside
-#: the image: the weight of a pair is multiplied by both partners' value).
+#: coefficients θ_k/max(floor, σ²)·log2(e), colour, colour variance, θ0·log2(e), λ·log2(e), and the pixel's
+#: exponent limit (EXPONENT_CUTOFF·log2(e) in the image, −1 in scratch columns outside it: a pair's weight
+#: for centre A is 0 unless A's exponent is below B's limit, so partners outside the image weigh 0).
+#: The log2(e) factors make the exponents base-2: w = 2^(−e2), e2 = e·log2(e).
 _F, _K, _C, _V, _T, _L = 0, FEATURE_CHANNELS, 2 * FEATURE_CHANNELS, 2 * FEATURE_CHANNELS + 3, \
     2 * FEATURE_CHANNELS + 6, 2 * FEATURE_CHANNELS + 7
 _M = 2 * FEATURE_CHANNELS + 8
 _NCH = 2 * FEATURE_CHANNELS + 9
 _HALF = FEATURE_CHANNELS // 2
-#: Column chunk of centre pixels (a fixed grid of multiples of CA in image columns, so a pixel's sums run in
-#: the same order in every tile and every 64-aligned crop), and the scratch width for its neighbours: a
-#: block of up to DXB horizontal offsets. Both are compile-time constants: the flat scratch rows are then
-#: addressed as base + constant + 4·k, one pointer per buffer in the vector loop.
+#: Column chunk of first partners (a fixed grid of multiples of CA in image columns, so a pixel's sums run in
+#: the same order in every 64-aligned crop), and the scratch width for their partners: a block of up to DXB
+#: horizontal offsets. Both are compile-time constants: the flat scratch rows are then addressed as
+#: base + constant + 4·k, one pointer per buffer in the vector loop.
 CA = 64
 DXB = 128
 _VEC = 16  # float32 lanes of a 512-bit vector: pair passes cover whole vectors (no scalar remainder)
 CB = CA + DXB
+#: Rows of a work item of the bilateral kernel (a fixed grid anchored at row 0: the bits depend on it, not
+#: on the thread count; a divisor of lbf.inference.method.TILE_ALIGN, so aligned crops see the same grid).
+BAND_H = 32
+
+_CUTOFF2 = np.float32(EXPONENT_CUTOFF * 1.4426950408889634)
+# degree-5 fit of 2^x on [−1/2, 1/2] (weighted least squares toward minimax relative error, p(0) = 1):
+# relative error 1.9e-7 in float32
+_P1, _P2, _P3 = np.float32(0.6931469775964907), np.float32(0.24022242083573678), np.float32(0.05550733747094849)
+_P4, _P5 = np.float32(0.009671512722291178), np.float32(0.0013264726041151095)
+_EXP_ONE_BITS = np.float32(127 * 2 ** 23)
+_EXP_STEP = np.float32(2 ** 23)
 
 
 @njit(inline="always", fastmath=True, error_model="numpy")
@@ -142,10 +159,30 @@ def _exp_neg5(e):
 
 
 @njit(inline="always", fastmath=True, error_model="numpy")
-def _pair_pass(ra, rb, aa, ab, n, s2, cutoff):
+def _exp2_neg(e):
+    """2^(−e) for float32 e in [0, 126]: 2^(−n) · p(n − e), n = e rounded, p the degree-5 fit above; 2^(−n)
+    from exponent bits, (127 − n)·2^23 computed exactly in float32 (one multiply-add) and converted."""
+    n = np.floor(e + np.float32(0.5))
+    x = n - e
+    p = _ONE + x * (_P1 + x * (_P2 + x * (_P3 + x * (_P4 + x * _P5))))
+    return p * _bits_to_float32(np.int32(_EXP_ONE_BITS - n * _EXP_STEP))
+
+
+@njit(cache=True, fastmath=True, error_model="numpy")
+def exp2_neg_array(e: np.ndarray) -> np.ndarray:
+    """Vector of _exp2_neg (for tests of the approximation)."""
+    out = np.empty_like(e)
+    for i in range(e.shape[0]):
+        out[i] = _exp2_neg(e[i])
+    return out
+
+
+@njit(inline="always", fastmath=True, error_model="numpy")
+def _pair_pass(ra, rb, aa, ab, n, s2):
     """Both directions of n pixel pairs (A = ra[k], B = rb[k]) at one offset: the squared feature and colour
-    differences once, then e_A with A's coefficients and e_B with B's, w = exp(−e) (0 from the cutoff on);
-    aa += (w_A, w_A·c_B), ab += (w_B, w_B·c_A). ra/aa: flat rows of stride CA, rb/ab: stride CB."""
+    differences once, then e_A with A's coefficients and e_B with B's (base 2), w = 2^(−e) if e is below the
+    partner's limit, else 0; aa += (w_A, w_A·c_B), ab += (w_B, w_B·c_A). ra/aa: flat rows of stride CA,
+    rb/ab: stride CB. No branch per pair: the limit is a select."""
     zero = np.float32(0.0)
     eps = np.float32(COLOR_VAR_EPS)
     for k in range(n):
@@ -170,8 +207,10 @@ def _pair_pass(ra, rb, aa, ab, n, s2, cutoff):
             eb2 += rb[(_K + q) * CB + k] * d
         ea += ea2
         eb += eb2
-        wa = (_exp_neg5(ea) if ea < cutoff else zero) * rb[_M * CB + k]
-        wb = (_exp_neg5(eb) if eb < cutoff else zero) * ra[_M * CA + k]
+        wa = _exp2_neg(ea)
+        wb = _exp2_neg(eb)
+        wa = wa if ea < rb[_M * CB + k] else zero
+        wb = wb if eb < ra[_M * CA + k] else zero
         aa[k] += wa
         ab[k] += wb
         for c in range(3):
@@ -188,98 +227,151 @@ def _tile_box(tile, ntx, tile_h, tile_w, h, w):
     return y0, x0, min(h, y0 + tile_h), min(w, x0 + tile_w)
 
 
-@njit(**_KERNEL_OPTS)
-def _filter_bilateral(start, stop, pk, radius, cutoff, tile_h, tile_w, out):
-    """"bilateral" variant, tiles [start, stop) (row-major over the image's tile grid) into out (H, W, 3).
+@njit(inline="always", error_model="numpy")
+def _aligned(n):
+    """A zeroed float32 array of n elements whose data starts at a multiple of 64 bytes (whole cache lines
+    for the vector loads of the first partners)."""
+    buf = np.zeros(n + 16, np.float32)
+    off = ((64 - buf.ctypes.data % 64) % 64) // 4
+    return buf[off:off + n]
 
-    pk (_NCH, H, W) float32: the packed channels (_F.._L above). Each pixel pair (p, p + o) is visited once
-    per tile for o in the half plane (dy > 0, or dy = 0 and dx > 0) and serves both centres: p with
-    offset o and p + o with offset −o. A tile computes every pair that has a centre in it (pairs whose
-    other centre lies outside are computed again by that tile), so tiles are independent. The order in
-    which a pixel's sums grow depends only on its position in the fixed column-chunk grid (multiples of
-    CA), not on the tile, so any tiling and any thread count give the same bits."""
+
+@njit(inline="always", error_model="numpy")
+def _copy_row(dst, stride, pk, y, x0, n):
+    """dst[ch·stride + k] = pk[ch, y, x0 + k] for k < n (0 outside the image, limit −1 there)."""
+    w = pk.shape[2]
+    zero = np.float32(0.0)
+    qlo, qhi = max(0, x0), min(w, x0 + n)
+    for ch in range(_NCH):
+        fill = np.float32(-1.0) if ch == _M else zero
+        d = dst[ch * stride:ch * stride + n]
+        for k in range(min(n, qlo - x0)):
+            d[k] = fill
+        if qhi > qlo:
+            src = pk[ch, y, qlo:qhi]
+            for k in range(qhi - qlo):
+                d[qlo - x0 + k] = src[k]
+        for k in range(max(0, qhi - x0), n):
+            d[k] = fill
+
+
+@njit(inline="always", error_model="numpy")
+def _flush(acc, row, src, stride, x0, n, w):
+    """acc[c, row, x0 + k] += src[c·stride + k] for the image columns among x0 .. x0 + n."""
+    for c in range(4):
+        for x in range(max(0, x0), min(w, x0 + n)):
+            acc[c, row, x] += src[c * stride + x - x0]
+
+
+@njit(**_BILATERAL_OPTS)
+def _filter_bilateral(start, stop, pk, radius, band_h, accs):
+    """"bilateral" variant, sums of bands [start, stop) of band_h rows into accs (bands, 4, band_h + radius, W).
+
+    pk (_NCH, H, W) float32: the packed channels (_F.._M above). A band computes each pixel pair (p, p + o)
+    whose first partner p lies in its rows, once, for o in the half plane (dy > 0, or dy = 0 and dx > 0):
+    it serves both centres, p with offset o and p + o with offset −o. accs[b, :, i] is row y0 + i of band b:
+    (Σw, Σw·c) of its own rows (i < band_h, starting at the centre's (1, c)), then the partial sums of the
+    radius rows below that the band's pairs reach (_finish_bilateral adds them in a fixed order).
+    Per band: 64-column chunks of first partners, then rows y, dy and dx; the partner rows y .. y + radius
+    of a chunk are a ring of packed scratch rows (each row copied once per chunk), with their sums next to
+    them (flushed when the row leaves the ring)."""
     _prefer_512_bit()
     h, w = pk.shape[1], pk.shape[2]
-    ntx = (w + tile_w - 1) // tile_w
+    r = radius
+    nring = r + 1
     zero = np.float32(0.0)
-    ra = np.zeros(_NCH * CA, np.float32)
-    rb = np.zeros(_NCH * CB, np.float32)
-    aa = np.zeros(4 * CA, np.float32)
-    ab = np.zeros(4 * CB, np.float32)
-    for tile in range(start, stop):
-        y0, x0, y1, x1 = _tile_box(tile, ntx, tile_h, tile_w, h, w)
-        th, tw = y1 - y0, x1 - x0
-        acc = np.empty((4, th, tw), np.float32)
-        t0min = np.float32(np.inf)
-        for ty in range(th):
-            for tx in range(tw):
-                acc[0, ty, tx] = np.float32(1.0)  # the centre itself: e = 0, w = 1
+    cutoff = _CUTOFF2
+    ra = _aligned(_NCH * CA)
+    aa = _aligned(4 * CA)
+    ring = _aligned(nring * _NCH * CB)
+    abr = _aligned(nring * 4 * CB)
+    slot_row = np.empty(nring, np.int64)
+    nchunk = (w + CA - 1) // CA
+    nblk = (2 * r + DXB) // DXB
+    for band in range(start, stop):
+        y0 = band * band_h
+        y1 = min(h, y0 + band_h)
+        ye = min(h, y1 + r)  # rows that receive sums from this band
+        acc = accs[band]
+        for i in range(acc.shape[1]):
+            for x in range(w):
+                own = i < y1 - y0
+                acc[0, i, x] = np.float32(1.0) if own else zero  # the centre itself: e = 0, w = 1
                 for c in range(3):
-                    acc[1 + c, ty, tx] = pk[_C + c, y0 + ty, x0 + tx]
-                t0min = min(t0min, pk[_T, y0 + ty, x0 + tx])
-        ca_lo = max(0, x0 - radius) // CA          # chunks holding a pair partner of a tile pixel
-        ca_hi = (min(w, x1 + radius) - 1) // CA
-        # rows y outer, then chunks, then dy: the rows y .. y + radius a chunk pairs with stay in cache
-        for y in range(max(0, y0 - radius), y1):
-            a_in = y >= y0
-            for cb in range(ca_lo, ca_hi + 1):
+                    acc[1 + c, i, x] = pk[_C + c, y0 + i, x] if own else zero
+        t0min = np.float32(np.inf)
+        for y in range(y0, ye):
+            for x in range(w):
+                t0min = min(t0min, pk[_T, y, x])
+        for blk in range(nblk):
+            lo = -r + blk * DXB
+            hi = min(r, lo + DXB - 1)
+            for cb in range(nchunk):
                 c0 = cb * CA
-                na = min(CA, w - c0)
-                for ch in range(_NCH):
-                    src = pk[ch, y, c0:c0 + na]
-                    dst = ra[ch * CA:(ch + 1) * CA]
-                    for k in range(na):
-                        dst[k] = src[k]
-                    for k in range(na, CA):
-                        dst[k] = zero
-                for dy in range(max(0, y0 - y), min(radius, h - 1 - y) + 1):
-                    yb = y + dy
-                    b_in = yb < y1
-                    dx_first = 1 if dy == 0 else -radius
-                    for lo in range(dx_first, radius + 1, DXB):
-                        hi = min(radius, lo + DXB - 1)
-                        boff = c0 + lo                      # rb/ab index = column − boff
-                        qlo, qhi = max(0, boff), min(w, c0 + CA + hi)
-                        for ch in range(_NCH):
-                            src = pk[ch, yb, qlo:qhi]
-                            dst = rb[ch * CB:(ch + 1) * CB]
-                            for k in range(qlo - boff):
-                                dst[k] = zero
-                            for k in range(qhi - qlo):
-                                dst[qlo - boff + k] = src[k]
-                            for k in range(qhi - boff, CB):
-                                dst[k] = zero
-                        for k in range(4 * CA):
-                            aa[k] = zero
+                boff = c0 + lo  # ring/abr index = column − boff
+                for s in range(nring):
+                    slot_row[s] = -1
+                for y in range(y0, y1):
+                    # the ring holds rows y .. y + r: bring in the missing ones (the slot's previous row,
+                    # y − 1 or older, has all its pairs with this band's rows and leaves)
+                    for yb in range(y, min(h, y + r + 1)):
+                        s = yb % nring
+                        if slot_row[s] == yb:
+                            continue
+                        if slot_row[s] >= 0:
+                            _flush(acc, slot_row[s] - y0, abr[s * 4 * CB:], CB, boff, CB, w)
+                        _copy_row(ring[s * _NCH * CB:(s + 1) * _NCH * CB], CB, pk, yb, boff, CB)
+                        ab = abr[s * 4 * CB:(s + 1) * 4 * CB]
                         for k in range(4 * CB):
                             ab[k] = zero
-                        for dx in range(lo, hi + 1):
+                        slot_row[s] = yb
+                    _copy_row(ra, CA, pk, y, c0, CA)
+                    for k in range(4 * CA):
+                        aa[k] = zero
+                    for dy in range(0, min(r, h - 1 - y) + 1):
+                        s = (y + dy) % nring
+                        rb = ring[s * _NCH * CB:(s + 1) * _NCH * CB]
+                        ab = abr[s * 4 * CB:(s + 1) * 4 * CB]
+                        for dx in range(max(lo, 1) if dy == 0 else lo, hi + 1):
                             s2 = np.float32(dy * dy + dx * dx)
                             if t0min * s2 >= cutoff:
                                 continue
-                            # first partners p of pairs (p, p + dx) with p or p + dx in the tile and both in the image
-                            pa = max(0, -dx, min(x0, x0 - dx), c0)
-                            pb = min(w, w - dx, max(x1, x1 - dx), c0 + CA)
+                            # first partners p of pairs (p, p + dx) in this chunk with both in the image
+                            pa = max(0, -dx, c0)
+                            pb = min(w, w - dx, c0 + CA)
                             if pa >= pb:
                                 continue
-                            # whole vectors: the extra lanes are pairs no tile pixel needs, or outside the image (weight 0)
+                            # whole vectors: the extra lanes have a partner outside the image (weight 0)
                             ka = ((pa - c0) // _VEC) * _VEC
                             kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
                             kb = ka + dx - lo
-                            _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2, cutoff)
-                        if a_in:
-                            for x in range(max(c0, x0), min(c0 + CA, x1)):
-                                for c in range(4):
-                                    acc[c, y - y0, x - x0] += aa[c * CA + x - c0]
-                        if b_in:
-                            for x in range(max(qlo, x0), min(qhi, x1)):
-                                for c in range(4):
-                                    acc[c, yb - y0, x - x0] += ab[c * CB + x - boff]
-        for ty in range(th):
-            for tx in range(tw):
-                inv = np.float32(1.0) / acc[0, ty, tx]
+                            _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2)
+                    _flush(acc, y - y0, aa, CA, c0, CA, w)
+                for s in range(nring):
+                    if slot_row[s] >= 0:
+                        _flush(acc, slot_row[s] - y0, abr[s * 4 * CB:], CB, boff, CB, w)
+
+
+@njit(**_KERNEL_OPTS)
+def _finish_bilateral(start, stop, accs, band_h, radius, out):
+    """out rows of bands [start, stop): a band's own sums plus the partial sums the bands above it left in
+    their extra rows, in the fixed order band − 1, band − 2, ..., then out = Σw·c / Σw."""
+    h, w = out.shape[0], out.shape[1]
+    s = np.empty(4, np.float32)
+    for band in range(start, stop):
+        y0 = band * band_h
+        for y in range(y0, min(h, y0 + band_h)):
+            for x in range(w):
+                for c in range(4):
+                    s[c] = accs[band, c, y - y0, x]
+                j = band - 1
+                while j >= 0 and y - j * band_h < band_h + radius:
+                    for c in range(4):
+                        s[c] += accs[j, c, y - j * band_h, x]
+                    j -= 1
+                inv = np.float32(1.0) / s[0]
                 for c in range(3):
-                    out[y0 + ty, x0 + tx, c] = acc[1 + c, ty, tx] * inv
+                    out[y, x, c] = s[1 + c] * inv
 
 
 # ---------------------------------------------------------------- nlm: per tile and offset
@@ -474,38 +566,50 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         return out
     pk = _pack(col, cvar, feat, coef, theta0, color_coefficients(theta, config))
     del col, cvar, feat, coef, theta0  # the packed copy is all the kernel reads
-    return _run_bilateral(pk, config.radius, tile)
+    return _run_bilateral(pk, config.radius)
 
 
 def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndarray, theta0: np.ndarray,
-              lam: np.ndarray, radius: int, *, tile: tuple[int, int] | None = None) -> np.ndarray:
+              lam: np.ndarray, radius: int, *, tile: tuple[int, int] | None = None,
+              band_h: int = BAND_H) -> np.ndarray:
     """The "bilateral" filter from planar inputs: (H, W, 3) float32.
 
     col/cvar (3, H, W), feat/coef (13, H, W) (coef = θ_k / max(floor, σ²_iq) of the centre), theta0 (H, W),
-    lam (H, W) the colour coefficient λ of each centre pixel; all float32 (converted otherwise)."""
-    return _run_bilateral(_pack(col, cvar, feat, coef, theta0, lam), radius, tile)
+    lam (H, W) the colour coefficient λ of each centre pixel; all float32 (converted otherwise).
+    ``tile`` is accepted for symmetry with apply_filter and has no effect (work items are bands of
+    ``band_h`` rows; the result depends on band_h, not on the thread count)."""
+    return _run_bilateral(_pack(col, cvar, feat, coef, theta0, lam), radius, band_h)
+
+
+_LOG2E64 = 1.4426950408889634
 
 
 def _pack(col, cvar, feat, coef, theta0, lam) -> np.ndarray:
-    """(_NCH, H, W) float32: the per-pixel channels of the bilateral kernel (_F.._M)."""
+    """(_NCH, H, W) float32: the per-pixel channels of the bilateral kernel (_F.._M), the exponent factors
+    times log2(e)."""
     h, w = theta0.shape
     pk = np.empty((_NCH, h, w), np.float32)
     pk[_F:_F + FEATURE_CHANNELS] = feat
-    pk[_K:_K + FEATURE_CHANNELS] = coef
+    np.multiply(coef, np.float32(_LOG2E64), out=pk[_K:_K + FEATURE_CHANNELS], casting="unsafe")
     pk[_C:_C + 3] = col
     pk[_V:_V + 3] = cvar
-    pk[_T] = theta0
-    pk[_L] = lam
-    pk[_M] = 1.0
+    np.multiply(theta0, np.float32(_LOG2E64), out=pk[_T], casting="unsafe")
+    np.multiply(lam, np.float32(_LOG2E64), out=pk[_L], casting="unsafe")
+    pk[_M] = _CUTOFF2
     return pk
 
 
-def _run_bilateral(pk: np.ndarray, radius: int, tile: tuple[int, int] | None) -> np.ndarray:
+def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H) -> np.ndarray:
     h, w = pk.shape[1], pk.shape[2]
-    tile_h, tile_w = (TILE_H, TILE_W) if tile is None else (int(tile[0]), int(tile[1]))
-    tiles = -(-h // tile_h) * -(-w // tile_w)
+    radius, band_h = int(radius), int(band_h)
+    if band_h < 1:
+        raise ValueError(f"band height must be >= 1, got {band_h}")
+    bands = -(-h // band_h)
+    # rows band_h .. band_h + radius of a band's sums: the partial sums of the rows below it
+    accs = np.empty((bands, 4, min(band_h + radius, h), w), np.float32)
     out = np.empty((h, w, 3), np.float32)
-    run(_filter_bilateral, tiles, pk, int(radius), np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
+    run(_filter_bilateral, bands, pk, radius, band_h, accs)
+    run(_finish_bilateral, bands, accs, band_h, radius, out)
     return out
 
 
