@@ -9,7 +9,8 @@ synthetic scene (lbf.synthetic + lbf.features.prepare_inputs), r = 27 unless --r
 - ``fast`` : lbf.filter.fast.apply_filter on the whole image: wall and CPU seconds, pairs per second
   and per CPU-second, cycles per pair (--ghz) and the fraction of the float32 FMA peak (OPS_PER_PAIR
   operations per pair against --peak-lanes per core); with --ab also the previous kernels
-  (bench/_fast_reference.py) alternating with the new ones in the same child, and their ratio; unless
+  (bench/_fast_reference.py, or with --ref 2dad96d bench/_fast_reference_2dad96d.py) alternating with the
+  new ones in the same child, and their ratio; unless
   --no-torch, the peer torch filter_pixels (no grad) over the same pixels in the same child.
 
 Usage: nice python bench/bench_filter.py [--size 256x256] [--batch 2048 4096] [--variants bilateral nlm]
@@ -109,16 +110,17 @@ def child_fast(args) -> dict:
     cfg = FilterConfig(radius=args.radius, variant=args.variant)
     theta = _theta(np.random.default_rng(0), (h, w), cfg.num_theta)
     kernels = [("new", fast.apply_filter)]
-    if args.ab:  # the previous kernels (bench/_fast_reference.py), same inputs, alternating with the new ones
-        import _fast_reference
+    if args.ab:  # the previous kernels (bench/_fast_reference*.py), same inputs, alternating with the new ones
+        import importlib
 
-        kernels.append(("old", _fast_reference.apply_filter))
+        ref = importlib.import_module(_REFERENCES[args.ref])
+        kernels.append(("old", ref.apply_filter))
     t = time.perf_counter()
     for _, fn in kernels:
         fn(inp.crop(0, 16, 0, 16), theta[:16, :16], cfg)  # JIT compile / cache load
     compile_s = time.perf_counter() - t
     pairs = fast.pairs(h, w, cfg.radius)
-    res = {"what": "fast", "variant": cfg.variant, "radius": cfg.radius, "size": f"{w}x{h}", "pairs": pairs,
+    res = {"what": "fast", "variant": cfg.variant, "ref": args.ref if args.ab else None, "radius": cfg.radius, "size": f"{w}x{h}", "pairs": pairs,
            "threads": _num_threads(), "compile_or_load_s": compile_s}
     outs, walls, cpus = {}, {}, {}
     with PeakRSS() as mem:
@@ -157,6 +159,10 @@ def child_fast(args) -> dict:
     return res
 
 
+#: --ref: frozen copies of earlier lbf.filter.fast kernels, by commit
+_REFERENCES = {"f6247da": "_fast_reference", "2dad96d": "_fast_reference_2dad96d"}
+
+
 def _num_threads() -> int:
     from lbf import _parallel
 
@@ -177,7 +183,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", default="bilateral", help=argparse.SUPPRESS)
     p.add_argument("--backend", default="numba", help=argparse.SUPPRESS)
     p.add_argument("--ab", action="store_true",
-                   help="fast: also time the previous kernels (bench/_fast_reference.py) in the same child, alternating")
+                   help="fast: also time the previous kernels (bench/_fast_reference*.py) in the same child, alternating")
+    p.add_argument("--ref", default="f6247da", choices=sorted(_REFERENCES),
+                   help="--ab: which previous kernels: f6247da (before the December round, bench/_fast_reference.py; "
+                        "default) or 2dad96d (the December round's, bench/_fast_reference_2dad96d.py)")
     p.add_argument("--no-torch", action="store_true", help="fast: skip the torch reference (its forward is slow at 720p)")
     p.add_argument("--ghz", type=float, default=2.6, help="clock for cycles per pair (default 2.6)")
     p.add_argument("--peak-lanes", type=float, default=84.5e9,
@@ -196,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     base = [sys.executable, os.path.abspath(__file__), "--size", args.size, "--radius", str(args.radius),
             "--repeats", str(args.repeats), "--ghz", str(args.ghz), "--peak-lanes", str(args.peak_lanes)]
-    base += ["--ab"] * args.ab + ["--no-torch"] * args.no_torch
+    base += ["--ab"] * args.ab + ["--no-torch"] * args.no_torch + ["--ref", args.ref]
     jobs = []
     for variant in args.variants:
         if "torch" in args.parts:

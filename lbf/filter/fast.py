@@ -8,18 +8,19 @@ Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every p
 - "bilateral" (_filter_bilateral): each pixel pair (p, p + o) is computed once for both centres (the
   squared differences and the colour term are symmetric; θ0, the coefficients and the per-pixel λ are
   the centre's), in a branch-free 512-bit vector loop over packed 64-column scratch rows with the
-  exponents in registers; tiles of TILE_H × TILE_W are independent (a pair straddling two tiles is
-  computed by both) and a pixel's sums grow in an order fixed by the 64-column chunk grid, so the
-  result does not depend on the tiling or the thread count;
-- exp(−e) is a polynomial + exponent-bit construction because numba has no vectorised libm exp here;
-  neighbours with e >= EXPONENT_CUTOFF get weight 0 (as in the torch version), and a whole offset is
-  skipped when θ0·‖Δp‖² alone reaches the cutoff for every pixel of the tile;
+  exponents in registers; work items are bands of BAND_H rows that compute the pairs whose first partner
+  they hold (no pair twice) and keep the sums that reach the rows below them, added in a fixed order
+  (_finish_bilateral), so the result does not depend on the thread count;
+- its weights are 2^(−e·log2 e) (log2 e folded into the packed coefficients), a polynomial +
+  exponent-bit construction because numba has no vectorised libm exp here; neighbours with
+  e >= EXPONENT_CUTOFF get weight 0 (as in the torch version, a select), and a whole offset is skipped
+  when θ0·‖Δp‖² alone reaches the cutoff for every pixel of the band and the rows it reaches;
 - "nlm" variant (its own kernel, _filter_nlm, so the bilateral methods never compile it): for each tile
   and offset the per-pixel colour term is computed on the tile plus a patch-radius margin, then
   box-summed over the patch with running sums (patch pixels outside the image take the nearest border
   value, as in torch).
-Memory: a packed copy of the inputs (~35 floats per pixel; nlm: planar and padded copies) plus per-tile
-accumulators; nothing scales with r.
+Memory: a packed copy of the inputs (~35 floats per pixel; nlm: planar and padded copies) plus the
+accumulators (bilateral: 4·(BAND_H + r)/BAND_H floats per pixel; nlm: per tile); nothing else scales with r.
 """
 from __future__ import annotations
 
@@ -34,11 +35,6 @@ from lbf._parallel import run
 from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
-#: Tile of the bilateral kernel (rows, columns): a tile recomputes the pairs it shares with the tiles
-#: around it (up to radius rows/columns), so tiles are tall and wide; 320 = 1280 / 4 leaves enough tiles
-#: to balance two threads on a 640² inference tile.
-TILE_H = 128
-TILE_W = 320
 #: Tile of the nlm kernel (offset-outer loop: few rows keep a tile's data in L2 across offsets). Its
 #: running sums start at the tile's top row, so its bits depend on this grid (fixed: tiled == untiled).
 NLM_TILE_H = 8
@@ -537,8 +533,9 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
 
     K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant,
     THETA_COLOR_WEIGHT for "bilateral_color"), all >= 0.
-    ``tile`` (rows, columns) of the kernel's work items, None: TILE_H × TILE_W (bilateral; the result
-    does not depend on it, bit for bit) or NLM_TILE_H × NLM_TILE_W (nlm).
+    ``tile`` (rows, columns) of the nlm kernel's work items, None: NLM_TILE_H × NLM_TILE_W; no effect on
+    the bilateral variants (their work items are bands of BAND_H rows; the result does not depend on the
+    thread count, bit for bit).
     Raises ValueError on a shape mismatch, non-finite or negative theta.
     """
     h, w = inputs.height, inputs.width
@@ -629,5 +626,5 @@ def pairs(height: int, width: int, radius: int) -> int:
     return one_axis(height) * one_axis(width)
 
 
-__all__ = ["apply_filter", "bilateral", "planar_inputs", "pairs", "exp_neg_array", "TILE_H", "TILE_W",
+__all__ = ["apply_filter", "bilateral", "planar_inputs", "pairs", "exp_neg_array", "exp2_neg_array", "BAND_H",
            "NLM_TILE_H", "NLM_TILE_W"]
