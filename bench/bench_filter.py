@@ -10,10 +10,18 @@ synthetic scene (lbf.synthetic + lbf.features.prepare_inputs), r = 27 unless --r
   and per CPU-second, cycles per pair (--ghz) and the fraction of the float32 FMA peak (OPS_PER_PAIR
   operations per pair against --peak-lanes per core); with --ab also the previous kernels
   (bench/_fast_reference.py) alternating with the new ones in the same child, and their ratio; unless
-  --no-torch, the peer torch filter_pixels (no grad) over the same pixels in the same child.
+  --no-torch, the peer torch filter_pixels (no grad) over the same pixels in the same child;
+- ``train``: the training filter at the training loop's real batch shape (lbf.train defaults: --images-per-batch
+  images of --train-size, --batch-pixels / images random pixels each, one filter_pixels call per image, the
+  losses summed, one backward), numba backend, float32: forward + backward per step in ms and pixels per
+  second; then whole optimiser steps (lbf.train.loop.train_step: network, filter, loss, backward, clipping,
+  Adam) with that filter. With --ab the previous kernels (bench/_train_reference.py) alternate with the new
+  ones in the same child, with their ratios, the filter's share of a step and the largest differences of
+  outputs and gradients.
 
 Usage: nice python bench/bench_filter.py [--size 256x256] [--batch 2048 4096] [--variants bilateral nlm]
        nice python bench/bench_filter.py --size 1280x720 --parts fast --ab --no-torch --repeats 2
+       nice python bench/bench_filter.py --parts train --ab --repeats 5
 """
 from __future__ import annotations
 
@@ -157,6 +165,107 @@ def child_fast(args) -> dict:
     return res
 
 
+def _train_images(args) -> list:
+    """--images-per-batch synthetic training images of --train-size (distinct seeds), as lbf.train loads them."""
+    from lbf.features import prepare_inputs
+    from lbf.synthetic import synthetic_buffers
+    from lbf.train.data import TrainingImage
+
+    w, h = (int(v) for v in args.train_size.lower().split("x"))
+    images = []
+    for k in range(args.images_per_batch):
+        bufs, ref = synthetic_buffers(h, w, 8, seed=10 + k)
+        images.append(TrainingImage(f"synthetic{k}", "synthetic", 8, prepare_inputs(bufs), ref.mean, ref.var))
+    return images
+
+
+def child_train(args) -> dict:
+    import torch
+
+    from lbf.filter import torch_filter as tf
+    from lbf.train import loop
+    from lbf.train.config import TrainConfig
+
+    cfg = TrainConfig(batch_pixels=args.batch_pixels, images_per_batch=args.images_per_batch, radius=args.radius,
+                      variant=args.variant, progress=False)
+    fcfg = loop.filter_config_of(cfg)
+    images = _train_images(args)
+    bank = loop._ImageBank(images, fcfg, cfg)
+    filters = [("new", tf.filter_pixels)]
+    if args.ab:
+        import _train_reference
+
+        filters.append(("old", _train_reference.filter_pixels))
+    per_image = cfg.batch_pixels // cfg.images_per_batch
+    rng = np.random.default_rng(0)
+    batch = []  # one step's pixels and θ: the same for every filter
+    for idx in range(len(images)):
+        flat = torch.from_numpy(rng.integers(0, images[idx].inputs.height * images[idx].inputs.width, per_image))
+        ys, xs = flat // images[idx].inputs.width, flat % images[idx].inputs.width
+        theta = torch.from_numpy(_theta(rng, (per_image,), fcfg.num_theta))
+        dist = (tf.nlm_color_distance(bank.tensors[idx], ys, xs, fcfg) if fcfg.variant == "nlm" else None)
+        batch.append((idx, ys, xs, theta, dist, bank.reference[idx][flat]))
+
+    def filter_step(fn):
+        """The filter part of one step: forward per image, relMSE summed, one backward; (outputs, θ grads)."""
+        total = torch.zeros(())
+        ths, outs = [], []
+        for idx, ys, xs, theta, dist, ref in batch:
+            th = theta.clone().requires_grad_()
+            out = fn(bank.tensors[idx], ys, xs, th, fcfg, color_dist=dist)
+            total = total + loop.relmse_loss(out, ref, cfg.loss_epsilon) / len(batch)
+            ths.append(th)
+            outs.append(out.detach())
+        total.backward()
+        return torch.cat(outs).numpy(), torch.cat([t.grad for t in ths]).numpy()
+
+    def make_state():
+        data = loop.TrainData([], [], images, [], [])
+        return loop.fresh_state(cfg, data)
+
+    def whole_step(fn, state):
+        saved = tf.filter_pixels
+        tf.filter_pixels = fn  # train_step imports filter_pixels from the module at each call
+        try:
+            loop.train_step(state, bank, cfg, fcfg, per_image)
+        finally:
+            tf.filter_pixels = saved
+
+    t = time.perf_counter()
+    results = {name: filter_step(fn) for name, fn in filters}  # JIT compile / cache load
+    compile_s = time.perf_counter() - t
+    states = {name: make_state() for name, _ in filters}
+    for name, fn in filters:
+        whole_step(fn, states[name])
+    res = {"what": "train", "variant": fcfg.variant, "radius": fcfg.radius, "train_size": args.train_size,
+           "images_per_batch": cfg.images_per_batch, "pixels_per_step": per_image * cfg.images_per_batch,
+           "numba_threads": _num_threads(), "torch_threads": torch.get_num_threads(), "compile_or_load_s": compile_s}
+    walls, cpus, steps, step_cpus = {}, {}, {}, {}
+    for _ in range(args.repeats):  # alternate, so both see the same machine load
+        for name, fn in filters:
+            wall, cpu, _ = _timed(lambda: filter_step(fn), 1)
+            walls[name] = min(walls.get(name, float("inf")), wall)
+            cpus[name] = min(cpus.get(name, float("inf")), cpu)
+        for name, fn in filters:
+            wall, cpu, _ = _timed(lambda: whole_step(fn, states[name]), 1)
+            steps[name] = min(steps.get(name, float("inf")), wall)
+            step_cpus[name] = min(step_cpus.get(name, float("inf")), cpu)
+    px = per_image * cfg.images_per_batch
+    for name, _ in filters:
+        res.update({f"{name}_filter_ms": 1e3 * walls[name], f"{name}_filter_cpu_ms": 1e3 * cpus[name],
+                    f"{name}_filter_px_per_s": px / walls[name], f"{name}_step_ms": 1e3 * steps[name],
+                    f"{name}_step_cpu_ms": 1e3 * step_cpus[name], f"{name}_step_px_per_s": px / steps[name],
+                    f"{name}_filter_share_of_step": walls[name] / steps[name]})
+    if args.ab:
+        res["filter_old_over_new"] = walls["old"] / walls["new"]
+        res["step_old_over_new"] = steps["old"] / steps["new"]
+        (o_new, g_new), (o_old, g_old) = results["new"], results["old"]
+        res["max_rel_diff_out"] = float(np.max(np.abs(o_new - o_old) / (np.abs(o_old) + 1e-3)))
+        res["max_diff_grad_over_max_grad"] = float(np.max(np.abs(g_new - g_old)) / np.max(np.abs(g_old)))
+    res["load_1min"] = os.getloadavg()[0]
+    return res
+
+
 def _num_threads() -> int:
     from lbf import _parallel
 
@@ -168,16 +277,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="256x256", help="WIDTHxHEIGHT of the synthetic input (default 256x256)")
     p.add_argument("--radius", type=int, default=27, help="filter radius (default 27: 55x55)")
     p.add_argument("--batch", type=int, nargs="+", default=[2048, 4096], help="torch batch sizes (pixels)")
-    p.add_argument("--variants", nargs="+", default=["bilateral", "nlm"], choices=["bilateral", "nlm"])
+    p.add_argument("--variants", nargs="+", default=["bilateral", "nlm"], choices=["bilateral", "nlm", "bilateral_color"])
     p.add_argument("--backends", nargs="+", default=["numba", "torch"], choices=["numba", "torch"],
                    help="filter_pixels backends to time (default both)")
-    p.add_argument("--parts", nargs="+", default=["torch", "fast"], choices=["torch", "fast"])
+    p.add_argument("--parts", nargs="+", default=["torch", "fast"], choices=["torch", "fast", "train"])
     p.add_argument("--repeats", type=int, default=3, help="timed repetitions, best reported (default 3)")
-    p.add_argument("--child", choices=["torch", "fast"], help=argparse.SUPPRESS)
+    p.add_argument("--child", choices=["torch", "fast", "train"], help=argparse.SUPPRESS)
+    p.add_argument("--train-size", default="128x128", help="train: WIDTHxHEIGHT of each training image (default 128x128, "
+                   "the train96 renders)")
+    p.add_argument("--batch-pixels", type=int, default=4096, help="train: pixels per step (lbf train's default 4096)")
+    p.add_argument("--images-per-batch", type=int, default=8, help="train: images per step (lbf train's default 8)")
     p.add_argument("--variant", default="bilateral", help=argparse.SUPPRESS)
     p.add_argument("--backend", default="numba", help=argparse.SUPPRESS)
     p.add_argument("--ab", action="store_true",
-                   help="fast: also time the previous kernels (bench/_fast_reference.py) in the same child, alternating")
+                   help="fast / train: also time the previous kernels (bench/_fast_reference.py, bench/_train_reference.py) "
+                        "in the same child, alternating")
     p.add_argument("--no-torch", action="store_true", help="fast: skip the torch reference (its forward is slow at 720p)")
     p.add_argument("--ghz", type=float, default=2.6, help="clock for cycles per pair (default 2.6)")
     p.add_argument("--peak-lanes", type=float, default=84.5e9,
@@ -190,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --size must be WIDTHxHEIGHT, got {args.size!r}", file=sys.stderr)
         return 2
     if args.child:
-        res = child_torch(args) if args.child == "torch" else child_fast(args)
+        res = {"torch": child_torch, "fast": child_fast, "train": child_train}[args.child](args)
         print(json.dumps(res))
         return 0
     results = []
@@ -204,6 +318,9 @@ def main(argv: list[str] | None = None) -> int:
                      for be in args.backends for b in args.batch]
         if "fast" in args.parts:
             jobs.append(base + ["--child", "fast", "--variant", variant])
+        if "train" in args.parts:
+            jobs.append(base + ["--child", "train", "--variant", variant, "--train-size", args.train_size,
+                                "--batch-pixels", str(args.batch_pixels), "--images-per-batch", str(args.images_per_batch)])
     for cmd in jobs:
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
