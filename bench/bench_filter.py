@@ -186,8 +186,10 @@ def child_train(args) -> dict:
     from lbf.train import loop
     from lbf.train.config import TrainConfig
 
+    # image_weight "none": the default "baseline" weights are NaN on the synthetic images (no real reference
+    # noise); they only scale each image's loss, so the timing does not depend on them
     cfg = TrainConfig(batch_pixels=args.batch_pixels, images_per_batch=args.images_per_batch, radius=args.radius,
-                      variant=args.variant, progress=False)
+                      variant=args.variant, progress=False, image_weight="none")
     fcfg = loop.filter_config_of(cfg)
     images = _train_images(args)
     bank = loop._ImageBank(images, fcfg, cfg)

@@ -234,6 +234,80 @@ def test_backends_agree_forward_and_gradient(rng, variant):
     assert np.abs(g_t).max() > 0
 
 
+# shapes that reach every branch of the numba kernels' packed image: the centre in the last (double-width)
+# block (W − 1 + r >= 64·blocks), two 64-lane chunks per window row (2r + 1 > 64), rows cut at the top/bottom
+PACKED_SHAPES = [(9, 70, 6), (7, 64, 3), (11, 150, 33)]
+
+
+def _edge_pixels(h: int, w: int, n: int, gen) -> tuple:
+    """n random pixels plus the four corners and the right and left columns of rows 0 and h // 2."""
+    ys = torch.randint(0, h, (n,), generator=gen)
+    xs = torch.randint(0, w, (n,), generator=gen)
+    ey = torch.tensor([0, 0, h - 1, h - 1, h // 2, h // 2, 0, h // 2])
+    ex = torch.tensor([0, w - 1, 0, w - 1, w - 1, 0, w - 2, w - 3])
+    return torch.cat([ys, ey]), torch.cat([xs, ex])
+
+
+@pytest.mark.parametrize("variant", ["bilateral", "nlm", "bilateral_color"])
+@pytest.mark.parametrize("h,w,radius", PACKED_SHAPES)
+def test_moment_backward_matches_torch_float32(rng, variant, h, w, radius):
+    """numba's one-pass forward + moment backward (float32) against the torch backend's recomputing backward
+    in float64: outputs and θ gradients within 1e-4 relative, on wide images and at the image borders."""
+    inp = random_inputs(rng, h, w)
+    cfg = FilterConfig(radius=radius, variant=variant, nlm_patch_radius=1, color_coefficient=0.3)
+    gen = torch.Generator().manual_seed(7)
+    ys, xs = _edge_pixels(h, w, 120, gen)
+    n = ys.shape[0]
+    theta = 0.02 * torch.rand(n, cfg.num_theta, generator=gen)
+    theta[:, 1:6] *= 0.1  # weak feature terms: far neighbours keep a weight
+    weight = torch.rand(n, 3, generator=gen) - 0.5
+    res = {}
+    for b, dt in (("numba", torch.float32), ("torch", torch.float64)):
+        img = tf.image_tensors(inp, dt)
+        dist = tf.nlm_color_distance(img, ys, xs, cfg, backend="torch") if variant == "nlm" else None
+        t = theta.to(dt).clone().requires_grad_()
+        out = tf.filter_pixels(img, ys, xs, t, cfg, color_dist=dist, backend=b)
+        (out * weight.to(dt)).sum().backward()
+        res[b] = out.detach().double().numpy(), t.grad.double().numpy()
+    (o32, g32), (o64, g64) = res["numba"], res["torch"]
+    assert np.isfinite(o32).all() and np.isfinite(g32).all()
+    np.testing.assert_allclose(o32, o64, rtol=1e-4, atol=1e-6)
+    # per pixel and θ: relative to that pixel's largest |∂L/∂θ_k| (the gradients of one pixel
+    # differ by orders of magnitude between θ_0, which multiplies squared pixel distances, and the rest)
+    err = np.abs(g32 - g64) / (np.abs(g64).max(1, keepdims=True) + 1e-9)
+    assert err.max() < 1e-4, (err.max(), np.unravel_index(err.argmax(), err.shape))
+    assert np.abs(g64).max() > 1e-3
+
+
+@pytest.mark.parametrize("variant", ["bilateral", "nlm", "bilateral_color"])
+def test_gradcheck_float64_packed_shapes(rng, variant):
+    """float64 gradcheck of the numba backend with two chunks per window row and centres in the last block."""
+    h, w, radius = 5, 70, 33
+    inp = random_inputs(rng, h, w)
+    cfg = FilterConfig(radius=radius, variant=variant, nlm_patch_radius=1, color_coefficient=0.05)
+    img = tf.image_tensors(inp, torch.float64)
+    ys = torch.tensor([0, 2, 4, 1, 3, 2])
+    xs = torch.tensor([0, 69, 35, 66, 5, 40])
+    theta = (0.01 + 0.05 * torch.rand(6, cfg.num_theta, dtype=torch.float64,
+                                      generator=torch.Generator().manual_seed(4))).requires_grad_()
+    assert torch.autograd.gradcheck(lambda t: tf.filter_pixels(img, ys, xs, t, cfg), (theta,), eps=1e-6, atol=1e-7)
+
+
+def test_numba_forward_without_gradient_is_the_same(rng):
+    """The forward without moments (no_grad, or θ not requiring a gradient) gives the same output."""
+    inp = random_inputs(rng, 9, 70)
+    cfg = FilterConfig(radius=6, variant="bilateral_color", color_coefficient=0.3)
+    img = tf.image_tensors(inp, torch.float32)
+    gen = torch.Generator().manual_seed(8)
+    ys, xs = _edge_pixels(9, 70, 50, gen)
+    theta = 0.05 * torch.rand(ys.shape[0], cfg.num_theta, generator=gen)
+    with_grad = tf.filter_pixels(img, ys, xs, theta.clone().requires_grad_(), cfg)
+    with torch.no_grad():
+        plain = tf.filter_pixels(img, ys, xs, theta, cfg)
+    np.testing.assert_allclose(with_grad.detach().numpy(), plain.numpy(), rtol=1e-6, atol=1e-7)
+    assert not plain.requires_grad
+
+
 def test_bad_theta_shape_raises(rng):
     inp = random_inputs(rng, 4, 4)
     img = tf.image_tensors(inp, torch.float32)

@@ -13,11 +13,14 @@ outside the image skipped), w_ij = exp(−e_ij),
 and w_ij = 0 when e_ij >= config.EXPONENT_CUTOFF (same rule as lbf.filter.fast).
 
 Two backends compute exactly this (tested against each other and against hand-computed values):
-- "numba" (default): lbf.filter._kernels, parallel over the N pixels, per-pixel buffers only;
+- "numba" (default): lbf.filter._kernels, threads over the N pixels, per-pixel buffers only, on a packed
+  copy of the image cached in its ImageTensors;
 - "torch": torch ops chunked over window offsets, no tensor larger than ~CHUNK_ELEMENTS elements.
-Both are a custom autograd Function with the backward written out, recomputing the weights instead
-of storing them (memory does not grow with N·(2r+1)²):
+Both are a custom autograd Function with the backward written out (memory does not grow with N·(2r+1)²):
     ∂ĉ_i/∂θk = −Σ_j (w_ij/W_i)·D_k(i,j)·(c̄_j − ĉ_i),  W_i = Σ_j w_ij.
+The torch backend recomputes the weights in its backward; the numba one, when θ needs a gradient, sums in
+the same forward pass the moments S_k = Σ_j w_ij·D_k(i,j) and M_kc = Σ_j w_ij·D_k(i,j)·(c̄_jc − c̄_ic), so
+its backward is Σ_j w_ij·D_k·(c̄_j − ĉ_i) = M_k − S_k·(ĉ_i − c̄_i), per pixel, with no second window pass.
 """
 from __future__ import annotations
 
@@ -47,6 +50,7 @@ class ImageTensors:
     width: int
     planar: dict = field(default_factory=dict, repr=False, compare=False)  # name -> (C, H, W) ndarray
     _padded: dict = field(default_factory=dict, repr=False, compare=False)  # pad -> padded colour/var
+    _packed: dict = field(default_factory=dict, repr=False, compare=False)  # radius -> _kernels.pack_image
 
     @property
     def dtype(self) -> torch.dtype:
@@ -60,6 +64,17 @@ class ImageTensors:
             self._padded[pad] = (np.pad(self.planar["color"], p, mode="edge"),
                                  np.pad(self.planar["color_var"], p, mode="edge"))
         return self._padded[pad]
+
+    def packed(self, radius: int) -> np.ndarray:
+        """The numba training kernels' packed copy (_kernels.pack_image) of the planar arrays, cached per radius
+        (a training loop filters the same images every step)."""
+        if radius not in self._packed:
+            from lbf.filter import _kernels
+
+            self._packed.clear()
+            pl = self.planar
+            self._packed[radius] = _kernels.pack_image(pl["color"], pl["color_var"], pl["features"], radius)
+        return self._packed[radius]
 
 
 def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32) -> ImageTensors:
@@ -245,54 +260,60 @@ def _check_backend(backend: str) -> None:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
 
 
-def _numba_args(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: np.ndarray, config: FilterConfig,
-                nlm: torch.Tensor | None) -> tuple:
+def _numba_forward(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: np.ndarray, config: FilterConfig,
+                   nlm: torch.Tensor | None, grad: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """out (N, 3), den (N,) and, with ``grad``, the moments (N, K, 4) [S_k, M_k0, M_k1, M_k2] (else (1, K, 4))."""
+    from lbf import _parallel
+    from lbf.filter import _kernels
+
     pl = img.planar
     if not pl:
         raise ValueError("ImageTensors has no planar arrays: build it with image_tensors(inputs, dtype)")
-    dt = pl["color"].dtype.type
-    groups = np.zeros(FEATURE_CHANNELS, np.int64)
-    for k, sl in enumerate(group_slices().values()):
-        groups[sl] = k
-    dy, dx = window_offsets(config.radius)
-    s2tab = (dy * dy + dx * dx).numpy().astype(pl["color"].dtype)
-    ndist = (np.ascontiguousarray(nlm.numpy()) if nlm is not None
-             else np.zeros((1, config.window ** 2), pl["color"].dtype))
-    return (pl["color"], pl["color_var"], pl["features"], pl["feature_var"], groups, ys.numpy(), xs.numpy(),
-            theta, config.radius, dt(config.color_coefficient), dt(config.feature_var_floor), dt(COLOR_VAR_EPS),
-            dt(EXPONENT_CUTOFF), nlm is not None, config.variant == "bilateral_color", ndist, s2tab)
+    npdt = pl["color"].dtype
+    dt = npdt.type
+    r = config.radius
+    pk = img.packed(r)
+    win = config.window
+    if nlm is not None:  # (N, (2r+1)^2) -> (N, 2r+1, chunks·CHUNK): one zero-padded row per window row
+        ndist = np.zeros((nlm.shape[0], win, _kernels.row_chunks(r) * _kernels.CHUNK), npdt)
+        ndist[:, :, :win] = nlm.numpy().reshape(-1, win, win)
+    else:
+        ndist = np.zeros(_kernels.CHUNK, npdt)
+    n, k = theta.shape
+    out = np.empty((n, 3), npdt)
+    den = np.empty(n, npdt)
+    mom = np.empty((n if grad else 1, k, 4), npdt)
+    _parallel.run(_kernels.KERNELS[config.variant], n, pk, ys.numpy(), xs.numpy(), theta, r,
+                  dt(config.color_coefficient), dt(config.feature_var_floor), dt(COLOR_VAR_EPS), dt(EXPONENT_CUTOFF),
+                  pl["feature_var"], ndist, out, den, mom, grad)
+    return out, den, mom
 
 
 class _NumbaFilterFunction(torch.autograd.Function):
-    """Same maths as _FilterFunction, forward and backward in numba kernels (lbf.filter._kernels)."""
+    """Same maths as _FilterFunction; one forward kernel (lbf.filter._kernels) that also sums the backward's
+    moments when θ needs a gradient, and a per-pixel backward from them."""
 
     @staticmethod
-    def forward(ctx, theta, img, ys, xs, config, nlm):  # type: ignore[override]
-        from lbf.filter import _kernels
-
+    def forward(ctx, theta, img, ys, xs, config, nlm, grad):  # type: ignore[override]
         th = np.ascontiguousarray(theta.detach().numpy())
-        args = _numba_args(img, ys, xs, th, config, nlm)
-        n = ys.shape[0]
-        out = np.empty((n, 3), th.dtype)
-        den = np.empty(n, th.dtype)
-        _kernels.pixels_forward(*args, out, den)
-        out_t, den_t = torch.from_numpy(out), torch.from_numpy(den)
-        ctx.save_for_backward(theta, out_t, den_t, ys, xs, *(() if nlm is None else (nlm,)))
-        ctx.img, ctx.config = img, config
+        out, den, mom = _numba_forward(img, ys, xs, th, config, nlm, grad)
+        out_t = torch.from_numpy(out)
+        if grad:
+            ctx.save_for_backward(out_t, torch.from_numpy(den), torch.from_numpy(mom), ys, xs)
+            ctx.img = img
+        ctx.grad = grad
         return out_t.clone()
 
     @staticmethod
     def backward(ctx, grad_out):  # type: ignore[override]
-        from lbf.filter import _kernels
-
-        theta, out, den, ys, xs, *rest = ctx.saved_tensors
-        nlm = rest[0] if rest else None
-        th = np.ascontiguousarray(theta.detach().numpy())
-        args = _numba_args(ctx.img, ys, xs, th, ctx.config, nlm)
-        grad = np.empty_like(th)
-        _kernels.pixels_backward(*args, out.numpy(), den.numpy(),
-                                 np.ascontiguousarray(grad_out.detach().numpy(), dtype=th.dtype), grad)
-        return torch.from_numpy(grad), None, None, None, None, None
+        if not ctx.grad:
+            raise RuntimeError("filter_pixels was called without a gradient for theta")
+        out, den, mom, ys, xs = ctx.saved_tensors
+        g = grad_out.to(out.dtype)
+        delta = out - ctx.img.color[ys * ctx.img.width + xs]               # ĉ_i − c̄_i (N, 3)
+        h = mom[..., 1:] - mom[..., :1] * delta[:, None, :]                # Σ_j w D_k (c̄_j − ĉ_i) (N, K, 3)
+        grad = -(h * g[:, None, :]).sum(-1) / den[:, None]
+        return grad, None, None, None, None, None, None
 
 
 def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: torch.Tensor,
@@ -322,8 +343,9 @@ def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: 
         if nlm.shape != (n, config.window ** 2):
             raise ValueError(f"color_dist has shape {tuple(nlm.shape)}, expected ({n}, {config.window ** 2})")
         nlm = nlm.to(img.dtype).contiguous()
-    fn = _NumbaFilterFunction if backend == "numba" else _FilterFunction
-    return fn.apply(theta, img, ys, xs, config, nlm)
+    if backend == "torch":
+        return _FilterFunction.apply(theta, img, ys, xs, config, nlm)
+    return _NumbaFilterFunction.apply(theta, img, ys, xs, config, nlm, torch.is_grad_enabled() and theta.requires_grad)
 
 
 def filter_image(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
