@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+from numba.core import types
+from numba.extending import intrinsic
 
 from lbf._parallel import run
 
@@ -18,6 +20,26 @@ from lbf._parallel import run
 # loops are elementwise and vectorise anyway, and a pixel's value must not
 # depend on whether it lands in a SIMD body or a scalar remainder (tiling).
 _OPTS = dict(fastmath={"nnan", "ninf", "nsz"}, cache=True, nogil=True, error_model="numpy")
+
+
+@intrinsic
+def prefer_512_bit(typingctx):
+    """Mark the calling njit function's LLVM function "prefer-vector-width"="512" (call it first in the body).
+
+    numba's LLVM target prefers 256-bit vectors on AVX-512 CPUs of this family; the process-wide switch
+    (NUMBA_CPU_FEATURES) would change every package's kernels. The attribute changes only the vector width of
+    the function's own loops (not of the functions it calls) and no-ops on CPUs without AVX-512. Elementwise
+    IEEE operations give the same bits at any width (no reassociation or contraction is allowed), so results
+    and exact tiling are unchanged. If llvmlite's attribute set refuses the string, the function stays 256-bit.
+    """
+    def codegen(context, builder, signature, args):
+        try:
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        except Exception:  # pragma: no cover - depends on the llvmlite version
+            pass
+        return context.get_dummy_value()
+
+    return types.none(), codegen
 
 
 @nb.njit(**_OPTS)

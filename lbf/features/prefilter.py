@@ -23,7 +23,8 @@ import numba as nb
 import numpy as np
 
 from lbf._parallel import run
-from lbf.features._kernels import _OPTS, to_hwc, to_planar
+from lbf.features._kernels import _OPTS, prefer_512_bit, to_hwc, to_planar
+
 
 NLM_SEARCH_RADIUS = 5   # 11x11 search window
 NLM_PATCH_RADIUS = 3    # 7x7 patches
@@ -77,6 +78,7 @@ def _accumulate_row(wfin: np.ndarray, s0: int, s1: int, wsum: np.ndarray, acc_m:
                     sx0: int) -> None:
     """Add weights wfin[s0:s1] to wsum[g, ty, tx0:] and, for channels [c0, c1), the weighted
     m/v[c, sy, sx0:] to acc_m/acc_v[c, ty, tx0:] (one pixel of each pair, one row)."""
+    prefer_512_bit()
     n = s1 - s0
     wseg = wfin[s0:s1]
     ws = wsum[g, ty, tx0:tx0 + n]
@@ -97,6 +99,7 @@ def _distance_row(m: np.ndarray, v: np.ndarray, c0: int, nch: int, y: int, oy: i
                   inv_c: np.float32, out: np.ndarray) -> None:
     """out[x] = inv_c · Σ_c (m[c,y,x0+x] − m[c,y+oy,x0+x+ox])² / (ε + v[c,y,x0+x] + v[c,y+oy,x0+x+ox]), x < len(out),
     channels c0 .. c0 + nch - 1 summed in order (one pass for nch 1 or 3)."""
+    prefer_512_bit()
     nx = out.shape[0]
     if nch == 3:
         ma0 = m[c0, y, x0:x0 + nx]
@@ -145,6 +148,7 @@ def _distance_row(m: np.ndarray, v: np.ndarray, c0: int, nch: int, y: int, oy: i
 @nb.njit(**_OPTS)
 def _sum7_rows(a: np.ndarray, r: int, c: int, out: np.ndarray) -> None:
     """out[x] = a[r, c + x] + a[r + 1, c + x] + ... + a[r + 6, c + x] (in that order), x < len(out)."""
+    prefer_512_bit()
     n = out.shape[0]
     r0, r1, r2, r3 = a[r, c:c + n], a[r + 1, c:c + n], a[r + 2, c:c + n], a[r + 3, c:c + n]
     r4, r5, r6 = a[r + 4, c:c + n], a[r + 5, c:c + n], a[r + 6, c:c + n]
@@ -155,6 +159,7 @@ def _sum7_rows(a: np.ndarray, r: int, c: int, out: np.ndarray) -> None:
 @nb.njit(**_OPTS)
 def _sum5_rows(a: np.ndarray, r: int, out: np.ndarray) -> None:
     """out[x] = a[r, x] + ... + a[r + 4, x] (in that order), x < len(out)."""
+    prefer_512_bit()
     n = out.shape[0]
     r0, r1, r2, r3, r4 = a[r, :n], a[r + 1, :n], a[r + 2, :n], a[r + 3, :n], a[r + 4, :n]
     for x in range(n):
@@ -164,6 +169,7 @@ def _sum5_rows(a: np.ndarray, r: int, out: np.ndarray) -> None:
 @nb.njit(**_OPTS)
 def _patch_weight(s: np.ndarray, inv_ny: np.float32, inv_px: np.ndarray, out: np.ndarray) -> None:
     """out[x] = exp(−max(0, (s[x] + ... + s[x + 6]) · inv_ny · inv_px[x])), x < len(out)."""
+    prefer_512_bit()
     for x in range(out.shape[0]):
         t = s[x] + s[x + 1] + s[x + 2] + s[x + 3] + s[x + 4] + s[x + 5] + s[x + 6]
         out[x] = _exp_neg(max(t * inv_ny * inv_px[x], _F0))
@@ -172,6 +178,7 @@ def _patch_weight(s: np.ndarray, inv_ny: np.float32, inv_px: np.ndarray, out: np
 @nb.njit(**_OPTS)
 def _box_weight(s: np.ndarray, inv_ny: np.float32, inv_bx: np.ndarray, out: np.ndarray) -> None:
     """out[x] = (s[x] + ... + s[x + 4]) · inv_ny · inv_bx[x], x < len(out)."""
+    prefer_512_bit()
     for x in range(out.shape[0]):
         out[x] = (s[x] + s[x + 1] + s[x + 2] + s[x + 3] + s[x + 4]) * inv_ny * inv_bx[x]
 
@@ -185,11 +192,15 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
     and weight windows are all symmetric), so only half of the offsets are
     evaluated and each W is used for both pixels of the pair. Work items are
     tiles of strip x block output pixels (cache-sized), each computed on a
-    local window with R + B + P columns of context, one group at a time.
+    local window with R + B + P columns of context, one group at a time with
+    all offsets inside the group's loop (a group's rows and accumulators stay
+    in L2 across the offsets; each channel still adds its offsets in the same
+    order, so the bits are those of an offset-outer loop).
     Every window sum is one expression over zero-margined row buffers (P rows
     and columns of zeros around the distances, B around the weights), adding
     its terms in an order fixed per pixel: tiled results equal untiled ones.
     """
+    prefer_512_bit()
     P = NLM_PATCH_RADIUS
     B = NLM_WEIGHT_RADIUS
     nc, h, w = m.shape
@@ -233,38 +244,38 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                 for x in range(bw):
                     acc_m[c, yy, x] = m[c, y0 + yy, x0 + x]
                     acc_v[c, yy, x] = v[c, y0 + yy, x0 + x]
-        for oy in range(0, R + 1):
-            # p rows whose W(p, o) is needed: p in the tile, or p + o in the tile; p + o inside
-            pr0 = max(0, y0 - oy)
-            pr1 = min(y1, h - oy)
-            if pr1 <= pr0:
-                continue
-            wr0 = max(0, pr0 - B)
-            wr1 = min(h, pr1 + B)
-            dr0 = max(0, wr0 - P)
-            dr1 = min(h, wr1 + P)
-            vr1 = h - oy  # valid p rows for this oy: [0, h - oy)
-            for ox in range(-R, R + 1):
-                if oy == 0 and ox <= 0:
+        for g in range(ng):
+            c0 = gstart[g]
+            nch = gstart[g + 1] - c0
+            inv_c = _F1 / np.float32(nch)
+            for oy in range(0, R + 1):
+                # p rows whose W(p, o) is needed: p in the tile, or p + o in the tile; p + o inside
+                pr0 = max(0, y0 - oy)
+                pr1 = min(y1, h - oy)
+                if pr1 <= pr0:
                     continue
-                gvc0 = max(0, -ox)  # valid p columns (image coordinates)
-                gvc1 = min(w, w - ox)
-                lvc0 = max(gvc0 - cx0, -ox, 0)  # ... in local coordinates, p + o inside the window
-                lvc1 = min(gvc1 - cx0, lw - ox, lw)
-                if lvc1 <= lvc0:
-                    continue
-                nx = lvc1 - lvc0
-                for x in range(lw):
-                    inv_px[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, P, gvc0, gvc1)))
-                    inv_bx[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, B, gvc0, gvc1)))
-                a0 = max(lvc0, bx0)  # p in the tile
-                a1 = min(lvc1, bx1)
-                b0 = max(lvc0, bx0 - ox)  # p + o in the tile
-                b1 = min(lvc1, bx1 - ox)
-                for g in range(ng):
-                    c0 = gstart[g]
-                    nch = gstart[g + 1] - c0
-                    inv_c = _F1 / np.float32(nch)
+                wr0 = max(0, pr0 - B)
+                wr1 = min(h, pr1 + B)
+                dr0 = max(0, wr0 - P)
+                dr1 = min(h, wr1 + P)
+                vr1 = h - oy  # valid p rows for this oy: [0, h - oy)
+                for ox in range(-R, R + 1):
+                    if oy == 0 and ox <= 0:
+                        continue
+                    gvc0 = max(0, -ox)  # valid p columns (image coordinates)
+                    gvc1 = min(w, w - ox)
+                    lvc0 = max(gvc0 - cx0, -ox, 0)  # ... in local coordinates, p + o inside the window
+                    lvc1 = min(gvc1 - cx0, lw - ox, lw)
+                    if lvc1 <= lvc0:
+                        continue
+                    nx = lvc1 - lvc0
+                    for x in range(lw):
+                        inv_px[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, P, gvc0, gvc1)))
+                        inv_bx[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, B, gvc0, gvc1)))
+                    a0 = max(lvc0, bx0)  # p in the tile
+                    a1 = min(lvc1, bx1)
+                    b0 = max(lvc0, bx0 - ox)  # p + o in the tile
+                    b1 = min(lvc1, bx1 - ox)
                     # 1. pixel distances on rows [dr0, dr1) (buffer row y - dr0 + P), zero where p + o is outside
                     for y in range(dr0, dr1):
                         drow = d[y - dr0 + P]
