@@ -50,6 +50,7 @@ def box_row(a: np.ndarray, c: int, y: int, r: int, row: np.ndarray, dst: np.ndar
     over the zero-margined row buffer in order (four terms per pass): a fixed, position-independent
     sequence of additions per pixel (adding the margin's exact zeros changes nothing).
     """
+    prefer_512_bit()
     h, w = a.shape[1], a.shape[2]
     for x in range(w + 2 * r):
         row[x] = 0

@@ -10,7 +10,7 @@ import numpy as np
 
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
-from lbf.features._kernels import _OPTS, _median, to_hwc, to_planar
+from lbf.features._kernels import _OPTS, _median, prefer_512_bit, to_hwc, to_planar
 
 MAD_BLOCK = 8           # MAD block side (16 Haar cells of 2x2)
 BLOCK7_RADIUS = 3       # 7x7 statistics
@@ -43,6 +43,7 @@ _NET16 = _batcher_network(16)
 def _mad16(start: int, stop: int, a: np.ndarray, net: np.ndarray, out: np.ndarray) -> None:
     """_mad_raw for blocks of 16 cells, items (channel, row) [start, stop) of out: cells gathered per row,
     sorted by a comparator network (elementwise min/max across the pixels of a row, so it vectorises)."""
+    prefer_512_bit()
     nc, h, w = a.shape
     half = MAD_BLOCK // 2
     hh = np.zeros((4, w), np.float32)  # column w - 1 stays 0 (never written)
@@ -187,6 +188,7 @@ def _block_stats(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, base:
     energy (gx^2 + gy^2)/2 with Prewitt-style gx = sum_dy (a[y+dy, x+1] -
     a[y+dy, x-1]) / 9, gy likewise, coordinates clamped to the image.
     """
+    prefer_512_bit()
     nc, h, w = a.shape
     ng = gstart.shape[0] - 1
     R7 = BLOCK7_RADIUS
@@ -277,6 +279,7 @@ def _group_mean(start: int, stop: int, a: np.ndarray, gstart: np.ndarray, take_s
                 out: np.ndarray) -> None:
     """Items (group, row) [start, stop) of out (G, H, W), zeroed: mean over each group's channels of
     a (C, H, W) (of sqrt(max(a, 0)) if take_sqrt)."""
+    prefer_512_bit()
     nc, h, w = a.shape
     for item in range(start, stop):
         g = item // h

@@ -14,7 +14,7 @@ import numpy as np
 
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
-from lbf.features._kernels import _OPTS, median3x3_at, to_hwc, to_planar
+from lbf.features._kernels import _OPTS, median3x3_at, prefer_512_bit, to_hwc, to_planar
 
 #: Half width of the pre-filter colour-spike window (55x55, centre excluded).
 COLOR_SPIKE_RADIUS = 27
@@ -43,6 +43,7 @@ _hwc = to_hwc
 def _box_row64(a: np.ndarray, c: int, y: int, r: int, square: bool, row: np.ndarray, dst: np.ndarray) -> None:
     """_kernels.box_row of float64(a[c]) (or of its square) for float32 a: the same additions in the same order
     as box_row on the float64 array, without making it."""
+    prefer_512_bit()
     h, w = a.shape[1], a.shape[2]
     for x in range(w + 2 * r):
         row[x] = 0.0
@@ -85,6 +86,7 @@ def _box_row64(a: np.ndarray, c: int, y: int, r: int, square: bool, row: np.ndar
 def _spike_rows(start: int, stop: int, c: np.ndarray, r: int, k: float, flag: np.ndarray) -> None:
     """Rows [start, stop) of flag (H, W) bool, zeroed: the window test of _flag_window_rows with the float64
     (2r+1)^2 window sums of c (float32 (C, H, W)) and c^2 computed per row (no full-size sums)."""
+    prefer_512_bit()
     nc, h, w = c.shape
     row = np.empty(w + 2 * r, np.float64)
     s = np.empty((nc, w), np.float64)

@@ -6,7 +6,7 @@ import numpy as np
 
 from lbf._parallel import run
 from lbf.buffers import FeatureStats
-from lbf.features._kernels import _OPTS, box_row, to_hwc, to_planar
+from lbf.features._kernels import _OPTS, box_row, prefer_512_bit, to_hwc, to_planar
 
 #: Radius of the box filter applied to both variance estimates (21x21 window).
 VARIANCE_BOX_RADIUS = 10
@@ -27,6 +27,8 @@ def _half_var(start: int, stop: int, h0: np.ndarray, h1: np.ndarray, out: np.nda
 @nb.njit(**_OPTS)
 def _robust_rows(start: int, stop: int, var: np.ndarray, hv: np.ndarray, r: int, out: np.ndarray) -> None:
     """Items (channel, row) [start, stop) of out = var * box(hv) / (box(var) + eps), >= 0 (box = window mean)."""
+    prefer_512_bit()
+    prefer_512_bit()
     nc, h, w = var.shape
     row = np.empty(w + 2 * r, np.float32)
     sb = np.empty(w, np.float32)
