@@ -323,3 +323,27 @@ def test_prepare_inputs_at_low_spp(spp):
     fi = prepare_inputs(bufs)
     np.testing.assert_allclose(fi.secondary[..., _idx("sampling_rate")], 1 / spp)
     assert np.isfinite(fi.secondary).all()
+
+
+
+def test_row_kernels_ask_llvm_for_512_bit_vectors():
+    """The row kernels carry the "prefer-vector-width"="512" function attribute (lbf.features._kernels.
+    prefer_512_bit; results are bit-identical at any width, which the golden and tiling tests check); without
+    it numba's LLVM target stays at 256-bit vectors on AVX-512 CPUs. Uncached copies are compiled here
+    (a kernel loaded from numba's cache has no LLVM text to inspect)."""
+    import numba as nb
+
+    from lbf.features import prefilter
+
+    def plain(s, inv_ny, inv_bx, out):  # the same loop without the attribute: the check can fail
+        for x in range(out.shape[0]):
+            out[x] = (s[x] + s[x + 1] + s[x + 2] + s[x + 3] + s[x + 4]) * inv_ny * inv_bx[x]
+
+    s = np.ones(20, np.float32)
+    for py, want in ((prefilter._box_weight.py_func, True), (plain, False)):
+        fn = nb.njit(fastmath={"nnan", "ninf", "nsz"}, error_model="numpy")(py)
+        out = np.empty(16, np.float32)
+        fn(s, np.float32(0.5), np.ones(16, np.float32), out)
+        np.testing.assert_array_equal(out, 2.5)
+        ir = "".join(fn.inspect_llvm().values())
+        assert ('"prefer-vector-width"="512"' in ir) == want, py.__name__
