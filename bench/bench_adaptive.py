@@ -120,6 +120,8 @@ def main(argv=None) -> int:
                 row = {"scene": name, "render_seed": rseed, "initial": init, "budget": budget, "strategy": strat,
                        "render_s": t_render, "estimate_s": t_est,
                        "max_spp": float(bufs.pixel_spp.max()), "frac_at_initial": float((bufs.pixel_spp <= init).mean())}
+                if args.model:
+                    row["model"] = str(args.model)
                 for dn, d in dens.items():
                     t1 = time.perf_counter()
                     row[dn] = relmse(d.denoise(bufs), ref)
@@ -141,10 +143,13 @@ def main(argv=None) -> int:
 
 
 def _variant(strat: str) -> tuple[str, dict]:
-    """``lbf~r4~i2`` -> ("lbf", {smoothing radius 4, 2 iterations}); a plain name has no options."""
+    """``lbf~r4~i2~q90`` -> ("lbf", {smoothing radius 4, 2 iterations, clip quantile 0.9}); ``~q100``: no clip.
+
+    A plain name has no options (the defaults of render_adaptive).
+    """
     name, *opts = strat.split("~")
-    keys = {"r": "smooth_radius", "i": "iterations"}
-    return name, {keys[o[0]]: int(o[1:]) for o in opts}
+    keys = {"r": "smooth_radius", "i": "iterations", "q": "clip_quantile"}
+    return name, {keys[o[0]]: (int(o[1:]) / 100.0 if o[0] == "q" else int(o[1:])) for o in opts}
 
 
 def _write_json(path, obj) -> None:

@@ -127,12 +127,15 @@ def render_adaptive(scene, budget: int, seed: int, *, strategy: str = "lbf", ini
                     iterations: int = 1, max_spp: int | None = None, max_depth: int = 8,
                     set_time: SetTime | None = None, time_strata: int = 1, method: Any = None,
                     smooth_radius: int = 2, threshold: float | None = None,
+                    clip_quantile: float | None | str = "default",
                     progress: Callable[[str], None] | None = None, sensor: int = 0) -> AdaptiveResult:
     """Adaptively sampled buffers with a mean of exactly ``budget`` samples per pixel.
 
     strategy: see lbf.sampling (uniform, threshold, or a method with error_estimate; ``method``
     may pass an instance, else it is created with default options). max_spp: per-pixel cap
-    (default 4 x budget). Raises lbf.errors.UsageError on a bad budget or strategy.
+    (default 4 x budget). clip_quantile: where a method's error map is clipped (lbf.sampling.clip_error;
+    "default": lbf.sampling.DEFAULT_CLIP_QUANTILE, None: not clipped). Raises lbf.errors.UsageError on a
+    bad budget or strategy.
     """
     from lbf import sampling
     from lbf.methods import create_method
@@ -154,6 +157,8 @@ def render_adaptive(scene, budget: int, seed: int, *, strategy: str = "lbf", ini
         t0 = time.perf_counter()
         current = prog.buffers()
         kw = {} if threshold is None else {"threshold": threshold}
+        if clip_quantile != "default":
+            kw["clip_quantile"] = clip_quantile
         weights = sampling.strategy_weights(strategy, current, method, smooth_radius=smooth_radius, **kw)
         add = sampling.allocate(weights, prog.counts, new, max_spp=max_spp)
         t_est += time.perf_counter() - t0
@@ -186,7 +191,8 @@ def render_adaptive_cli(scene, cfg: Any, max_depth: int, progress: bool = False)
     say = (lambda msg: print(f"lbf render: {msg}", file=sys.stderr)) if progress else None
     return render_adaptive(scene, cfg.spp, cfg.seed, strategy=cfg.adaptive, initial_spp=cfg.initial_spp,
                            iterations=cfg.iterations, max_spp=cfg.max_spp, max_depth=max_depth, progress=say,
-                           sensor=cfg.sensor)
+                           sensor=cfg.sensor,
+                           clip_quantile="default" if cfg.clip_quantile is None else cfg.clip_quantile)
 
 
 def datagen_initial_spp(level: int) -> int:

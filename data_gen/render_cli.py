@@ -68,6 +68,9 @@ class RenderConfig:
     iterations: int = field(default=1, metadata={"help": "adaptive: estimate-and-sample rounds after the first pass"})
     max_spp: Optional[int] = field(default=None, metadata={
         "help": "adaptive: per-pixel maximum sample count (default 4 x --spp)"})
+    clip_quantile: Optional[float] = field(default=None, metadata={
+        "help": "adaptive: clip a method strategy's error map at this quantile of the image before smoothing "
+                "(0 < q <= 1; 1 = no clip; default lbf.sampling.DEFAULT_CLIP_QUANTILE, docs/adaptive.md)"})
     sample_map: Optional[str] = field(default=None, metadata={
         "help": "adaptive: also write the final per-pixel sample counts as a PNG picture"})
     workers: int = field(default=1, metadata={
@@ -110,7 +113,11 @@ def validate_config(cfg: RenderConfig) -> RenderConfig:
     if cfg.adaptive is None:
         if cfg.sample_map:
             raise RenderInputError("--sample-map needs --adaptive")
+        if cfg.clip_quantile is not None:
+            raise RenderInputError("--clip-quantile needs --adaptive")
         return cfg
+    if cfg.clip_quantile is not None and not 0.0 < cfg.clip_quantile <= 1.0:
+        raise RenderInputError(f"--clip-quantile must be in (0, 1], got {cfg.clip_quantile}")
     from lbf.errors import UsageError
     from lbf.sampling import check_adaptive_budget, check_strategy
 

@@ -14,7 +14,9 @@ Strategies (``STRATEGIES`` plus every method of lbf.methods.METHODS that has an
   pixel and share the new samples equally; converged ones get samples only when every
   unconverged pixel has reached the per-pixel maximum;
 - a method name: the method's own ``error_estimate(buffers)`` (expected relative squared
-  error of its output), box-smoothed so one noisy estimate does not starve its neighbours.
+  error of its output), clipped at a quantile of the image (``clip_error``) so that a few
+  pixels of extreme estimated error (fireflies, highlights) do not take the whole budget, then
+  box-smoothed so one noisy estimate does not starve its neighbours.
 """
 from __future__ import annotations
 
@@ -108,6 +110,26 @@ class ThresholdSampler:
         return np.where(unconverged, 1.0, _CONVERGED_WEIGHT).astype(np.float64)
 
 
+#: Quantile of the error map at which a method strategy's estimate is clipped (``clip_error``).
+DEFAULT_CLIP_QUANTILE = 0.9
+
+
+def clip_error(error: np.ndarray, quantile: float | None = DEFAULT_CLIP_QUANTILE) -> np.ndarray:
+    """(H, W) float64 error map with every value above its ``quantile`` (0-1) set to that quantile.
+
+    NaN, infinite and negative values count as 0. ``quantile`` None or >= 1 only cleans the map.
+    With q = 0.8 the top 20 % of the pixels share one weight, so they get equal shares of the new
+    samples instead of shares proportional to an estimate that is noisiest exactly where it is
+    largest (docs/benchmarks.md, "Adaptive sampling, round 3").
+    """
+    e = np.nan_to_num(np.maximum(np.asarray(error, np.float64), 0.0), nan=0.0, posinf=0.0)
+    if quantile is None or float(quantile) >= 1.0:
+        return e
+    if not float(quantile) > 0.0:
+        raise ValueError(f"clip quantile must be in (0, 1], got {quantile}")
+    return np.minimum(e, np.quantile(e, float(quantile)))
+
+
 def smooth_error(error: np.ndarray, radius: int = 2) -> np.ndarray:
     """Box-average an (H, W) error map over (2r+1)^2 pixels (edges: nearest), after clipping NaN/neg to 0."""
     e = np.nan_to_num(np.maximum(np.asarray(error, np.float64), 0.0), nan=0.0, posinf=0.0)
@@ -179,10 +201,12 @@ def upsample_map(coarse: np.ndarray, factor: int, shape: tuple[int, int]) -> np.
 
 
 def strategy_weights(strategy: str, buffers: PixelBuffers, method: Any = None, *, smooth_radius: int = 2,
-                     threshold: float = DEFAULT_THRESHOLD) -> np.ndarray:
+                     threshold: float = DEFAULT_THRESHOLD,
+                     clip_quantile: float | None = DEFAULT_CLIP_QUANTILE) -> np.ndarray:
     """(H, W) float64 weights >= 0 of ``strategy`` for the next samples.
 
-    ``method`` is the instantiated denoiser for a method strategy (its ``error_estimate`` is used).
+    ``method`` is the instantiated denoiser for a method strategy: its ``error_estimate``, clipped
+    at ``clip_quantile`` (``clip_error``; None: not clipped) and box-smoothed over ``smooth_radius``.
     """
     if strategy == UNIFORM:
         return np.ones((buffers.height, buffers.width))
@@ -190,7 +214,7 @@ def strategy_weights(strategy: str, buffers: PixelBuffers, method: Any = None, *
         return ThresholdSampler(threshold).weights(buffers)
     if method is None or not callable(getattr(method, "error_estimate", None)):
         raise UsageError(f"strategy {strategy!r} needs a method with error_estimate")
-    return smooth_error(method.error_estimate(buffers), smooth_radius)
+    return smooth_error(clip_error(method.error_estimate(buffers), clip_quantile), smooth_radius)
 
 
 def _fill(weights: np.ndarray, total: int, caps: np.ndarray) -> np.ndarray:

@@ -36,6 +36,9 @@ def test_adaptive_render_writes_buffers_with_counts_and_a_sample_map(mitsuba_var
     (["--spp", "8", "--adaptive", "magic"], "unknown --adaptive strategy 'magic'"),
     (["--spp", "8", "--adaptive", "nlm"], "no error estimate"),
     (["--spp", "8", "--sample-map", "m.png"], "--sample-map needs --adaptive"),
+    (["--spp", "8", "--clip-quantile", "0.9"], "--clip-quantile needs --adaptive"),
+    (["--spp", "8", "--adaptive", "lbf", "--clip-quantile", "1.5"], "--clip-quantile must be in (0, 1]"),
+    (["--spp", "8", "--adaptive", "lbf", "--clip-quantile", "0"], "--clip-quantile must be in (0, 1]"),
     (["--spp", "8", "--adaptive", "uniform", "--samples"], "--samples cannot"),
 ])
 def test_adaptive_bad_input_is_one_line_exit_2(mitsuba_variant, tmp_path, capsys, extra, expect):
@@ -129,3 +132,24 @@ def test_adaptive_render_with_each_baselines_own_error_estimate(mitsuba_variant,
     assert b.attributes["adaptive"] == method
     assert b.spp_map.sum() == 8 * 24 * 16 and b.spp_map.min() >= 4
     assert b.spp_map.max() > b.spp_map.min()  # the estimate moved samples: not a uniform render
+
+
+@pytest.mark.parametrize("flag,expect", [([], "default"), (["--clip-quantile", "0.7"], 0.7),
+                                         (["--clip-quantile", "1"], 1.0)])
+def test_adaptive_render_passes_the_clip_quantile(mitsuba_variant, tmp_path, monkeypatch, flag, expect):
+    import lbf.datagen.adaptive as ad
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(scene, budget, seed, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(ad, "render_adaptive", fake)
+    with pytest.raises(Stop):
+        lbf_main(["render", str(_write(tmp_path)), "--spp", "8", "--adaptive", "lbf",
+                  "--out", str(tmp_path / "o.exr")] + flag)
+    assert seen["clip_quantile"] == expect

@@ -105,6 +105,16 @@ def test_render_adaptive_meets_the_budget_exactly(mi, strategy):
         assert (m == 8).all()
 
 
+@pytest.mark.parametrize("clip", [0.5, None])
+def test_clipped_lbf_allocation_meets_the_budget_exactly(mi, clip):
+    from lbf.datagen.adaptive import render_adaptive
+
+    scene = _cornell(mi, 24)
+    res = render_adaptive(scene, 8, seed=1, strategy="lbf", initial_spp=4, iterations=2, clip_quantile=clip)
+    m = res.buffers.spp_map
+    assert m.sum() == 8 * 24 * 24 and (m % 2 == 0).all() and m.min() >= 4 and m.max() <= 32
+
+
 def test_error_estimates_rank_the_true_error(mi):
     """Each estimator's map correlates (Spearman) with the true per-pixel error of its method."""
     from lbf.datagen.renderer import render_buffers, render_reference

@@ -158,3 +158,64 @@ def test_lbf_coarse_estimate_is_the_upsampled_estimate_of_the_merged_buffers(tin
     coarse = m._dual_buffer_estimate(sampling.downsample_buffers(bufs, 2), replace(m.config, radius=14))
     assert coarse.shape == (16, 16)
     np.testing.assert_array_equal(e, sampling.upsample_map(coarse, 2, (32, 32)))
+
+
+def test_clip_error_caps_at_the_quantile_by_hand():
+    e = np.arange(10.0).reshape(2, 5)  # 0..9: the 0.8 quantile (linear) is at position 0.8 * 9 = 7.2
+    c = sampling.clip_error(e, 0.8)
+    assert c.tolist() == [[0, 1, 2, 3, 4], [5, 6, 7, 7.2, 7.2]]
+    assert sampling.clip_error(e, 0.5).max() == pytest.approx(4.5) and sampling.clip_error(e, 0.5).min() == 0
+    for q in (None, 1.0):
+        np.testing.assert_array_equal(sampling.clip_error(e, q), e)
+    dirty = np.array([[np.nan, -1.0, np.inf, 2.0]])
+    assert sampling.clip_error(dirty, None).tolist() == [[0, 0, 0, 2]]
+    assert sampling.clip_error(dirty, 0.5).tolist() == [[0, 0, 0, 0]]  # three of four values count as 0
+    for q in (0.0, -0.5):
+        with pytest.raises(ValueError, match="clip quantile"):
+            sampling.clip_error(e, q)
+
+
+class _FixedEstimate:
+    """A stand-in method whose error estimate is a given map."""
+
+    def __init__(self, error):
+        self.error = np.asarray(error, np.float32)
+
+    def error_estimate(self, buffers):
+        return self.error
+
+
+def test_method_weights_are_the_clipped_then_smoothed_estimate(tiny_buffers):
+    bufs, _ = tiny_buffers
+    e = np.zeros((32, 32))
+    e[5, 5] = 1000.0  # one extreme pixel
+    e[20:, :] = 1.0   # and a large, moderately bad region (3/8 of the image)
+    m = _FixedEstimate(e)
+    w = sampling.strategy_weights("lbf", bufs, m, smooth_radius=0, clip_quantile=0.9)
+    assert w[5, 5] == 1.0 and w[25, 25] == 1.0 and w[0, 0] == 0.0  # the 0.9 quantile is 1
+    np.testing.assert_array_equal(sampling.strategy_weights("lbf", bufs, m, smooth_radius=0, clip_quantile=None), e)
+    np.testing.assert_allclose(sampling.strategy_weights("lbf", bufs, m, smooth_radius=2, clip_quantile=0.9),
+                               sampling.smooth_error(sampling.clip_error(e, 0.9), 2))
+    # the default applies when nothing is passed
+    np.testing.assert_array_equal(sampling.strategy_weights("lbf", bufs, m),
+                                  sampling.smooth_error(sampling.clip_error(e, sampling.DEFAULT_CLIP_QUANTILE), 2))
+    # by hand: unclipped, one extreme pixel takes every new sample; clipped at the 0.6 quantile
+    # (sorted 0, 0, 1, 1, 100: position 2.4 -> 1) the three bad pixels share them equally
+    spike = np.array([[100.0, 1.0, 1.0, 0.0, 0.0]])
+    counts = np.full((1, 5), 2, np.int64)
+    assert sampling.allocate(sampling.clip_error(spike, None), counts, 12, max_spp=100).tolist() == [[12, 0, 0, 0, 0]]
+    assert sampling.allocate(sampling.clip_error(spike, 0.6), counts, 12, max_spp=100).tolist() == [[4, 4, 4, 0, 0]]
+
+
+@pytest.mark.parametrize("quantile", [0.5, 0.8, 0.95, None])
+def test_budget_is_met_exactly_with_clipped_weights(rng, quantile):
+    h, w, budget, initial = 19, 13, 8, 4
+    counts = np.full((h, w), initial, np.int64)
+    for new in sampling.schedule(budget, initial, 2, h * w):
+        raw = rng.lognormal(0.0, 3.0, (h, w))
+        raw[rng.random((h, w)) < 0.2] = 0.0
+        add = sampling.allocate(sampling.smooth_error(sampling.clip_error(raw, quantile), 1), counts, new,
+                                max_spp=4 * budget)
+        assert add.sum() == new and (add % 2 == 0).all() and (add >= 0).all()
+        counts += add
+    assert counts.sum() == budget * h * w and counts.max() <= 4 * budget
