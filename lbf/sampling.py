@@ -118,16 +118,25 @@ def clip_error(error: np.ndarray, quantile: float | None = DEFAULT_CLIP_QUANTILE
     """(H, W) float64 error map with every value above its ``quantile`` (0-1) set to that quantile.
 
     NaN, infinite and negative values count as 0. ``quantile`` None or >= 1 only cleans the map.
-    With q = 0.8 the top 20 % of the pixels share one weight, so they get equal shares of the new
+    With q = 0.9 the top 10 % of the pixels share one weight, so they get equal shares of the new
     samples instead of shares proportional to an estimate that is noisiest exactly where it is
-    largest (docs/benchmarks.md, "Adaptive sampling, round 3").
+    largest. 0.9 was tuned on scenes not used for the reported tables (docs/adaptive.md,
+    "Allocation"; docs/benchmarks.md, "Adaptive sampling, round 3"). A map that is 0 at more than
+    the quantile's share of its pixels (SURE's often is) is clipped at the quantile of its positive
+    values instead: clipping at 0 would erase it.
     """
     e = np.nan_to_num(np.maximum(np.asarray(error, np.float64), 0.0), nan=0.0, posinf=0.0)
     if quantile is None or float(quantile) >= 1.0:
         return e
     if not float(quantile) > 0.0:
         raise ValueError(f"clip quantile must be in (0, 1], got {quantile}")
-    return np.minimum(e, np.quantile(e, float(quantile)))
+    top = np.quantile(e, float(quantile))
+    if top <= 0.0:
+        positive = e[e > 0.0]
+        if positive.size == 0:
+            return e
+        top = np.quantile(positive, float(quantile))
+    return np.minimum(e, top)
 
 
 def smooth_error(error: np.ndarray, radius: int = 2) -> np.ndarray:

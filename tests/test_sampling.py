@@ -169,7 +169,13 @@ def test_clip_error_caps_at_the_quantile_by_hand():
         np.testing.assert_array_equal(sampling.clip_error(e, q), e)
     dirty = np.array([[np.nan, -1.0, np.inf, 2.0]])
     assert sampling.clip_error(dirty, None).tolist() == [[0, 0, 0, 2]]
-    assert sampling.clip_error(dirty, 0.5).tolist() == [[0, 0, 0, 0]]  # three of four values count as 0
+    # three of four values count as 0, so the 0.5 quantile is 0: clipped at that of the positive ones
+    assert sampling.clip_error(dirty, 0.5).tolist() == [[0, 0, 0, 2]]
+    sparse = np.zeros((4, 5))
+    sparse[0, :4] = [1.0, 2.0, 3.0, 5.0]  # 80 % zeros: the 0.5 quantile of 1, 2, 3, 5 is 2.5
+    c = sampling.clip_error(sparse, 0.5)
+    assert c[0].tolist() == [1, 2, 2.5, 2.5, 0] and (c[1:] == 0).all()
+    assert (sampling.clip_error(np.zeros((3, 3)), 0.9) == 0).all()
     for q in (0.0, -0.5):
         with pytest.raises(ValueError, match="clip quantile"):
             sampling.clip_error(e, q)
