@@ -43,7 +43,7 @@ NLM_TILE_W = 512
 
 @intrinsic
 def _bits_to_float32(typingctx, x):
-    """Reinterpret the low 32 bits of an integer as float32 (used to build 2^n in _exp_neg5)."""
+    """Reinterpret the low 32 bits of an integer as float32 (used to build 2^n in the exponentials)."""
     if not isinstance(x, types.Integer):
         return None
 
@@ -87,7 +87,8 @@ _E4, _E5 = np.float32(0.041898752157665455), np.float32(0.008261532498450642)
 @njit(inline="always", fastmath=True, error_model="numpy")
 def _exp_neg(e):
     """exp(−e) for float32 e in [−87, 87]: 2^n · exp(x), |x| <= ln2/2, degree-7 Taylor polynomial
-    (the training kernels, lbf.filter._kernels, use this one; the inference kernels use _exp_neg5)."""
+    (the training kernels, lbf.filter._kernels, and the nlm kernel use this one; the bilateral kernel
+    uses _exp2_neg)."""
     t = -e * _LOG2E
     n = np.floor(t + np.float32(0.5))
     x = (t - n) * _LN2
@@ -146,7 +147,8 @@ _EXP_STEP = np.float32(2 ** 23)
 
 @njit(inline="always", fastmath=True, error_model="numpy")
 def _exp_neg5(e):
-    """exp(−e), e in [−87, 87]: 2^n · p(x), |x| <= ln2/2, p a degree-5 least-squares fit (rel. error 1.1e-7)."""
+    """exp(−e), e in [−87, 87]: 2^n · p(x), |x| <= ln2/2, p a degree-5 least-squares fit (rel. error 1.1e-7).
+    The December round's bilateral kernel used it; now only exp_neg_array (its accuracy test) does."""
     t = -e * _LOG2E
     n = np.floor(t + np.float32(0.5))
     x = (t - n) * _LN2
