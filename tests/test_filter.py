@@ -281,7 +281,7 @@ def test_moment_backward_matches_torch_float32(rng, variant, h, w, radius):
 
 @pytest.mark.parametrize("variant", ["bilateral", "nlm", "bilateral_color"])
 def test_gradcheck_float64_packed_shapes(rng, variant):
-    """float64 gradcheck of the numba backend with two chunks per window row and centres in the last block."""
+    """float64 gradcheck of the numba backend with two chunks per window row, at both image borders."""
     h, w, radius = 5, 70, 33
     inp = random_inputs(rng, h, w)
     cfg = FilterConfig(radius=radius, variant=variant, nlm_patch_radius=1, color_coefficient=0.05)
