@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default=None, help="ONNX model (default: export a seeded fresh LBFNet)")
     p.add_argument("--methods", nargs="+", default=["lbf", "oidn"], help="methods to run (default: lbf oidn)")
-    p.add_argument("--tile", type=int, default=512, help="--tile for lbf/cbf (default 512)")
+    p.add_argument("--tile", default="auto", help="--tile for lbf/cbf (default auto, as lbf denoise)")
     p.add_argument("--workdir", default=None, help="where inputs/outputs go (default: a temporary folder)")
     p.add_argument("--record", default=None, help="append the result as one JSON line to this file")
     p.add_argument("--input", default=None, help="an existing noisy buffer file to use (default: write one)")

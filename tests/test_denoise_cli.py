@@ -235,6 +235,42 @@ def test_option_errors(tmp_path, capsys):
     assert "--tile -3" in capsys.readouterr().err
 
 
+def test_auto_tile_is_untiled_up_to_one_megapixel():
+    assert cli.AUTO_UNTILED_MAX_PIXELS == 1 << 20 and cli.AUTO_TILE == 512
+    assert cli.auto_tile(720, 1280) == 0          # 921 600 px
+    assert cli.auto_tile(1024, 1024) == 0         # exactly 1 << 20
+    assert cli.auto_tile(1024, 1025) == 512
+    assert cli.auto_tile(1080, 1920) == 512
+    assert cli._tile_arg("auto") is None and cli._tile_arg("64") == 64
+
+
+def test_tile_auto_gives_the_tiled_result(tmp_path, monkeypatch, capsys):
+    """--tile auto (the default) picks tiles above the limit and none below; every choice gives the same image."""
+    inp = write_input(tmp_path / "in.exr", h=40, w=160, seed=5)
+    picked = []
+    real_auto = cli.auto_tile
+
+    def spy(h, w):
+        picked.append(real_auto(h, w))
+        return picked[-1]
+
+    monkeypatch.setattr(cli, "auto_tile", spy)
+    outs = {}
+    for name, extra in (("default", ()), ("auto", ("--tile", "auto")), ("zero", ("--tile", "0"))):
+        assert run_cli(inp, "-o", tmp_path / f"{name}.exr", "--method", "cbf", "-q", *extra) == 0
+        outs[name] = exr.read_rgb(tmp_path / f"{name}.exr")
+    monkeypatch.setattr(cli, "AUTO_UNTILED_MAX_PIXELS", 40 * 160 - 1)  # now the image is "large": AUTO_TILE-px tiles
+    monkeypatch.setattr(cli, "AUTO_TILE", 64)
+    assert run_cli(inp, "-o", tmp_path / "small.exr", "--method", "cbf", "-q") == 0
+    outs["tiled"] = exr.read_rgb(tmp_path / "small.exr")
+    assert picked == [0, 0, 64]  # --tile 0 asks for nothing
+    for name in ("default", "auto", "tiled"):
+        np.testing.assert_array_equal(outs[name], outs["zero"])
+    with pytest.raises(SystemExit) as exc:  # argparse's own usage error
+        run_cli(inp, "-o", tmp_path / "x.exr", "--tile", "big")
+    assert exc.value.code == 2 and "'auto'" in capsys.readouterr().err
+
+
 def test_mismatched_model_is_refused(tmp_path, capsys):
     onnx = pytest.importorskip("onnx")
     good = export_model(tmp_path / "good.onnx")

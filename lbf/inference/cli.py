@@ -63,8 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="lbf", choices=list(METHODS), help="denoiser (default: lbf)")
     p.add_argument("--model", metavar="MODEL.onnx", default=None,
                    help="exported LBF network (default: the shipped lbf/models/default.onnx); --method lbf only")
-    p.add_argument("--tile", type=int, default=512, metavar="N",
-                   help="tile size in pixels for lbf/cbf, 0 = untiled (default: 512; a halo is added around each)")
+    p.add_argument("--tile", type=_tile_arg, default=None, metavar="N",
+                   help="tile size in pixels for lbf/cbf (a halo is added around each), 0 = untiled, or auto "
+                        f"(default): untiled up to {AUTO_UNTILED_MAX_PIXELS / 1e6:.1f} MP, which is faster (at 720p "
+                        f"512-px tiles' halos add ~40 %% to the work), else {AUTO_TILE}, which bounds the memory")
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="threads for the numba kernels and the onnxruntime network (default: all cores; "
                         "oidn always uses all cores)")
@@ -83,10 +85,32 @@ def _check_paths(inp: Path, out: Path, force: bool, extra_inputs: tuple[Path, ..
     check_outputs([("--out", out, (".exr",))], [inp, *extra_inputs], force)
 
 
+#: --tile auto: images up to this many pixels are denoised untiled (1280x720 at 8 spp: peak RSS 1.6 GB and
+#: 1.39x faster than 512-px tiles, whose halos add ~40 % of pixels; docs/benchmarks.md), larger ones in
+#: AUTO_TILE-px tiles, which bound the memory.
+AUTO_UNTILED_MAX_PIXELS = 1 << 20
+AUTO_TILE = 512
+
+
+def _tile_arg(text: str) -> int | None:
+    """--tile N (int >= 0) or "auto" (None)."""
+    if text == "auto":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0 or 'auto', got {text!r}") from None
+
+
+def auto_tile(height: int, width: int) -> int:
+    """The tile size --tile auto picks for an image of height x width pixels (0 = untiled)."""
+    return 0 if height * width <= AUTO_UNTILED_MAX_PIXELS else AUTO_TILE
+
+
 def _method_options(name: str, args: argparse.Namespace) -> dict:
     if args.model is not None and name != "lbf":
         raise UsageError(f"--model applies to --method lbf only, not {name!r}")
-    if args.tile < 0:
+    if args.tile is not None and args.tile < 0:
         raise UsageError(f"--tile {args.tile}: must be >= 0")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads {args.threads}: must be >= 1")
@@ -120,6 +144,8 @@ def run(args: argparse.Namespace) -> str:
     if args.model is not None:
         extra += (Path(args.model),)
     _check_paths(inp, out, args.force, extra)
+    if args.tile is None and args.method in TILED_METHODS:
+        args.tile = auto_tile(*exr.read_image_size(inp))
     options = _method_options(args.method, args)
     t0 = time.perf_counter()
     if args.threads is not None and args.method not in NO_KERNEL_METHODS:
