@@ -42,6 +42,24 @@ def prefer_512_bit(typingctx):
     return types.none(), codegen
 
 
+@nb.njit(inline="always", **_OPTS)
+def row_window_sum(row: np.ndarray, r: int, w: int, dst: np.ndarray) -> None:
+    """dst[x] = row[x] + row[x + 1] + ... + row[x + 2r] for x < w, added in that order (four columns per pass).
+
+    Inlined into its callers, so their vector-width attribute (prefer_512_bit) covers these loops too.
+    """
+    for x in range(w):
+        dst[x] = row[x]
+    k = 1
+    while k + 4 <= 2 * r + 1:  # four columns per pass, added in order
+        for x in range(w):
+            dst[x] = dst[x] + row[x + k] + row[x + k + 1] + row[x + k + 2] + row[x + k + 3]
+        k += 4
+    for k in range(k, 2 * r + 1):
+        for x in range(w):
+            dst[x] += row[x + k]
+
+
 @nb.njit(**_OPTS)
 def box_row(a: np.ndarray, c: int, y: int, r: int, row: np.ndarray, dst: np.ndarray) -> None:
     """dst (W,) = truncated (2r+1)^2 window sums of channel c of planar a around row y.
@@ -67,16 +85,7 @@ def box_row(a: np.ndarray, c: int, y: int, r: int, row: np.ndarray, dst: np.ndar
         src = a[c, t]
         for x in range(w):
             seg[x] += src[x]
-    for x in range(w):
-        dst[x] = row[x]
-    k = 1
-    while k + 4 <= 2 * r + 1:  # four columns per pass, added in order
-        for x in range(w):
-            dst[x] = dst[x] + row[x + k] + row[x + k + 1] + row[x + k + 2] + row[x + k + 3]
-        k += 4
-    for k in range(k, 2 * r + 1):
-        for x in range(w):
-            dst[x] += row[x + k]
+    row_window_sum(row, r, w, dst)
 
 
 @nb.njit(**_OPTS)

@@ -14,7 +14,7 @@ import numpy as np
 
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
-from lbf.features._kernels import _OPTS, median3x3_at, prefer_512_bit, to_hwc, to_planar
+from lbf.features._kernels import _OPTS, median3x3_at, prefer_512_bit, row_window_sum, to_hwc, to_planar
 
 #: Half width of the pre-filter colour-spike window (55x55, centre excluded).
 COLOR_SPIKE_RADIUS = 27
@@ -70,16 +70,7 @@ def _box_row64(a: np.ndarray, c: int, y: int, r: int, square: bool, row: np.ndar
         else:
             for x in range(w):
                 seg[x] += np.float64(src[x])
-    for x in range(w):
-        dst[x] = row[x]
-    k = 1
-    while k + 4 <= 2 * r + 1:
-        for x in range(w):
-            dst[x] = dst[x] + row[x + k] + row[x + k + 1] + row[x + k + 2] + row[x + k + 3]
-        k += 4
-    for k in range(k, 2 * r + 1):
-        for x in range(w):
-            dst[x] += row[x + k]
+    row_window_sum(row, r, w, dst)
 
 
 @nb.njit(**_OPTS)
