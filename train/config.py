@@ -44,6 +44,9 @@ class TrainConfig:
     variant: str = field(default="bilateral", metadata=_h(
         "filter variant: colour term per pixel (bilateral), NL-means patch (nlm), or per pixel times a learned "
         "per-pixel weight (bilateral_color)", choices=("bilateral", "nlm", "bilateral_color")))
+    color_distance: str = field(default="linear", metadata=_h(
+        "what the bilateral colour term compares: the linear colour (LBF) or the compressed c/(1+c) with its "
+        "variance mapped by the derivative (docs/filter.md)", choices=("linear", "compressed")))
     radius: int = field(default=27, metadata=_h("filter window radius r (window (2r+1)^2)"))
     loss_epsilon: float = field(default=0.01, metadata=_h("epsilon of the relative-MSE loss"))
     seed: int = field(default=0, metadata=_h("seed of the validation split, initialisation and pixel sampling"))
@@ -91,6 +94,8 @@ class TrainConfig:
             (0 < self.lr_min_factor <= 1, f"--lr-min-factor {self.lr_min_factor}: must be in (0, 1]"),
             (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"--hidden {list(self.hidden)}: sizes >= 1"),
             (self.radius >= 1, f"--radius {self.radius}: must be at least 1"),
+            (self.color_distance == "linear" or self.variant != "nlm",
+             f"--color-distance {self.color_distance}: the nlm variant's patch distance is linear only"),
             (self.loss_epsilon > 0, f"--loss-epsilon {self.loss_epsilon}: must be > 0"),
             (self.threads >= 0, f"--threads {self.threads}: must be >= 0"),
             (self.ref_noise_target > 0 and self.ref_noise_target < float("inf"),

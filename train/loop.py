@@ -59,7 +59,7 @@ class NonFiniteTraining(LbfError):
 
 
 def filter_config_of(cfg: TrainConfig) -> FilterConfig:
-    return FilterConfig(radius=cfg.radius, variant=cfg.variant)
+    return FilterConfig(radius=cfg.radius, variant=cfg.variant, color_distance=cfg.color_distance)
 
 
 @contextlib.contextmanager

@@ -34,9 +34,11 @@ from lbf.filter_inputs import FEATURE_CHANNELS, group_slices
 #: pointer group each, so LLVM needs no more than a couple of run-time alias checks to vectorise).
 CHUNK = 64
 BLOCK = 2 * CHUNK
-#: Channels of the packed image: features, colour, colour variance, mask (1 inside the image, 0 in padding).
-P_F, P_C, P_V, P_M = 0, FEATURE_CHANNELS, FEATURE_CHANNELS + 3, FEATURE_CHANNELS + 6
-P_NCH = FEATURE_CHANNELS + 7
+#: Channels of the packed image: features, colour (the value averaged), the colour term's variance, mask (1
+#: inside the image, 0 in padding), the colour the colour term compares (= colour for "linear",
+#: lbf.filter.config.distance_color).
+P_F, P_C, P_V, P_M, P_D = 0, FEATURE_CHANNELS, FEATURE_CHANNELS + 3, FEATURE_CHANNELS + 6, FEATURE_CHANNELS + 7
+P_NCH = FEATURE_CHANNELS + 10
 # the kernels hard-code the SECONDARY_GROUPS layout of the 13 feature channels: 3, 3, 3, 3, 1
 assert [(sl.start, sl.stop) for sl in group_slices().values()] == [(0, 3), (3, 6), (6, 9), (9, 12), (12, 13)]
 
@@ -58,8 +60,10 @@ def row_chunks(radius: int) -> int:
     return -(-(2 * radius + 1) // CHUNK)
 
 
-def pack_image(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, radius: int) -> np.ndarray:
-    """(H, NB, P_NCH, BLOCK) packed copy of planar col/cvar (3, H, W), feat (13, H, W), their dtype.
+def pack_image(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, radius: int,
+               dcol: np.ndarray | None = None) -> np.ndarray:
+    """(H, NB, P_NCH, BLOCK) packed copy of planar col/cvar (3, H, W), feat (13, H, W), their dtype; ``cvar`` is
+    the colour term's variance and ``dcol`` (3, H, W) the colour it compares (None: ``col``).
 
     Padded column u = image column + r (the padding: features and colour 0, variance 1, mask 0); block b holds
     padded columns [b·CHUNK, b·CHUNK + BLOCK), enough blocks that the window row of every centre, row_chunks(r)
@@ -74,6 +78,7 @@ def pack_image(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, radius: int)
     flat[:, P_V:P_V + 3, :] = 1
     flat[:, P_V:P_V + 3, xs] = np.moveaxis(cvar, 1, 0)[..., :xs.stop - radius]
     flat[:, P_M, xs] = 1
+    flat[:, P_D:P_D + 3, xs] = np.moveaxis(col if dcol is None else dcol, 1, 0)[..., :xs.stop - radius]
     pk = np.empty((h, nb, P_NCH, BLOCK), col.dtype)
     for b in range(nb):
         pk[:, b] = flat[:, :, b * CHUNK:b * CHUNK + BLOCK]
@@ -92,8 +97,9 @@ def _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, kbase, nreal, 
 
     seg: flat view of a packed block from the chunk's first column (channel q of lane k at q·BLOCK + k);
     nd: the chunk's nlm distances (nlm only); cen: the centre's 13 features, 13 coefficients 1/max(floor, σ²),
-    colour (3), variance + eps (3); th: θ of the pixel (K); lanef[k] = k in the dtype; dy2 = dy², lane k is
-    horizontal offset k + kbase, real for k < nreal. Branch-free: variant and grad are constants after inlining."""
+    colour (3), colour-term variance + eps (3), compared colour (3); th: θ of the pixel (K); lanef[k] = k in
+    the dtype; dy2 = dy², lane k is horizontal offset k + kbase, real for k < nreal. Branch-free: variant and
+    grad are constants after inlining."""
     zero = cutoff - cutoff
     one = zero + 1
     f0, f1, f2, f3, f4, f5, f6, f7, f8, f9, f10, f11, f12 = (cen[0], cen[1], cen[2], cen[3], cen[4], cen[5],
@@ -103,6 +109,7 @@ def _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, kbase, nreal, 
                                                              cen[18], cen[19], cen[20], cen[21], cen[22],
                                                              cen[23], cen[24], cen[25])
     ci0, ci1, ci2, vi0, vi1, vi2 = cen[26], cen[27], cen[28], cen[29], cen[30], cen[31]
+    ui0, ui1, ui2 = cen[32], cen[33], cen[34]
     t0, t1, t2, t3, t4, t5 = th[0], th[1], th[2], th[3], th[4], th[5]
     t6 = th[6] if variant != V_BILATERAL else zero
     for k in range(CHUNK):
@@ -143,11 +150,11 @@ def _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, kbase, nreal, 
             g6 = nd[k]
             e += t6 * g6
         else:
-            d = ci0 - cj0
+            d = ui0 - seg[(P_D + 0) * BLOCK + k]
             cd = d * d / (vi0 + seg[(P_V + 0) * BLOCK + k])
-            d = ci1 - cj1
+            d = ui1 - seg[(P_D + 1) * BLOCK + k]
             cd += d * d / (vi1 + seg[(P_V + 1) * BLOCK + k])
-            d = ci2 - cj2
+            d = ui2 - seg[(P_D + 2) * BLOCK + k]
             cd += d * d / (vi2 + seg[(P_V + 2) * BLOCK + k])
             g6 = lam * cd
             e += (t6 * g6) if variant == V_COLOR else g6
@@ -190,7 +197,7 @@ def _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fva
     nch = -(-(2 * radius + 1) // CHUNK)
     dt = theta.dtype
     acc = np.empty(nacc * CHUNK, dt)
-    cen = np.empty(32, dt)
+    cen = np.empty(35, dt)
     lanef = np.arange(CHUNK).astype(dt)
     flat = pk.reshape(h * nb * P_NCH * BLOCK)
     ndf = ndist.reshape(ndist.size)
@@ -206,6 +213,7 @@ def _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fva
         for c in range(3):
             cen[26 + c] = flat[(y * nb * P_NCH + P_C + c) * BLOCK + cb]
             cen[29 + c] = flat[(y * nb * P_NCH + P_V + c) * BLOCK + cb] + eps
+            cen[32 + c] = flat[(y * nb * P_NCH + P_D + c) * BLOCK + cb]
         th = theta[n]
         for i in range(nacc * CHUNK):
             acc[i] = 0.0

@@ -4,6 +4,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Final
 
+import numpy as np
+
 from lbf import channels as ch
 
 #: Filter variants: "bilateral" (per-pixel colour distance times the constant λ), "nlm"
@@ -12,6 +14,11 @@ from lbf import channels as ch
 VARIANTS: Final[tuple[str, ...]] = ("bilateral", "nlm", "bilateral_color")
 #: Variants with a 7th per-pixel parameter, and its name.
 EXTRA_THETA: Final[dict[str, str]] = {"nlm": ch.THETA_NLM_COLOR, "bilateral_color": ch.THETA_COLOR_WEIGHT}
+
+#: How the bilateral colour term compares two colours: "linear" (the LBF paper: the difference of the
+#: colour means over the sum of their variances) or "compressed" (the same on c/(1+c), each variance mapped by
+#: the derivative squared, 1/(1+c)^4: a bright, very noisy neighbour no longer looks close to a dim centre).
+COLOR_DISTANCES: Final[tuple[str, ...]] = ("linear", "compressed")
 
 #: A neighbour whose exponent is >= this gets weight 0 in both implementations. The centre pixel
 #: always has exponent 0 (weight 1), so skipping changes an output by at most
@@ -44,6 +51,10 @@ class FilterConfig:
     nlm_patch_radius: int = field(default=3, metadata={"help": "patch radius of the 'nlm' colour distance (3 = 7x7)"})
     feature_var_floor: float = field(default=1e-4, metadata={
         "help": "feature distances divide by max(floor, centre pixel's prefiltered variance)"})
+    color_distance: str = field(default="linear", metadata={
+        "help": "bilateral colour term on the 'linear' colour (LBF) or 'compressed' c/(1+c) with the variance "
+                "mapped by the derivative (keeps bright, noisy highlights out of dim neighbours; not for 'nlm')",
+        "choices": COLOR_DISTANCES})
 
     def __post_init__(self) -> None:
         if not isinstance(self.radius, int) or self.radius < 0:
@@ -54,6 +65,10 @@ class FilterConfig:
             raise ValueError(f"nlm_patch_radius must be an integer >= 0, got {self.nlm_patch_radius!r}")
         if not self.feature_var_floor > 0:
             raise ValueError(f"feature_var_floor must be > 0, got {self.feature_var_floor!r}")
+        if self.color_distance not in COLOR_DISTANCES:
+            raise ValueError(f"color_distance must be one of {', '.join(COLOR_DISTANCES)}, got {self.color_distance!r}")
+        if self.color_distance != "linear" and self.variant == "nlm":
+            raise ValueError("color_distance applies to the bilateral colour term; the 'nlm' variant needs 'linear'")
         if not self.color_coefficient >= 0:
             raise ValueError(f"color_coefficient must be >= 0, got {self.color_coefficient!r}")
 
@@ -72,3 +87,21 @@ class FilterConfig:
     def window(self) -> int:
         """Window side 2r+1."""
         return 2 * self.radius + 1
+
+
+def distance_color(color: np.ndarray, color_var: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """The colour and variance the bilateral colour term compares, from planar or HWC float arrays.
+
+    "linear": the inputs themselves (no copy). "compressed": u = c/(1+c) and var·(1+c)^-4 (the variance of u
+    to first order), with c clamped at 0; same shape and dtype as the inputs. Values in [0, 1) for u.
+    """
+    if mode == "linear":
+        return color, color_var
+    if mode != "compressed":
+        raise ValueError(f"color_distance must be one of {', '.join(COLOR_DISTANCES)}, got {mode!r}")
+    dt = np.result_type(color.dtype, np.float32)
+    c = np.maximum(color, 0).astype(dt, copy=False)
+    g = (1 / (1 + c)).astype(dt, copy=False)  # du/dc = g^2
+    u = c * g  # c/(1+c), accurate also for small c (1 - g is not)
+    g2 = g * g
+    return u, (color_var * (g2 * g2)).astype(dt, copy=False)

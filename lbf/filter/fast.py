@@ -32,7 +32,7 @@ from numba.extending import intrinsic
 
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
-from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
+from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig, distance_color
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
 #: Tile of the nlm kernel (offset-outer loop: few rows keep a tile's data in L2 across offsets). Its
@@ -115,14 +115,17 @@ _BILATERAL_OPTS = dict(_KERNEL_OPTS, fastmath={"nnan", "ninf", "nsz", "arcp", "c
 # ---------------------------------------------------------------- bilateral: symmetric row-pair kernel
 
 #: Packed per-pixel channels of the bilateral kernel (first axis of ``pk``): features, their per-centre
-#: coefficients θ_k/max(floor, σ²)·log2(e), colour, colour variance, θ0·log2(e), λ·log2(e), and the pixel's
-#: exponent limit (EXPONENT_CUTOFF·log2(e) in the image, −1 in scratch columns outside it: a pair's weight
-#: for centre A is 0 unless A's exponent is below B's limit, so partners outside the image weigh 0).
+#: coefficients θ_k/max(floor, σ²)·log2(e), colour (the value averaged), the colour term's variance,
+#: θ0·log2(e), λ·log2(e), the pixel's exponent limit (EXPONENT_CUTOFF·log2(e) in the image, −1 in scratch
+#: columns outside it: a pair's weight for centre A is 0 unless A's exponent is below B's limit, so partners
+#: outside the image weigh 0), and, for a colour distance other than "linear" only, the colour the colour
+#: term compares (_D; "linear" compares _C itself: ``pk`` then has _NCH − 3 channels).
 #: The log2(e) factors make the exponents base-2: w = 2^(−e2), e2 = e·log2(e).
 _F, _K, _C, _V, _T, _L = 0, FEATURE_CHANNELS, 2 * FEATURE_CHANNELS, 2 * FEATURE_CHANNELS + 3, \
     2 * FEATURE_CHANNELS + 6, 2 * FEATURE_CHANNELS + 7
 _M = 2 * FEATURE_CHANNELS + 8
-_NCH = 2 * FEATURE_CHANNELS + 9
+_D = 2 * FEATURE_CHANNELS + 9
+_NCH = 2 * FEATURE_CHANNELS + 12
 _HALF = FEATURE_CHANNELS // 2
 #: Column chunk of first partners (a fixed grid of multiples of CA in image columns, so a pixel's sums run in
 #: the same order in every 64-aligned crop), and the scratch width for their partners: a block of up to DXB
@@ -176,9 +179,9 @@ def exp2_neg_array(e: np.ndarray) -> np.ndarray:
 
 
 @njit(inline="always", fastmath=True, error_model="numpy")
-def _pair_pass(ra, rb, aa, ab, n, s2):
+def _pair_pass(ra, rb, aa, ab, n, s2, dch):
     """Both directions of n pixel pairs (A = ra[k], B = rb[k]) at one offset: the squared feature and colour
-    differences once, then e_A with A's coefficients and e_B with B's (base 2), w = 2^(−e) if e is below the
+    differences once (the colour of channels dch.. : _C, or _D for a compressed colour distance), then e_A with A's coefficients and e_B with B's (base 2), w = 2^(−e) if e is below the
     partner's limit, else 0; aa += (w_A, w_A·c_B), ab += (w_B, w_B·c_A). ra/aa: flat rows of stride CA,
     rb/ab: stride CB. No branch per pair: the limit is a select."""
     zero = np.float32(0.0)
@@ -194,7 +197,7 @@ def _pair_pass(ra, rb, aa, ab, n, s2):
             eb += rb[(_K + q) * CB + k] * d
         cd = zero
         for c in range(3):
-            d = ra[(_C + c) * CA + k] - rb[(_C + c) * CB + k]
+            d = ra[(dch + c) * CA + k] - rb[(dch + c) * CB + k]
             cd += d * d / (eps + ra[(_V + c) * CA + k] + rb[(_V + c) * CB + k])
         ea2 = ra[_L * CA + k] * cd
         eb2 = rb[_L * CB + k] * cd
@@ -236,11 +239,12 @@ def _aligned(n):
 
 @njit(inline="always", error_model="numpy")
 def _copy_row(dst, stride, pk, y, x0, n):
-    """dst[ch·stride + k] = pk[ch, y, x0 + k] for k < n (0 outside the image, limit −1 there)."""
+    """dst[ch·stride + k] = pk[ch, y, x0 + k] for k < n (0 outside the image, limit −1 there), every channel
+    of ``pk``."""
     w = pk.shape[2]
     zero = np.float32(0.0)
     qlo, qhi = max(0, x0), min(w, x0 + n)
-    for ch in range(_NCH):
+    for ch in range(pk.shape[0]):
         fill = np.float32(-1.0) if ch == _M else zero
         d = dst[ch * stride:ch * stride + n]
         for k in range(min(n, qlo - x0)):
@@ -265,7 +269,7 @@ def _flush(acc, row, src, stride, x0, n, w):
 def _filter_bilateral(start, stop, pk, radius, band_h, accs):
     """"bilateral" variant, sums of bands [start, stop) of band_h rows into accs (bands, 4, band_h + radius, W).
 
-    pk (_NCH, H, W) float32: the packed channels (_F.._M above). A band computes each pixel pair (p, p + o)
+    pk (_NCH, H, W) or (_NCH − 3, H, W) float32: the packed channels (_F.._D above). A band computes each pixel pair (p, p + o)
     whose first partner p lies in its rows, once, for o in the half plane (dy > 0, or dy = 0 and dx > 0):
     it serves both centres, p with offset o and p + o with offset −o. accs[b, :, i] is row y0 + i of band b:
     (Σw, Σw·c) of its own rows (i < band_h, starting at the centre's (1, c)), then the partial sums of the
@@ -275,6 +279,7 @@ def _filter_bilateral(start, stop, pk, radius, band_h, accs):
     them (flushed when the row leaves the ring)."""
     _prefer_512_bit()
     h, w = pk.shape[1], pk.shape[2]
+    dch = _D if pk.shape[0] == _NCH else _C  # the compared colour: its own channels or the averaged one
     r = radius
     nring = r + 1
     zero = np.float32(0.0)
@@ -343,7 +348,7 @@ def _filter_bilateral(start, stop, pk, radius, band_h, accs):
                             ka = ((pa - c0) // _VEC) * _VEC
                             kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
                             kb = ka + dx - lo
-                            _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2)
+                            _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2, dch)
                     _flush(acc, y - y0, aa, CA, c0, CA, w)
                 for s in range(nring):
                     if slot_row[s] >= 0:
@@ -563,31 +568,37 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         run(_filter_nlm, -(-h // tile_h) * -(-w // tile_w), col, feat, coef, theta0, theta_nlm, col_pad, var_pad,
             pad, config.radius, config.nlm_patch_radius, np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
         return out
-    pk = _pack(col, cvar, feat, coef, theta0, color_coefficients(theta, config))
-    del col, cvar, feat, coef, theta0  # the packed copy is all the kernel reads
+    dcol, dvar = distance_color(col, cvar, config.color_distance)
+    pk = _pack(col, dvar, feat, coef, theta0, color_coefficients(theta, config),
+               None if config.color_distance == "linear" else dcol)
+    del col, cvar, feat, coef, theta0, dcol, dvar  # the packed copy is all the kernel reads
     return _run_bilateral(pk, config.radius)
 
 
 def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndarray, theta0: np.ndarray,
               lam: np.ndarray, radius: int, *, tile: tuple[int, int] | None = None,
-              band_h: int = BAND_H) -> np.ndarray:
+              band_h: int = BAND_H, color_distance: str = "linear") -> np.ndarray:
     """The "bilateral" filter from planar inputs: (H, W, 3) float32.
 
     col/cvar (3, H, W), feat/coef (13, H, W) (coef = θ_k / max(floor, σ²_iq) of the centre), theta0 (H, W),
     lam (H, W) the colour coefficient λ of each centre pixel; all float32 (converted otherwise).
     ``tile`` is accepted for symmetry with apply_filter and has no effect (work items are bands of
-    ``band_h`` rows; the result depends on band_h, not on the thread count)."""
-    return _run_bilateral(_pack(col, cvar, feat, coef, theta0, lam), radius, band_h)
+    ``band_h`` rows; the result depends on band_h, not on the thread count). ``color_distance``: see
+    lbf.filter.config.FilterConfig."""
+    dcol, dvar = distance_color(np.asarray(col, np.float32), np.asarray(cvar, np.float32), color_distance)
+    return _run_bilateral(_pack(col, dvar, feat, coef, theta0, lam, None if color_distance == "linear" else dcol),
+                          radius, band_h)
 
 
 _LOG2E64 = 1.4426950408889634
 
 
-def _pack(col, cvar, feat, coef, theta0, lam) -> np.ndarray:
-    """(_NCH, H, W) float32: the per-pixel channels of the bilateral kernel (_F.._M), the exponent factors
-    times log2(e)."""
+def _pack(col, cvar, feat, coef, theta0, lam, dcol=None) -> np.ndarray:
+    """(_NCH, H, W) float32 (without ``dcol``: (_NCH − 3, H, W)): the per-pixel channels of the bilateral kernel
+    (_F.._D), the exponent factors times log2(e). ``cvar`` is the colour term's variance, ``dcol`` the colour it
+    compares when that is not ``col``."""
     h, w = theta0.shape
-    pk = np.empty((_NCH, h, w), np.float32)
+    pk = np.empty((_NCH if dcol is not None else _NCH - 3, h, w), np.float32)
     pk[_F:_F + FEATURE_CHANNELS] = feat
     np.multiply(coef, np.float32(_LOG2E64), out=pk[_K:_K + FEATURE_CHANNELS], casting="unsafe")
     pk[_C:_C + 3] = col
@@ -595,6 +606,8 @@ def _pack(col, cvar, feat, coef, theta0, lam) -> np.ndarray:
     np.multiply(theta0, np.float32(_LOG2E64), out=pk[_T], casting="unsafe")
     np.multiply(lam, np.float32(_LOG2E64), out=pk[_L], casting="unsafe")
     pk[_M] = _CUTOFF2
+    if dcol is not None:
+        pk[_D:_D + 3] = dcol
     return pk
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from lbf import channels as ch
-from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
+from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig, distance_color
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
 #: Upper bound on the elements of one chunk's largest temporary (neighbours × 13 feature channels).
@@ -50,7 +50,8 @@ class ImageTensors:
     width: int
     planar: dict = field(default_factory=dict, repr=False, compare=False)  # name -> (C, H, W) ndarray
     _padded: dict = field(default_factory=dict, repr=False, compare=False)  # pad -> padded colour/var
-    _packed: dict = field(default_factory=dict, repr=False, compare=False)  # radius -> _kernels.pack_image
+    _packed: dict = field(default_factory=dict, repr=False, compare=False)  # (radius, mode) -> pack_image
+    _distance: dict = field(default_factory=dict, repr=False, compare=False)  # mode -> compared colour/var
 
     @property
     def dtype(self) -> torch.dtype:
@@ -65,16 +66,33 @@ class ImageTensors:
                                  np.pad(self.planar["color_var"], p, mode="edge"))
         return self._padded[pad]
 
-    def packed(self, radius: int) -> np.ndarray:
+    def distance(self, mode: str) -> dict:
+        """The colour and variance the bilateral colour term compares (lbf.filter.config.distance_color) for
+        ``mode``: flat (H·W, 3) tensors "color", "color_var" and their planar (3, H, W) arrays "planar_color",
+        "planar_var"; for "linear" the image's own arrays. Cached per mode."""
+        if mode not in self._distance:
+            pl = self.planar
+            dcol, dvar = distance_color(pl["color"], pl["color_var"], mode)
+
+            def flat(a: np.ndarray) -> torch.Tensor:
+                return torch.from_numpy(np.ascontiguousarray(np.moveaxis(a, 0, -1).reshape(-1, 3)))
+
+            self._distance[mode] = ({"color": self.color, "color_var": self.color_var} if mode == "linear" else
+                                    {"color": flat(dcol), "color_var": flat(dvar)})
+            self._distance[mode].update(planar_color=dcol, planar_var=dvar)
+        return self._distance[mode]
+
+    def packed(self, radius: int, mode: str = "linear") -> np.ndarray:
         """The numba training kernels' packed copy (_kernels.pack_image) of the planar arrays, cached per radius
-        (a training loop filters the same images every step)."""
-        if radius not in self._packed:
+        and colour-distance mode (a training loop filters the same images every step)."""
+        if (radius, mode) not in self._packed:
             from lbf.filter import _kernels
 
             self._packed.clear()
-            pl = self.planar
-            self._packed[radius] = _kernels.pack_image(pl["color"], pl["color_var"], pl["features"], radius)
-        return self._packed[radius]
+            pl, dist = self.planar, self.distance(mode)
+            self._packed[radius, mode] = _kernels.pack_image(pl["color"], dist["planar_var"], pl["features"],
+                                                             radius, dcol=dist["planar_color"])
+        return self._packed[radius, mode]
 
 
 def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32) -> ImageTensors:
@@ -175,6 +193,7 @@ def _centre(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, config: Filte
         "a": 1.0 / img.feature_var[i].clamp_min(config.feature_var_floor),
         "c": img.color[i],
         "v": img.color_var[i],
+        "dist": img.distance(config.color_distance),  # what the bilateral colour term compares
     }
 
 
@@ -196,9 +215,10 @@ def _chunk_terms(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, cen: dic
         cols.append(nlm[..., None])
         const = None
     else:
-        vj = img.color_var[j]
-        const = config.color_coefficient * (
-            (cen["c"][:, None, :] - cj) ** 2 / (COLOR_VAR_EPS + cen["v"][:, None, :] + vj)).sum(-1)
+        dist, i = cen["dist"], cen["idx"]
+        uj, vj = dist["color"][j], dist["color_var"][j]
+        const = config.color_coefficient * ((dist["color"][i][:, None, :] - uj) ** 2
+                                             / (COLOR_VAR_EPS + dist["color_var"][i][:, None, :] + vj)).sum(-1)
         if config.variant == "bilateral_color":  # the colour term times θ_colour: one more D column
             cols.append(const[..., None])
             const = None
@@ -272,7 +292,7 @@ def _numba_forward(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta:
     npdt = pl["color"].dtype
     dt = npdt.type
     r = config.radius
-    pk = img.packed(r)
+    pk = img.packed(r, config.color_distance)
     win = config.window
     if nlm is not None:  # (N, (2r+1)^2) -> (N, 2r+1, chunks·CHUNK): one zero-padded row per window row
         ndist = np.zeros((nlm.shape[0], win, _kernels.row_chunks(r) * _kernels.CHUNK), npdt)

@@ -206,6 +206,8 @@ class CBFParams:
     visibility: float = 2.6
     radius: int = 27
     tile: int = 512
+    #: the colour term's distance, lbf.filter.config.COLOR_DISTANCES ("linear": the LBF paper's)
+    color_distance: str = "linear"
 
     def __post_init__(self) -> None:
         for name in ch.THETA_NAMES:
@@ -232,7 +234,8 @@ class FixedThetaDenoiser(_FilterDenoiser):
         self.params = replace(CBFParams(), **options)  # TypeError names an unknown option
         from lbf.filter.config import FilterConfig
 
-        self.config = FilterConfig(radius=self.params.radius, variant="bilateral")
+        self.config = FilterConfig(radius=self.params.radius, variant="bilateral",
+                                   color_distance=self.params.color_distance)
         self.tile, self.progress = self.params.tile, bool(progress)
 
     def theta_for(self, inputs: Any) -> np.ndarray:
