@@ -118,8 +118,9 @@ _BILATERAL_OPTS = dict(_KERNEL_OPTS, fastmath={"nnan", "ninf", "nsz", "arcp", "c
 #: coefficients θ_k/max(floor, σ²)·log2(e), colour (the value averaged), the colour term's variance,
 #: θ0·log2(e), λ·log2(e), the pixel's exponent limit (EXPONENT_CUTOFF·log2(e) in the image, −1 in scratch
 #: columns outside it: a pair's weight for centre A is 0 unless A's exponent is below B's limit, so partners
-#: outside the image weigh 0), and, for a colour distance other than "linear" only, the colour the colour
-#: term compares (_D; "linear" compares _C itself: ``pk`` then has _NCH − 3 channels).
+#: outside the image weigh 0), and the colour the colour term compares (_D: a copy of _C for the "linear"
+#: distance; a run-time channel offset or a second kernel to skip the copy measured slower or compiled
+#: badly, docs/benchmarks.md).
 #: The log2(e) factors make the exponents base-2: w = 2^(−e2), e2 = e·log2(e).
 _F, _K, _C, _V, _T, _L = 0, FEATURE_CHANNELS, 2 * FEATURE_CHANNELS, 2 * FEATURE_CHANNELS + 3, \
     2 * FEATURE_CHANNELS + 6, 2 * FEATURE_CHANNELS + 7
@@ -179,9 +180,9 @@ def exp2_neg_array(e: np.ndarray) -> np.ndarray:
 
 
 @njit(inline="always", fastmath=True, error_model="numpy")
-def _pair_pass(ra, rb, aa, ab, n, s2, dch):
+def _pair_pass(ra, rb, aa, ab, n, s2):
     """Both directions of n pixel pairs (A = ra[k], B = rb[k]) at one offset: the squared feature and colour
-    differences once (the colour of channels dch.. : _C, or _D for a compressed colour distance), then e_A with A's coefficients and e_B with B's (base 2), w = 2^(−e) if e is below the
+    differences once (of the compared colour _D), then e_A with A's coefficients and e_B with B's (base 2), w = 2^(−e) if e is below the
     partner's limit, else 0; aa += (w_A, w_A·c_B), ab += (w_B, w_B·c_A). ra/aa: flat rows of stride CA,
     rb/ab: stride CB. No branch per pair: the limit is a select."""
     zero = np.float32(0.0)
@@ -197,7 +198,7 @@ def _pair_pass(ra, rb, aa, ab, n, s2, dch):
             eb += rb[(_K + q) * CB + k] * d
         cd = zero
         for c in range(3):
-            d = ra[(dch + c) * CA + k] - rb[(dch + c) * CB + k]
+            d = ra[(_D + c) * CA + k] - rb[(_D + c) * CB + k]
             cd += d * d / (eps + ra[(_V + c) * CA + k] + rb[(_V + c) * CB + k])
         ea2 = ra[_L * CA + k] * cd
         eb2 = rb[_L * CB + k] * cd
@@ -239,12 +240,11 @@ def _aligned(n):
 
 @njit(inline="always", error_model="numpy")
 def _copy_row(dst, stride, pk, y, x0, n):
-    """dst[ch·stride + k] = pk[ch, y, x0 + k] for k < n (0 outside the image, limit −1 there), every channel
-    of ``pk``."""
+    """dst[ch·stride + k] = pk[ch, y, x0 + k] for k < n (0 outside the image, limit −1 there)."""
     w = pk.shape[2]
     zero = np.float32(0.0)
     qlo, qhi = max(0, x0), min(w, x0 + n)
-    for ch in range(pk.shape[0]):
+    for ch in range(_NCH):
         fill = np.float32(-1.0) if ch == _M else zero
         d = dst[ch * stride:ch * stride + n]
         for k in range(min(n, qlo - x0)):
@@ -269,7 +269,7 @@ def _flush(acc, row, src, stride, x0, n, w):
 def _filter_bilateral(start, stop, pk, radius, band_h, accs):
     """"bilateral" variant, sums of bands [start, stop) of band_h rows into accs (bands, 4, band_h + radius, W).
 
-    pk (_NCH, H, W) or (_NCH − 3, H, W) float32: the packed channels (_F.._D above). A band computes each pixel pair (p, p + o)
+    pk (_NCH, H, W) float32: the packed channels (_F.._D above). A band computes each pixel pair (p, p + o)
     whose first partner p lies in its rows, once, for o in the half plane (dy > 0, or dy = 0 and dx > 0):
     it serves both centres, p with offset o and p + o with offset −o. accs[b, :, i] is row y0 + i of band b:
     (Σw, Σw·c) of its own rows (i < band_h, starting at the centre's (1, c)), then the partial sums of the
@@ -279,7 +279,6 @@ def _filter_bilateral(start, stop, pk, radius, band_h, accs):
     them (flushed when the row leaves the ring)."""
     _prefer_512_bit()
     h, w = pk.shape[1], pk.shape[2]
-    dch = _D if pk.shape[0] == _NCH else _C  # the compared colour: its own channels or the averaged one
     r = radius
     nring = r + 1
     zero = np.float32(0.0)
@@ -348,7 +347,7 @@ def _filter_bilateral(start, stop, pk, radius, band_h, accs):
                             ka = ((pa - c0) // _VEC) * _VEC
                             kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
                             kb = ka + dx - lo
-                            _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2, dch)
+                            _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2)
                     _flush(acc, y - y0, aa, CA, c0, CA, w)
                 for s in range(nring):
                     if slot_row[s] >= 0:
@@ -594,11 +593,10 @@ _LOG2E64 = 1.4426950408889634
 
 
 def _pack(col, cvar, feat, coef, theta0, lam, dcol=None) -> np.ndarray:
-    """(_NCH, H, W) float32 (without ``dcol``: (_NCH − 3, H, W)): the per-pixel channels of the bilateral kernel
-    (_F.._D), the exponent factors times log2(e). ``cvar`` is the colour term's variance, ``dcol`` the colour it
-    compares when that is not ``col``."""
+    """(_NCH, H, W) float32: the per-pixel channels of the bilateral kernel (_F.._D), the exponent factors times
+    log2(e). ``cvar`` is the colour term's variance, ``dcol`` the colour it compares (None: ``col``)."""
     h, w = theta0.shape
-    pk = np.empty((_NCH if dcol is not None else _NCH - 3, h, w), np.float32)
+    pk = np.empty((_NCH, h, w), np.float32)
     pk[_F:_F + FEATURE_CHANNELS] = feat
     np.multiply(coef, np.float32(_LOG2E64), out=pk[_K:_K + FEATURE_CHANNELS], casting="unsafe")
     pk[_C:_C + 3] = col
@@ -606,8 +604,7 @@ def _pack(col, cvar, feat, coef, theta0, lam, dcol=None) -> np.ndarray:
     np.multiply(theta0, np.float32(_LOG2E64), out=pk[_T], casting="unsafe")
     np.multiply(lam, np.float32(_LOG2E64), out=pk[_L], casting="unsafe")
     pk[_M] = _CUTOFF2
-    if dcol is not None:
-        pk[_D:_D + 3] = dcol
+    pk[_D:_D + 3] = col if dcol is None else dcol
     return pk
 
 
