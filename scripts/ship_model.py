@@ -4,6 +4,11 @@
 default.json records where the model came from (run, dataset, command, validation metrics) and a numerical
 fingerprint of the feature code it was trained with (the secondary features of a fixed synthetic input), so
 tests/test_shipped_model.py fails if the feature extraction changes without retraining the model.
+
+``--set-color-distance MODE`` changes the installed model's filter instead (no run, no retraining): the
+bilateral colour term's distance in the ONNX metadata and default.json, with the reason recorded under
+"changes". The network's weights stay as trained. Used when a filter change measured better with the shipped
+θ on validation scenes (docs/benchmarks.md).
 """
 from __future__ import annotations
 
@@ -29,9 +34,18 @@ def feature_fingerprint() -> list[float]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("run", type=Path, help="training run folder")
-    p.add_argument("--command", required=True, help="the lbf train command that produced the run (recorded)")
+    p.add_argument("run", type=Path, nargs="?", help="training run folder")
+    p.add_argument("--command", help="the lbf train command that produced the run (recorded; needed with RUN)")
+    p.add_argument("--set-color-distance", choices=("linear", "compressed"),
+                   help="instead of installing a run: set the installed model's colour distance (FilterConfig)")
+    p.add_argument("--why", default="", help="with --set-color-distance: the reason, recorded in default.json")
     args = p.parse_args(argv)
+    if args.set_color_distance:
+        if args.run is not None or not args.why:
+            p.error("--set-color-distance takes no RUN and needs --why")
+        return set_color_distance(args.set_color_distance, args.why)
+    if args.run is None or not args.command:
+        p.error("RUN and --command are required (or --set-color-distance)")
     MODELS.mkdir(parents=True, exist_ok=True)
     onnx_path = MODELS / "default.onnx"
     rc = subprocess.call([sys.executable, "-m", "lbf", "export", str(args.run), "--out", str(onnx_path), "--force"])
@@ -48,6 +62,35 @@ def main(argv: list[str] | None = None) -> int:
             "fingerprint_input": "lbf.synthetic.synthetic_buffers(48, 48, 8, seed=0) -> prepare_inputs -> secondary.mean(0)"}
     write_json_atomic(MODELS / "default.json", info)
     print(f"installed {onnx_path} ({onnx_path.stat().st_size} bytes) and default.json")
+    return 0
+
+
+def set_color_distance(mode: str, why: str) -> int:
+    """Rewrite the installed model's filter config (ONNX metadata + default.json) with color_distance = mode."""
+    import json
+
+    import onnx
+
+    from lbf.config import config_from_dict, config_to_dict
+    from lbf.filter.config import FilterConfig
+    from lbf.fsutil import write_json_atomic
+    from lbf.inference.onnx_model import KEY_FILTER, canonical_json
+
+    onnx_path, info_path = MODELS / "default.onnx", MODELS / "default.json"
+    model = onnx.load(str(onnx_path))
+    props = {p.key: p for p in model.metadata_props}
+    before = config_from_dict(FilterConfig, json.loads(props[KEY_FILTER].value))
+    after = config_to_dict(FilterConfig(**{**config_to_dict(before), "color_distance": mode}))
+    props[KEY_FILTER].value = canonical_json(after)
+    tmp = onnx_path.with_suffix(".onnx.tmp")
+    onnx.save(model, str(tmp))
+    tmp.replace(onnx_path)
+    info = json.loads(info_path.read_text())
+    info["filter_config"] = after
+    info.setdefault("changes", []).append({"color_distance": [before.color_distance, mode], "why": why,
+                                           "network": "unchanged (trained with the earlier filter config)"})
+    write_json_atomic(info_path, info)
+    print(f"{onnx_path}: color_distance {before.color_distance} -> {mode}")
     return 0
 
 

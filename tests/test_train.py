@@ -625,3 +625,27 @@ def test_image_weights_keep_sources_apart(monkeypatch, tmp_path):
     ims = [SimpleNamespace(scene_id="a", spp=4, source=s) for s in errs]
     assert weighting.image_weights(ims, "baseline", 3, 0.01, tmp_path) == pytest.approx([0.5, 2.0])
     assert weighting.image_weights(ims, "baseline", 3, 0.01, tmp_path) == pytest.approx([0.5, 2.0])  # cached apart
+
+
+def test_color_distance_auto_resolves_by_variant_and_old_runs_resume_linear(dataset, tmp_path):
+    """auto = compressed for the bilateral variants, linear for nlm; compressed + nlm is a usage error; a run
+    folder saved before the option existed (no color_distance in config.json) counts as linear, so auto is
+    refused there and --color-distance linear accepted."""
+    from dataclasses import replace
+
+    from lbf.config import config_to_dict
+    from lbf.errors import UsageError
+    from lbf.train.loop import check_run_folder, filter_config_of
+
+    assert filter_config_of(_cfg(dataset, tmp_path / "a")).color_distance == "compressed"
+    assert filter_config_of(_cfg(dataset, tmp_path / "b", variant="nlm")).color_distance == "linear"
+    with pytest.raises(UsageError, match="nlm"):
+        _cfg(dataset, tmp_path / "c", variant="nlm", color_distance="compressed").validate()
+    old = tmp_path / "old"
+    old.mkdir()
+    saved = config_to_dict(_cfg(dataset, old))
+    del saved["color_distance"]
+    (old / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(Exception, match="color_distance: saved 'linear', given 'auto'"):
+        check_run_folder(_cfg(dataset, old))
+    check_run_folder(replace(_cfg(dataset, old), color_distance="linear"))

@@ -44,9 +44,11 @@ class TrainConfig:
     variant: str = field(default="bilateral", metadata=_h(
         "filter variant: colour term per pixel (bilateral), NL-means patch (nlm), or per pixel times a learned "
         "per-pixel weight (bilateral_color)", choices=("bilateral", "nlm", "bilateral_color")))
-    color_distance: str = field(default="linear", metadata=_h(
-        "what the bilateral colour term compares: the linear colour (LBF) or the compressed c/(1+c) with its "
-        "variance mapped by the derivative (docs/filter.md)", choices=("linear", "compressed")))
+    color_distance: str = field(default="auto", metadata=_h(
+        "what the bilateral colour term compares: the linear colour (the LBF paper's) or the compressed c/(1+c) "
+        "with its variance mapped by the derivative (docs/filter.md; measured better, docs/benchmarks.md); auto: "
+        "compressed for the bilateral variants, linear for nlm (whose patch distance is linear only)",
+        choices=("auto", "linear", "compressed")))
     radius: int = field(default=27, metadata=_h("filter window radius r (window (2r+1)^2)"))
     loss_epsilon: float = field(default=0.01, metadata=_h("epsilon of the relative-MSE loss"))
     seed: int = field(default=0, metadata=_h("seed of the validation split, initialisation and pixel sampling"))
@@ -94,8 +96,9 @@ class TrainConfig:
             (0 < self.lr_min_factor <= 1, f"--lr-min-factor {self.lr_min_factor}: must be in (0, 1]"),
             (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"--hidden {list(self.hidden)}: sizes >= 1"),
             (self.radius >= 1, f"--radius {self.radius}: must be at least 1"),
-            (self.color_distance == "linear" or self.variant != "nlm",
-             f"--color-distance {self.color_distance}: the nlm variant's patch distance is linear only"),
+            (self.color_distance != "compressed" or self.variant != "nlm",
+             f"--color-distance {self.color_distance}: the nlm variant's patch distance is linear only; "
+             f"use linear or auto with --variant nlm"),
             (self.loss_epsilon > 0, f"--loss-epsilon {self.loss_epsilon}: must be > 0"),
             (self.threads >= 0, f"--threads {self.threads}: must be >= 0"),
             (self.ref_noise_target > 0 and self.ref_noise_target < float("inf"),
@@ -112,3 +115,10 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise UsageError(message)
+
+
+def resolved_color_distance(cfg: "TrainConfig") -> str:
+    """The FilterConfig.color_distance of a run: --color-distance, with auto resolved by the variant."""
+    if cfg.color_distance == "auto":
+        return "linear" if cfg.variant == "nlm" else "compressed"
+    return cfg.color_distance

@@ -23,6 +23,7 @@ import contextlib
 import csv
 import dataclasses
 import io
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -43,7 +44,7 @@ from lbf.model import LBFNet
 from lbf.train import distributed
 from lbf.train.checkpoint import (CheckpointError, check_resumable, config_digest, load_checkpoint, save_checkpoint,
                                   write_bytes_atomic)
-from lbf.train.config import RESUMABLE_FIELDS, TrainConfig
+from lbf.train.config import RESUMABLE_FIELDS, TrainConfig, resolved_color_distance
 from lbf.train.distributed import DistContext
 from lbf.train.data import (TrainingImage, cache_dir_for, extra_images, fit_standardisation, load_images,
                              split_scenes)
@@ -59,7 +60,7 @@ class NonFiniteTraining(LbfError):
 
 
 def filter_config_of(cfg: TrainConfig) -> FilterConfig:
-    return FilterConfig(radius=cfg.radius, variant=cfg.variant, color_distance=cfg.color_distance)
+    return FilterConfig(radius=cfg.radius, variant=cfg.variant, color_distance=resolved_color_distance(cfg))
 
 
 @contextlib.contextmanager
@@ -252,6 +253,9 @@ def check_run_folder(cfg: TrainConfig) -> RunPaths:
                          f"checkpoints/, metrics.csv)")
     if paths.config.exists():
         saved = load_config(paths.config, TrainConfig)
+        if "color_distance" not in json.loads(paths.config.read_text()):
+            # a run from before the option trained with the linear colour term (auto would now mean compressed)
+            saved = dataclasses.replace(saved, color_distance="linear")
         check_same_config(config_to_dict(saved), config_to_dict(cfg), RESUMABLE_FIELDS, str(paths.run))
     return paths
 
