@@ -517,15 +517,70 @@ def test_fast_bilateral_independent_of_tiles_threads_and_aligned_crops(rng):
                                   _bilateral_with_lambda(inp, theta, cfg, np.full((h, w), 0.3, np.float32)))
 
 
-def test_fast_nlm_aligned_crops_match_the_full_image(rng):
-    """The nlm kernel: a crop starting at a multiple of 64 columns gives its inner pixels the same bits."""
-    h, w, r = 17, 150, 4
+def _nlm_planar(inp, theta, cfg, **kw):
+    col, cvar, feat, coef, theta0 = fast.planar_inputs(inp, theta, cfg)
+    return fast.nlm(col, cvar, feat, coef, theta0, theta[..., 6], cfg.radius, cfg.nlm_patch_radius, **kw)
+
+
+@pytest.mark.parametrize("h, w, radius, patch_r, band_h", [(23, 70, 5, 3, 7), (19, 45, 4, 1, 1), (9, 300, 6, 2, 4),
+                                                           (5, 140, 66, 3, 32)])
+def test_fast_nlm_bands_match_torch(rng, h, w, radius, patch_r, band_h):
+    """The banded nlm kernel against torch: bands shorter than the radius (partial sums from several bands
+    above), the 7-tap and the generic patch sums, two 256-column superchunks (w = 300), r = 66 with two blocks
+    of horizontal offsets, every pixel near a border in (5, 140); the same bits on 1 or 2 threads."""
     inp = random_inputs(rng, h, w)
-    cfg = FilterConfig(radius=r, variant="nlm", nlm_patch_radius=2)
+    cfg = FilterConfig(radius=radius, variant="nlm", nlm_patch_radius=patch_r)
+    theta = (0.05 * rng.random((h, w, 7))).astype(np.float32)
+    theta[..., 6] = 0.2 + rng.random((h, w))
+    theta[-3:, :3, 0] = 5.0  # the cutoff and the offset skip
+    got = _nlm_planar(inp, theta, cfg, band_h=band_h)
+    want = torch_at(inp, theta, cfg)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+    # θ_nlm matters: a 10x larger one changes the result
+    th10 = theta.copy()
+    th10[..., 6] *= 10
+    assert np.abs(_nlm_planar(inp, th10, cfg, band_h=band_h) - got).max() > 1e-3
+    try:
+        for n in (1, 2):
+            _parallel.set_num_threads(n)
+            np.testing.assert_array_equal(_nlm_planar(inp, theta, cfg, band_h=band_h), got)
+    finally:
+        _parallel.set_num_threads(None)
+
+
+def test_fast_nlm_aligned_crops_match_the_full_image(rng):
+    """The nlm kernel: a crop starting at a multiple of 64 columns gives its inner pixels (window and patch
+    inside the crop) the same bits, and so does any tile argument or thread count. A crop at a multiple of 64
+    rows: the pixels below its first band and the r rows its pairs reach (a band's column sums start at its
+    top row, so the first band's distances see the crop's clamped border; lbf.inference.method.pipeline_halo
+    adds BAND_H rows for nlm)."""
+    h, w, r = 160, 330, 4
+    inp = random_inputs(rng, h, w)
+    cfg = FilterConfig(radius=r, variant="nlm", nlm_patch_radius=3)
     theta = (0.05 * rng.random((h, w, 7))).astype(np.float32)
     theta[..., 6] = 0.5 + rng.random((h, w))
     full = fast.apply_filter(inp, theta, cfg)
-    x0, m = 64, r + cfg.nlm_patch_radius
-    crop = fast.apply_filter(inp.crop(0, h, x0, w), theta[:, x0:], cfg)
-    np.testing.assert_array_equal(crop[:, m:], full[:, x0 + m:])
-    assert np.abs(crop[:, :m] - full[:, x0:x0 + m]).max() > 0
+    np.testing.assert_array_equal(fast.apply_filter(inp, theta, cfg, tile=(8, 16)), full)
+    try:
+        for n in (1, 2):
+            _parallel.set_num_threads(n)
+            np.testing.assert_array_equal(fast.apply_filter(inp, theta, cfg), full)
+    finally:
+        _parallel.set_num_threads(None)
+    m = r + cfg.nlm_patch_radius
+    for x0 in (64, 128):
+        crop = fast.apply_filter(inp.crop(0, h, x0, w), theta[:, x0:], cfg)
+        np.testing.assert_array_equal(crop[:, m:], full[:, x0 + m:])
+        assert np.abs(crop[:, :m] - full[:, x0:x0 + m]).max() > 0
+    y0 = 64
+    crop = fast.apply_filter(inp.crop(y0, h, 64, w), theta[y0:, 64:], cfg)
+    top = fast.BAND_H + r
+    np.testing.assert_array_equal(crop[top:, m:], full[y0 + top:, 64 + m:])
+    assert np.abs(crop[:m] - full[y0:y0 + m, 64:]).max() > 0
+
+
+def test_fast_nlm_rejects_large_patch(rng):
+    inp = random_inputs(rng, 6, 6)
+    cfg = FilterConfig(radius=1, variant="nlm", nlm_patch_radius=fast.NLM_MAX_PATCH_RADIUS + 1)
+    with pytest.raises(ValueError, match="nlm_patch_radius"):
+        fast.apply_filter(inp, np.zeros((6, 6, 7), np.float32), cfg)

@@ -15,12 +15,14 @@ Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every p
   exponent-bit construction because numba has no vectorised libm exp here; neighbours with
   e >= EXPONENT_CUTOFF get weight 0 (as in the torch version, a select), and a whole offset is skipped
   when θ0·‖Δp‖² alone reaches the cutoff for every pixel of the band and the rows it reaches;
-- "nlm" variant (its own kernel, _filter_nlm, so the bilateral methods never compile it): for each tile
-  and offset the per-pixel colour term is computed on the tile plus a patch-radius margin, then
-  box-summed over the patch with running sums (patch pixels outside the image take the nearest border
-  value, as in torch).
-Memory: a packed copy of the inputs (~35 floats per pixel; nlm: planar and padded copies) plus the
-accumulators (bilateral: 4·(BAND_H + r)/BAND_H floats per pixel; nlm: per tile); nothing else scales with r.
+- "nlm" variant (its own kernel, _filter_nlm, so the bilateral methods never compile it): the same bands,
+  symmetric pairs, packed scratch rows, 512-bit pair loop and base-2 weights, with the colour term a patch
+  distance: per band, 256-column superchunk and offset, the per-position colour term of both directions on
+  the band plus the patch margin, running sums down the columns (started at the band's top row) and a
+  horizontal patch sum give a table row of distances for all first partners of a band row, which its pair
+  passes read (patch pixels outside the image take the nearest border value, as in torch).
+Memory: a packed copy of the inputs (~35 floats per pixel; nlm: 32, plus the planar colour and variance) plus
+the accumulators (4·(BAND_H + r)/BAND_H floats per pixel); nothing else scales with r.
 """
 from __future__ import annotations
 
@@ -35,10 +37,6 @@ from lbf._parallel import run
 from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
-#: Tile of the nlm kernel (offset-outer loop: few rows keep a tile's data in L2 across offsets). Its
-#: running sums start at the tile's top row, so its bits depend on this grid (fixed: tiled == untiled).
-NLM_TILE_H = 8
-NLM_TILE_W = 512
 
 
 @intrinsic
@@ -77,23 +75,9 @@ def _prefer_512_bit(typingctx):
 _LOG2E = np.float32(1.4426950408889634)
 _LN2 = np.float32(0.6931471805599453)
 _ONE = np.float32(1.0)
-_C2, _C3, _C4 = np.float32(1 / 2), np.float32(1 / 6), np.float32(1 / 24)
-_C5, _C6, _C7 = np.float32(1 / 120), np.float32(1 / 720), np.float32(1 / 5040)
 # degree-5 fit of exp on [−ln2/2, ln2/2] (least squares on Chebyshev nodes, relative error, p(0) = 1)
 _E1, _E2, _E3 = np.float32(0.9999995315749742), np.float32(0.4999914088477195), np.float32(0.16668114421940322)
 _E4, _E5 = np.float32(0.041898752157665455), np.float32(0.008261532498450642)
-
-
-@njit(inline="always", fastmath=True, error_model="numpy")
-def _exp_neg(e):
-    """exp(−e) for float32 e in [−87, 87]: 2^n · exp(x), |x| <= ln2/2, degree-7 Taylor polynomial
-    (the training kernels, lbf.filter._kernels, and the nlm kernel use this one; the bilateral kernel
-    uses _exp2_neg)."""
-    t = -e * _LOG2E
-    n = np.floor(t + np.float32(0.5))
-    x = (t - n) * _LN2
-    p = _ONE + x * (_ONE + x * (_C2 + x * (_C3 + x * (_C4 + x * (_C5 + x * (_C6 + x * _C7))))))
-    return p * _bits_to_float32((np.int32(n) + np.int32(127)) << np.int32(23))
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
@@ -214,15 +198,6 @@ def _pair_pass(ra, rb, aa, ab, n, s2):
         for c in range(3):
             aa[(1 + c) * CA + k] += wa * rb[(_C + c) * CB + k]
             ab[(1 + c) * CB + k] += wb * ra[(_C + c) * CA + k]
-
-
-@njit(inline="always", error_model="numpy")
-def _tile_box(tile, ntx, tile_h, tile_w, h, w):
-    """(y0, x0, y1, x1): rows [y0, y1) and columns [x0, x1) of work item ``tile`` in a row-major grid of
-    tile_h × tile_w tiles, ntx per row, over an h × w image (edge tiles are cut at the image)."""
-    y0 = (tile // ntx) * tile_h
-    x0 = (tile % ntx) * tile_w
-    return y0, x0, min(h, y0 + tile_h), min(w, x0 + tile_w)
 
 
 @njit(inline="always", error_model="numpy")
@@ -372,144 +347,291 @@ def _finish_bilateral(start, stop, accs, band_h, radius, out):
                     out[y, x, c] = s[1 + c] * inv
 
 
-# ---------------------------------------------------------------- nlm: per tile and offset
+# ---------------------------------------------------------------- nlm: symmetric pairs in bands, patch distances per offset
 
-@njit(**_KERNEL_OPTS)
-def _spatial_feature_term(e, theta0, feat, coef, s2, y, yj, xa, xb, ja, jb):
-    """e[:xb-xa] = θ0·‖Δp‖² + Σ_q coef_q·(f_iq − f_jq)² for row y against row yj (shared by both variants)."""
-    n = xb - xa
-    # 1-D views indexed from 0 so LLVM sees non-negative, contiguous accesses and vectorises
-    t0 = theta0[y, xa:xb]
-    for k in range(n):
-        e[k] = t0[k] * s2
-    for q in range(feat.shape[0]):
-        fi = feat[q, y, xa:xb]
-        fj = feat[q, yj, ja:jb]
-        cq = coef[q, y, xa:xb]
-        for k in range(n):
-            d = fi[k] - fj[k]
-            e[k] += cq[k] * d * d
+#: Packed per-pixel channels of the nlm kernel (first axis of its ``pk``): features, coefficients·log2(e),
+#: colour, θ0·log2(e), θ_nlm·log2(e)/(3·(2·patch_r + 1)²) and the exponent limit (as _M above).
+_NF, _NK, _NC, _NT, _NN = 0, FEATURE_CHANNELS, 2 * FEATURE_CHANNELS, 2 * FEATURE_CHANNELS + 3, \
+    2 * FEATURE_CHANNELS + 4
+_NM = 2 * FEATURE_CHANNELS + 5
+_NNCH = 2 * FEATURE_CHANNELS + 6
+#: Columns of first partners whose patch distances are computed together (4 chunks of CA: the patch margin
+#: of the distance pass is then 2·patch_r per 256 columns, not per 64), and the widths of the scratch rows:
+#: packed partners (SC + DXB), colour + variance with the patch margin (first partners SC + 64, partners
+#: SC + DXB + 64), so patch radii up to NLM_MAX_PATCH_RADIUS fit. Compile-time constants, as CA and CB.
+SC = 4 * CA
+_SB = SC + DXB
+_GA = SC + 64
+_GB = SC + DXB + 64
+NLM_MAX_PATCH_RADIUS = 24
+#: Horizontal offsets whose patch distances are kept at a time (a table row per offset, and per offset the
+#: 2·patch_r + 1 last rows of colour terms and the running column sums).
+NLM_DXS = 16
 
 
-@njit(**_KERNEL_OPTS)
-def _accumulate(e, col, acc, den, cutoff, ty, yj, xa, xb, ja, jb, x0):
-    """den/acc of tile row ty += w, w·c_j with w = exp(−e) (0 from the cutoff on), for row yj of col."""
-    n = xb - xa
+@njit(inline="always", fastmath=True, error_model="numpy")
+def _pair_pass_nlm(ra, rb, aa, ab, dd, n, s2):
+    """_pair_pass with the patch distance for the colour term: e_A += N_A·max(0, dd[k]), e_B += N_B·max(0,
+    dd[SC + k]) (the two directions' patch sums). ra/aa: stride SC, rb: _SB, ab: CB."""
     zero = np.float32(0.0)
-    dn = den[ty, xa - x0:xb - x0]
-    a0 = acc[0, ty, xa - x0:xb - x0]
-    a1 = acc[1, ty, xa - x0:xb - x0]
-    a2 = acc[2, ty, xa - x0:xb - x0]
-    c0 = col[0, yj, ja:jb]
-    c1 = col[1, yj, ja:jb]
-    c2 = col[2, yj, ja:jb]
     for k in range(n):
-        ex = e[k]
-        wgt = _exp_neg(ex) if ex < cutoff else zero
-        dn[k] += wgt
-        a0[k] += wgt * c0[k]
-        a1[k] += wgt * c1[k]
-        a2[k] += wgt * c2[k]
+        ea = ra[_NT * SC + k] * s2
+        eb = rb[_NT * _SB + k] * s2
+        for q in range(_HALF):
+            d = ra[(_NF + q) * SC + k] - rb[(_NF + q) * _SB + k]
+            d = d * d
+            ea += ra[(_NK + q) * SC + k] * d
+            eb += rb[(_NK + q) * _SB + k] * d
+        ea2 = ra[_NN * SC + k] * max(zero, dd[k])
+        eb2 = rb[_NN * _SB + k] * max(zero, dd[SC + k])
+        for q in range(_HALF, FEATURE_CHANNELS):
+            d = ra[(_NF + q) * SC + k] - rb[(_NF + q) * _SB + k]
+            d = d * d
+            ea2 += ra[(_NK + q) * SC + k] * d
+            eb2 += rb[(_NK + q) * _SB + k] * d
+        ea += ea2
+        eb += eb2
+        wa = _exp2_neg(ea)
+        wb = _exp2_neg(eb)
+        wa = wa if ea < rb[_NM * _SB + k] else zero
+        wb = wb if eb < ra[_NM * SC + k] else zero
+        aa[k] += wa
+        ab[k] += wb
+        for c in range(3):
+            aa[(1 + c) * SC + k] += wa * rb[(_NC + c) * _SB + k]
+            ab[(1 + c) * CB + k] += wb * ra[(_NC + c) * SC + k]
 
 
-@njit(**_KERNEL_OPTS)
-def _normalise(acc, den, y0, x0, out):
-    """out[y0 + ty, x0 + tx, c] = acc[c, ty, tx] / den[ty, tx] over the tile."""
-    th, tw = den.shape
-    for ty in range(th):
-        for tx in range(tw):
-            inv = np.float32(1.0) / den[ty, tx]
-            for c in range(3):
-                out[y0 + ty, x0 + tx, c] = acc[c, ty, tx] * inv
+@njit(inline="always", error_model="numpy")
+def _copy_row_nlm(dst, stride, pk, y, x0, n):
+    """dst[ch·stride + k] = pk[ch, y, x0 + k] for k < n (0 outside the image, limit −1 there)."""
+    w = pk.shape[2]
+    zero = np.float32(0.0)
+    qlo, qhi = max(0, x0), min(w, x0 + n)
+    for ch in range(_NNCH):
+        fill = np.float32(-1.0) if ch == _NM else zero
+        d = dst[ch * stride:ch * stride + n]
+        for k in range(min(n, qlo - x0)):
+            d[k] = fill
+        if qhi > qlo:
+            src = pk[ch, y, qlo:qhi]
+            for k in range(qhi - qlo):
+                d[qlo - x0 + k] = src[k]
+        for k in range(max(0, qhi - x0), n):
+            d[k] = fill
 
 
-@njit(**_KERNEL_OPTS)
-def _filter_nlm(start, stop, col, feat, coef, theta0, theta_nlm, col_pad, var_pad, pad,
-                radius, patch_r, cutoff, tile_h, tile_w, out):
-    """"nlm" variant, tiles [start, stop) (row-major over the image's tile grid) into out.
-
-    col (3,H,W), feat/coef (13,H,W), theta0/theta_nlm (H,W), col_pad/var_pad (3,H+2pad,W+2pad)
-    replicate-padded copies, out (H,W,3). All float32."""
+@njit(inline="always", error_model="numpy")
+def _copy_color_row(dst, stride, col, cvar, y, x0, n):
+    """dst[c·stride + k] = col[c, y', x'] and dst[(3 + c)·stride + k] = cvar[c, y', x'] for k < n, (y', x') =
+    (y, x0 + k) clamped into the image (patch pixels outside it take the nearest border value)."""
     h, w = col.shape[1], col.shape[2]
-    ntx = (w + tile_w - 1) // tile_w
-    eps = np.float32(COLOR_VAR_EPS)
+    yc = min(h - 1, max(0, y))
+    for c in range(3):
+        du = dst[c * stride:c * stride + n]
+        dv = dst[(3 + c) * stride:(3 + c) * stride + n]
+        su = col[c, yc]
+        sv = cvar[c, yc]
+        for k in range(n):
+            x = min(w - 1, max(0, x0 + k))
+            du[k] = su[x]
+            dv[k] = sv[x]
+
+
+@njit(**_BILATERAL_OPTS)
+def _filter_nlm(start, stop, pk, col, cvar, radius, patch_r, band_h, accs):
+    """"nlm" variant, sums of bands [start, stop) of band_h rows into accs (bands, 4, band_h + radius, W), as
+    _filter_bilateral (the same pairs, once each, the same accumulator layout and _finish_bilateral after it).
+
+    pk (_NNCH, H, W) float32: the packed channels (_NF.._NM); col, cvar (3, H, W) float32. The colour term of a
+    pair (p, q = p + o) is the patch sum D(p, q) = Σ_s g(p + s, q + s), s in the (2·patch_r + 1)² patch, with
+    g(a, b) = Σ_c (d_c² − (V_ac + min(V_ac, V_bc))) / (eps + V_ac + V_bc), d_c = u_ac − u_bc (and D(q, p) with
+    V_b in place of V_a in the numerator: both from the same position pairs). Per band and offset block:
+    superchunks of SC columns of first partners; per superchunk, offset row dy and group of NLM_DXS offsets
+    dx: for each g row (the band's rows plus the patch margin, top to bottom) and dx, the g row of both
+    directions, the running sums of the last 2·patch_r + 1 g rows (started at the band's top row: a fixed
+    grid), their horizontal patch sums (the distance table row); then each 64-column chunk's pair passes of
+    the band row that just became complete. Each chunk keeps its own partner sums (flushed in chunk order),
+    so the bits depend on the band and 64-column grids only."""
+    _prefer_512_bit()
+    h, w = pk.shape[1], pk.shape[2]
+    r = radius
+    pr = patch_r
+    np_ = 2 * pr + 1
     zero = np.float32(0.0)
-    npatch = np.float32((2 * patch_r + 1) * (2 * patch_r + 1) * 3)
-    for tile in range(start, stop):
-        y0, x0, y1, x1 = _tile_box(tile, ntx, tile_h, tile_w, h, w)
-        th, tw = y1 - y0, x1 - x0
-        acc = np.zeros((3, th, tw), np.float32)
-        den = np.zeros((th, tw), np.float32)
-        e = np.empty(tw, np.float32)
-        gh, gw = th + 2 * patch_r, tw + 2 * patch_r
-        g = np.empty((gh, gw), np.float32)
-        rows = np.empty((th, gw), np.float32)
-        pdist = np.empty((th, tw), np.float32)
+    eps = np.float32(COLOR_VAR_EPS)
+    cutoff = _CUTOFF2
+    nrow = band_h + r  # partner rows of a band
+    ra = _aligned(band_h * _NNCH * SC)
+    rb = _aligned(nrow * _NNCH * _SB)
+    ga = _aligned((band_h + 2 * pr) * 6 * _GA)
+    gb = _aligned((nrow + 2 * pr) * 6 * _GB)
+    aa = _aligned(band_h * 4 * SC)
+    abr = _aligned((SC // CA) * nrow * 4 * CB)
+    gring = _aligned(NLM_DXS * np_ * 2 * _GA)
+    vsum = _aligned(NLM_DXS * 2 * _GA)
+    dtab = _aligned(NLM_DXS * 2 * SC)
+    dxs_ok = np.zeros(NLM_DXS, np.bool_)
+    nsc = (w + SC - 1) // SC
+    nblk = (2 * r + DXB) // DXB
+    for band in range(start, stop):
+        y0 = band * band_h
+        y1 = min(h, y0 + band_h)
+        ye = min(h, y1 + r)  # rows that receive sums from this band
+        acc = accs[band]
+        for i in range(acc.shape[1]):
+            for x in range(w):
+                own = i < y1 - y0
+                acc[0, i, x] = np.float32(1.0) if own else zero  # the centre itself: e = 0, w = 1
+                for c in range(3):
+                    acc[1 + c, i, x] = pk[_NC + c, y0 + i, x] if own else zero
         t0min = np.float32(np.inf)
-        for y in range(y0, y1):
-            for x in range(x0, x1):
-                t0min = min(t0min, theta0[y, x])
-        for dy in range(-radius, radius + 1):
-            ya = max(y0, -dy)
-            yb = min(y1, h - dy)
-            if ya >= yb:
-                continue
-            for dx in range(-radius, radius + 1):
-                xa = max(x0, -dx)
-                xb = min(x1, w - dx)
-                if xa >= xb:
-                    continue
-                s2 = np.float32(dy * dy + dx * dx)
-                if t0min * s2 >= cutoff:
-                    continue
-                # colour term g(a, a+o) per position a of the tile + patch margin (padded coords)
-                ax0 = x0 - patch_r + pad
-                for gy in range(gh):
-                    ay = y0 - patch_r + gy + pad
-                    grow = g[gy]
-                    for k in range(gw):
-                        grow[k] = zero
-                    for c in range(3):
-                        ua = col_pad[c, ay, ax0:ax0 + gw]
-                        ub = col_pad[c, ay + dy, ax0 + dx:ax0 + dx + gw]
-                        va = var_pad[c, ay, ax0:ax0 + gw]
-                        vb = var_pad[c, ay + dy, ax0 + dx:ax0 + dx + gw]
-                        for k in range(gw):
-                            d = ua[k] - ub[k]
-                            grow[k] += (d * d - (va[k] + min(va[k], vb[k]))) / (eps + va[k] + vb[k])
-                # patch sums: running sums down the columns, then 2·patch_r+1 shifted adds along rows
-                for k in range(gw):
-                    rows[0, k] = zero
-                for gy in range(2 * patch_r + 1):
-                    for k in range(gw):
-                        rows[0, k] += g[gy, k]
-                for ty in range(1, th):
-                    r_prev = rows[ty - 1]
-                    r_cur = rows[ty]
-                    g_in = g[ty + 2 * patch_r]
-                    g_out = g[ty - 1]
-                    for k in range(gw):
-                        r_cur[k] = r_prev[k] + g_in[k] - g_out[k]
-                for ty in range(th):
-                    prow = pdist[ty]
-                    for k in range(tw):
-                        prow[k] = zero
-                    for sx in range(2 * patch_r + 1):
-                        rsh = rows[ty, sx:sx + tw]
-                        for k in range(tw):
-                            prow[k] += rsh[k]
-                n = xb - xa
-                ja, jb = xa + dx, xb + dx
-                for y in range(ya, yb):
-                    yj = y + dy
-                    ty = y - y0
-                    _spatial_feature_term(e, theta0, feat, coef, s2, y, yj, xa, xb, ja, jb)
-                    tn = theta_nlm[y, xa:xb]
-                    pr = pdist[ty, xa - x0:xb - x0]
-                    for k in range(n):
-                        e[k] += tn[k] * max(zero, pr[k] / npatch)
-                    _accumulate(e, col, acc, den, cutoff, ty, yj, xa, xb, ja, jb, x0)
-        _normalise(acc, den, y0, x0, out)
+        for y in range(y0, ye):
+            for x in range(w):
+                t0min = min(t0min, pk[_NT, y, x])
+        for blk in range(nblk):
+            lo = -r + blk * DXB
+            hi = min(r, lo + DXB - 1)
+            for sc in range(nsc):
+                C0 = sc * SC
+                nch = (min(w, C0 + SC) - C0 + CA - 1) // CA  # chunks of this superchunk
+                sw = nch * CA
+                gw = -(-(sw + 2 * pr) // _VEC) * _VEC  # g columns: the first partners' plus the patch margin
+                boff = C0 + lo  # rb/ab index = column − boff (ab: − (c0 + lo))
+                for i in range(y1 - y0):
+                    _copy_row_nlm(ra[i * _NNCH * SC:(i + 1) * _NNCH * SC], SC, pk, y0 + i, C0, SC)
+                for i in range(ye - y0):
+                    _copy_row_nlm(rb[i * _NNCH * _SB:(i + 1) * _NNCH * _SB], _SB, pk, y0 + i, boff, _SB)
+                for i in range(y1 - y0 + 2 * pr):
+                    _copy_color_row(ga[i * 6 * _GA:(i + 1) * 6 * _GA], _GA, col, cvar, y0 - pr + i, C0 - pr, _GA)
+                for i in range(ye - y0 + 2 * pr):
+                    _copy_color_row(gb[i * 6 * _GB:(i + 1) * 6 * _GB], _GB, col, cvar, y0 - pr + i, boff - pr, _GB)
+                for k in range(band_h * 4 * SC):
+                    aa[k] = zero
+                for k in range(nch * nrow * 4 * CB):
+                    abr[k] = zero
+                for dy in range(0, min(r, h - 1 - y0) + 1):
+                    nty = min(y1, h - dy) - y0  # band rows whose partner row is in the image
+                    dxlo = max(lo, 1) if dy == 0 else lo
+                    for dx0 in range(dxlo, hi + 1, NLM_DXS):
+                        ndx = min(NLM_DXS, hi + 1 - dx0)
+                        any_ok = False
+                        for j in range(ndx):
+                            dx = dx0 + j
+                            ok = t0min * np.float32(dy * dy + dx * dx) < cutoff
+                            ok = ok and max(0, -dx) < min(w, w - dx)
+                            dxs_ok[j] = ok
+                            any_ok = any_ok or ok
+                        if not any_ok:
+                            continue
+                        for k in range(NLM_DXS * np_ * 2 * _GA):
+                            gring[k] = zero
+                        for k in range(NLM_DXS * 2 * _GA):
+                            vsum[k] = zero
+                        for gy in range(nty + 2 * pr):
+                            slot = gy % np_
+                            ty = gy - 2 * pr  # the band row whose patch rows are now all summed
+                            for j in range(ndx):
+                                if not dxs_ok[j]:
+                                    continue
+                                dx = dx0 + j
+                                # g of both directions for columns C0 − pr + k, rows y0 − pr + gy (and + dy)
+                                pa_ = ga[gy * 6 * _GA:]
+                                pb_ = gb[(gy + dy) * 6 * _GB + dx - lo:]
+                                gr = gring[(j * np_ + slot) * 2 * _GA:]
+                                vs = vsum[j * 2 * _GA:]
+                                for k in range(gw):
+                                    g1 = zero
+                                    g2 = zero
+                                    for c in range(3):
+                                        va = pa_[(3 + c) * _GA + k]
+                                        vb = pb_[(3 + c) * _GB + k]
+                                        d = pa_[c * _GA + k] - pb_[c * _GB + k]
+                                        t = d * d - min(va, vb)
+                                        inv = _ONE / (eps + va + vb)
+                                        g1 += (t - va) * inv
+                                        g2 += (t - vb) * inv
+                                    vs[k] = vs[k] + g1 - gr[k]
+                                    vs[_GA + k] = vs[_GA + k] + g2 - gr[_GA + k]
+                                    gr[k] = g1
+                                    gr[_GA + k] = g2
+                                if ty >= 0:
+                                    dd = dtab[j * 2 * SC:]
+                                    if np_ == 7:
+                                        for k in range(sw):
+                                            dd[k] = vs[k] + vs[k + 1] + vs[k + 2] + vs[k + 3] + vs[k + 4] + \
+                                                vs[k + 5] + vs[k + 6]
+                                            dd[SC + k] = vs[_GA + k] + vs[_GA + k + 1] + vs[_GA + k + 2] + \
+                                                vs[_GA + k + 3] + vs[_GA + k + 4] + vs[_GA + k + 5] + vs[_GA + k + 6]
+                                    else:
+                                        for k in range(sw):
+                                            dd[k] = vs[k]
+                                            dd[SC + k] = vs[_GA + k]
+                                        for sx in range(1, np_):
+                                            for k in range(sw):
+                                                dd[k] += vs[k + sx]
+                                                dd[SC + k] += vs[_GA + k + sx]
+                            if ty < 0:
+                                continue
+                            y = y0 + ty
+                            for cbl in range(nch):
+                                c0 = C0 + cbl * CA
+                                for j in range(ndx):
+                                    if not dxs_ok[j]:
+                                        continue
+                                    dx = dx0 + j
+                                    s2 = np.float32(dy * dy + dx * dx)
+                                    pa = max(0, -dx, c0)
+                                    pb = min(w, w - dx, c0 + CA)
+                                    if pa >= pb:
+                                        continue
+                                    ka = ((pa - c0) // _VEC) * _VEC
+                                    kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
+                                    xa = c0 - C0 + ka
+                                    kb = ka + dx - lo
+                                    _pair_pass_nlm(ra[ty * _NNCH * SC + xa:], rb[(ty + dy) * _NNCH * _SB + xa + dx - lo:],
+                                                   aa[ty * 4 * SC + xa:],
+                                                   abr[((cbl * nrow + ty + dy) * 4) * CB + kb:],
+                                                   dtab[j * 2 * SC + xa:], kn, s2)
+                # flush, chunk by chunk: first partners, then partners
+                for cbl in range(nch):
+                    c0 = C0 + cbl * CA
+                    for i in range(y1 - y0):
+                        _flush(acc, i, aa[i * 4 * SC + c0 - C0:], SC, c0, CA, w)
+                    for i in range(ye - y0):
+                        _flush(acc, i, abr[(cbl * nrow + i) * 4 * CB:], CB, c0 + lo, CB, w)
+
+
+def _pack_nlm(col, feat, coef, theta0, theta_nlm, patch_r) -> np.ndarray:
+    """(_NNCH, H, W) float32: the per-pixel channels of the nlm kernel (_NF.._NM), the exponent factors times
+    log2(e), θ_nlm also divided by the patch's term count (so the kernel adds N·max(0, D), D the patch sum)."""
+    h, w = theta0.shape
+    pk = np.empty((_NNCH, h, w), np.float32)
+    pk[_NF:_NF + FEATURE_CHANNELS] = feat
+    np.multiply(coef, np.float32(_LOG2E64), out=pk[_NK:_NK + FEATURE_CHANNELS], casting="unsafe")
+    pk[_NC:_NC + 3] = col
+    np.multiply(theta0, np.float32(_LOG2E64), out=pk[_NT], casting="unsafe")
+    npatch = 3 * (2 * patch_r + 1) ** 2
+    np.multiply(theta_nlm, np.float32(_LOG2E64 / npatch), out=pk[_NN], casting="unsafe")
+    pk[_NM] = _CUTOFF2
+    return pk
+
+
+def _run_nlm(col, cvar, feat, coef, theta0, theta_nlm, radius: int, patch_r: int,
+             band_h: int = BAND_H) -> np.ndarray:
+    h, w = theta0.shape
+    radius, patch_r, band_h = int(radius), int(patch_r), int(band_h)
+    if band_h < 1:
+        raise ValueError(f"band height must be >= 1, got {band_h}")
+    if patch_r > NLM_MAX_PATCH_RADIUS:
+        raise ValueError(f"nlm_patch_radius {patch_r} is above the fast filter's maximum {NLM_MAX_PATCH_RADIUS}")
+    pk = _pack_nlm(col, feat, coef, theta0, theta_nlm, patch_r)
+    bands = -(-h // band_h)
+    accs = np.empty((bands, 4, min(band_h + radius, h), w), np.float32)
+    out = np.empty((h, w, 3), np.float32)
+    run(_filter_nlm, bands, pk, col, cvar, radius, patch_r, band_h, accs)
+    run(_finish_bilateral, bands, accs, band_h, radius, out)
+    return out
 
 
 def _planar(a: np.ndarray) -> np.ndarray:
@@ -535,10 +657,10 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
 
     K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant,
     THETA_COLOR_WEIGHT for "bilateral_color"), all >= 0.
-    ``tile`` (rows, columns) of the nlm kernel's work items, None: NLM_TILE_H × NLM_TILE_W; no effect on
-    the bilateral variants (their work items are bands of BAND_H rows; the result does not depend on the
-    thread count, bit for bit).
-    Raises ValueError on a shape mismatch, non-finite or negative theta.
+    ``tile`` has no effect (kept for callers that pass one): the work items of every variant are bands of
+    BAND_H rows, and the result does not depend on the thread count, bit for bit.
+    Raises ValueError on a shape mismatch, non-finite or negative theta, or (nlm) a patch radius above
+    NLM_MAX_PATCH_RADIUS.
     """
     h, w = inputs.height, inputs.width
     k = config.num_theta
@@ -554,15 +676,8 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     theta = theta.astype(np.float32, copy=False)
     col, cvar, feat, coef, theta0 = planar_inputs(inputs, theta, config)
     if config.variant == "nlm":
-        tile_h, tile_w = (NLM_TILE_H, NLM_TILE_W) if tile is None else (int(tile[0]), int(tile[1]))
-        pad = config.radius + config.nlm_patch_radius
-        col_pad = np.pad(col, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-        var_pad = np.pad(cvar, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-        theta_nlm = np.ascontiguousarray(theta[..., 6])
-        out = np.empty((h, w, 3), np.float32)
-        run(_filter_nlm, -(-h // tile_h) * -(-w // tile_w), col, feat, coef, theta0, theta_nlm, col_pad, var_pad,
-            pad, config.radius, config.nlm_patch_radius, np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
-        return out
+        return _run_nlm(col, cvar, feat, coef, theta0, np.ascontiguousarray(theta[..., 6]), config.radius,
+                        config.nlm_patch_radius)
     pk = _pack(col, cvar, feat, coef, theta0, color_coefficients(theta, config))
     del col, cvar, feat, coef, theta0  # the packed copy is all the kernel reads
     return _run_bilateral(pk, config.radius)
@@ -581,6 +696,15 @@ def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndar
 
 
 _LOG2E64 = 1.4426950408889634
+
+
+def nlm(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndarray, theta0: np.ndarray,
+        theta_nlm: np.ndarray, radius: int, patch_r: int, *, band_h: int = BAND_H) -> np.ndarray:
+    """The "nlm" filter from planar inputs (as ``bilateral``, with θ_nlm (H, W) in place of λ and the patch
+    radius): (H, W, 3) float32. The result depends on band_h, not on the thread count."""
+    f32 = np.float32
+    return _run_nlm(*(np.ascontiguousarray(a, dtype=f32) for a in (col, cvar, feat, coef, theta0, theta_nlm)),
+                    radius, patch_r, band_h)
 
 
 def _pack(col, cvar, feat, coef, theta0, lam) -> np.ndarray:
@@ -628,5 +752,5 @@ def pairs(height: int, width: int, radius: int) -> int:
     return one_axis(height) * one_axis(width)
 
 
-__all__ = ["apply_filter", "bilateral", "planar_inputs", "pairs", "exp_neg_array", "exp2_neg_array", "BAND_H",
-           "NLM_TILE_H", "NLM_TILE_W"]
+__all__ = ["apply_filter", "bilateral", "nlm", "planar_inputs", "pairs", "exp_neg_array", "exp2_neg_array",
+           "BAND_H", "NLM_MAX_PATCH_RADIUS"]

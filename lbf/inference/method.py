@@ -41,10 +41,19 @@ def default_model_path() -> Path:
 
 
 def pipeline_halo(config: Any) -> int:
-    """Pixels of context one output pixel depends on: preprocessing + filter window (+ NLM patch) + spike removal."""
+    """Pixels of context one output pixel depends on: preprocessing + filter window (+ NLM patch) + spike removal.
+
+    For "nlm" also a band of lbf.filter.fast.BAND_H rows: its kernel's patch distances are running column sums
+    started at the top row of a band, so the first band of a tile must lie in rows whose inputs equal the
+    untiled ones for the bits to match (with r = 27 the rounded halo is 128 either way)."""
     from lbf.features import PREPROCESS_HALO
 
-    extra = config.nlm_patch_radius if config.variant == "nlm" else 0
+    if config.variant == "nlm":
+        from lbf.filter.fast import BAND_H
+
+        extra = config.nlm_patch_radius + BAND_H
+    else:
+        extra = 0
     return int(PREPROCESS_HALO) + int(config.radius) + int(extra) + SPIKE_HALO
 
 
