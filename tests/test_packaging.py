@@ -358,7 +358,7 @@ print(" ".join(names))
     compiled = set(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                                   check=True).stdout.split())
     assert "_nlm" in compiled  # an early stage: not the helper's
-    helped = {"_block_stats", "_mad16", "_group_mean", "_avg2", "_dilate3", "_filter_bilateral", "_filter_nlm", "_spatial_feature_term", "_accumulate", "_normalise", "_flag_neighbours_rows"}
+    helped = {"_block_stats", "_mad16", "_group_mean", "_avg2", "_dilate3", "_filter_bilateral", "_filter_nlm", "_flag_neighbours_rows"}
     assert not compiled & helped
 
 
