@@ -105,6 +105,10 @@ def build_metadata(ckpt: dict[str, Any], config: FilterConfig, net: LBFNet, opse
         om.KEY_OPSET: str(int(opset)),
         om.KEY_ARCH: json.dumps(arch, default=lambda v: list(v) if isinstance(v, tuple) else str(v)),
     }
+    if "feature_config" in ckpt:  # the preprocessing (lbf.features.config); absent: the defaults
+        from lbf.config import config_to_dict
+
+        meta[om.KEY_FEATURE_CONFIG] = om.canonical_json(config_to_dict(checkpoint.feature_config_of(ckpt)))
     if "train_config_digest" in ckpt:  # training's own digest (resumable fields excluded), for cross-reference
         meta["lbf.train_run_digest"] = str(ckpt["train_config_digest"])
     return meta

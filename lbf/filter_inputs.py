@@ -20,7 +20,10 @@ class FilterInputs:
     - ``secondary`` (H, W, 36): the 36 secondary features, channels.SECONDARY_FEATURE_NAMES order,
       not standardised;
     - ``spp``: samples per pixel of the input (the mean for adaptively sampled input; the
-      per-pixel rate is the ``sampling_rate`` secondary feature).
+      per-pixel rate is the ``sampling_rate`` secondary feature);
+    - ``screen_offset`` (H, W, 2) or None: the mean raster position of the pixel's samples (the ``screen``
+      feature's mean, x then y) minus the pixel centre, in pixels, within [-0.5, 0.5]; read by the filter's
+      ``spatial='mean_position'`` term only (None when the buffers had no screen feature).
     """
 
     color: np.ndarray
@@ -29,6 +32,7 @@ class FilterInputs:
     feature_var: np.ndarray
     secondary: np.ndarray
     spp: int | float
+    screen_offset: np.ndarray | None = None
 
     @property
     def height(self) -> int:
@@ -41,7 +45,8 @@ class FilterInputs:
     def crop(self, y0: int, y1: int, x0: int, x1: int) -> "FilterInputs":
         c = lambda a: np.ascontiguousarray(a[y0:y1, x0:x1])  # noqa: E731
         return FilterInputs(c(self.color), c(self.color_var), c(self.features), c(self.feature_var),
-                            c(self.secondary), self.spp)
+                            c(self.secondary), self.spp,
+                            None if self.screen_offset is None else c(self.screen_offset))
 
 
 def group_slices() -> dict[str, slice]:

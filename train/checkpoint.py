@@ -7,6 +7,7 @@ classes), so loading a file never runs code from it. Keys (format 2)::
     format               CHECKPOINT_FORMAT
     class, init_kwargs, state_dict      LBFNet.to_checkpoint()
     filter_config        FilterConfig as a dict
+    feature_config       lbf.features.config.FeatureConfig as a dict (optional: the defaults when absent)
     feature_names        the 36 secondary-feature names it was trained on
     theta_names          the filter parameters it predicts, in order
     train_config         TrainConfig as a dict; train_config_digest: config_digest of it, resumable fields left out
@@ -168,6 +169,17 @@ def validate_checkpoint(ckpt: dict[str, Any], where: str = "checkpoint"):
     if n_in != len(ch.SECONDARY_FEATURE_NAMES):
         raise CheckpointError(f"{where}: network takes {n_in} inputs, expected {len(ch.SECONDARY_FEATURE_NAMES)}")
     return net, config
+
+
+def feature_config_of(ckpt: dict[str, Any], where: str = "checkpoint"):
+    """The checkpoint's lbf.features.config.FeatureConfig (the defaults for one written before it existed)."""
+    from lbf.config import config_from_dict
+    from lbf.features.config import FeatureConfig
+
+    try:
+        return config_from_dict(FeatureConfig, dict(ckpt.get("feature_config") or {}))
+    except (ValueError, TypeError) as exc:
+        raise CheckpointError(f"{where}: feature_config does not match this code ({exc})") from None
 
 
 def check_resumable(ckpt: dict[str, Any], where: str) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from lbf.errors import require, run_cli
 from lbf.config import add_config_arguments, config_from_args, load_config
-from lbf.train.config import TrainConfig
+from lbf.train.config import TrainConfig, with_preset
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run ``lbf train``; a user's error (LbfError, OSError) propagates to lbf.errors.run_cli (one line, exit 2)."""
     args = build_parser().parse_args(argv)
     base = load_config(args.config, TrainConfig) if args.config else None
+    if getattr(args, "preset", None) is not None:  # the preset's fields first; flags given with it override them
+        base = with_preset(base or TrainConfig(), args.preset)
     cfg = config_from_args(TrainConfig, args, base)
     require("torch", "lbf train")
     from lbf.train.loop import train

@@ -67,10 +67,38 @@ class TrainConfig:
     select_by: str = field(default="geo", metadata=_h(
         "validation number that picks checkpoints/best.pt: mean (arithmetic mean of the images' relMSE) or geo "
         "(their geometric mean, which weights every image by its relative error)", choices=("mean", "geo")))
+    preset: str = field(default="ours", metadata=_h(
+        "pipeline preset: ours (the defaults) or paper (the LBF authors' released code: sets the preprocessing and "
+        "filter fields below, which flags given with it override; docs/features.md and docs/filter.md, \"Presets\")",
+        choices=("ours", "paper")))
+    color_spike_test: str = field(default="mean_and_variance", metadata=_h(
+        "pre-filter spike removal (lbf.features.config.FeatureConfig)", choices=("mean_and_variance", "variance")))
+    spike_ddof: int = field(default=0, metadata=_h("pre-filter spike tests' std: 1/(n - ddof), 0 or 1"))
+    mad: str = field(default="group", metadata=_h("MAD noise feature: group (ours) or per_channel (LBF authors)",
+                                                  choices=("group", "per_channel")))
+    prefilter_count_outside: bool = field(default=False, metadata=_h(
+        "NL-means feature prefilter: count out-of-image positions in its window means (LBF authors)"))
+    spatial: str = field(default="pixel", metadata=_h(
+        "filter's spatial term: pixel (pixel centres) or mean_position (mean sample positions; LBF authors)",
+        choices=("pixel", "mean_position")))
+    exponent_cutoff: float = field(default=30.0, metadata=_h(
+        "filter weight 0 from this exponent on (87: none, the end of float32's normal range)"))
+    color_coefficient: float = field(default=1.0 / 98.0, metadata=_h("lambda of the filter's colour term "
+                                                                     "(1/98 ours, 0.01 the LBF authors' code)"))
+    output_spike_ddof: int = field(default=0, metadata=_h("post-filter spike test's std: 1/(n - ddof), 0 or 1"))
+    output_spike_min_neighbours: int = field(default=5, metadata=_h(
+        "post-filter spike test: pixels with fewer in-image neighbours are not tested (3: every pixel)"))
     progress: bool = field(default=True, metadata=_h("show progress bars"))
     world_size: int = field(default=0, metadata=_h(
         "training processes; set by torchrun (0: take it from the environment, 1 without torchrun); "
         "recorded in config.json, may change on resumption"))
+
+    def feature_config(self):
+        """The lbf.features.config.FeatureConfig of this run (its preprocessing)."""
+        from lbf.features.config import FeatureConfig
+
+        return FeatureConfig(color_spike_test=self.color_spike_test, spike_ddof=self.spike_ddof, mad=self.mad,
+                             prefilter_count_outside=self.prefilter_count_outside)
 
     def validate(self, scene_count: int | None = None) -> None:
         """Raise UsageError naming the first flag whose value cannot be trained with.
@@ -107,3 +135,19 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise UsageError(message)
+
+
+def with_preset(cfg: TrainConfig, name: str) -> TrainConfig:
+    """``cfg`` with preset ``name`` and every field the preset sets (lbf.presets) at the preset's value."""
+    import dataclasses
+
+    from lbf import presets
+
+    try:
+        fields = {**presets.feature_fields(name), **presets.filter_fields(name)}
+    except ValueError as exc:
+        raise UsageError(f"--preset {name!r}: {exc}") from None
+    if name == "ours":  # the defaults of every preset field
+        base = TrainConfig()
+        fields = {k: getattr(base, k) for k in (*presets.PAPER_FEATURES, *presets.PAPER_FILTER)}
+    return dataclasses.replace(cfg, preset=name, **fields)

@@ -49,13 +49,19 @@ def _file_identity(path: Path) -> dict:
     return {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
-def _feature_code_digest() -> str:
-    """Digest of the feature extraction source, so a code change invalidates cached features."""
+def _feature_code_digest(config=None) -> str:
+    """Digest of the feature extraction source and of a non-default FeatureConfig (lbf.features.config), so a
+    code change or another preprocessing invalidates cached features."""
+    import dataclasses
+
     import lbf.features as feats
+    from lbf.features.config import FeatureConfig
 
     h = hashlib.sha256(__version__.encode())
     for p in sorted(Path(feats.__file__).parent.glob("*.py")):
         h.update(p.read_bytes())
+    if config is not None and config != FeatureConfig():
+        h.update(json.dumps(dataclasses.asdict(config), sort_keys=True).encode())
     return h.hexdigest()[:16]
 
 
@@ -65,7 +71,7 @@ def cache_key(buffer_path: Path, reference_path: Path, code_digest: str) -> str:
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:24]
 
 
-def _compute(scene: SceneEntry, spp: int) -> tuple[FilterInputs, np.ndarray, np.ndarray]:
+def _compute(scene: SceneEntry, spp: int, config=None) -> tuple[FilterInputs, np.ndarray, np.ndarray]:
     from lbf import exr
     from lbf.features import prepare_inputs
 
@@ -76,11 +82,14 @@ def _compute(scene: SceneEntry, spp: int) -> tuple[FilterInputs, np.ndarray, np.
     if ref.mean.shape != buffers.color.shape:
         raise DataProblem(f"{scene.reference_path}: reference is {ref.mean.shape[:2]}, buffers are "
                           f"{buffers.color.shape[:2]}")
-    return prepare_inputs(buffers), ref.mean, ref.var
+    return prepare_inputs(buffers, config), ref.mean, ref.var
 
 
-def load_image(scene: SceneEntry, spp: int, cache_dir: Path, code_digest: str) -> TrainingImage:
-    """Filter inputs of (scene, spp), from the cache or computed and cached. Raises DataProblem."""
+def load_image(scene: SceneEntry, spp: int, cache_dir: Path, code_digest: str, config=None) -> TrainingImage:
+    """Filter inputs of (scene, spp), from the cache or computed and cached. Raises DataProblem.
+
+    ``config``: the lbf.features.config.FeatureConfig (None: defaults); ``code_digest`` must be
+    _feature_code_digest(config)."""
     bpath, rpath = scene.buffer_path(spp), scene.reference_path
     for p in (bpath, rpath):
         if not p.exists():
@@ -91,12 +100,12 @@ def load_image(scene: SceneEntry, spp: int, cache_dir: Path, code_digest: str) -
         try:
             with np.load(cpath) as z:
                 inputs = FilterInputs(z["color"], z["color_var"], z["features"], z["feature_var"], z["secondary"],
-                                      int(z["spp"]))
+                                      int(z["spp"]), z["screen_offset"] if "screen_offset" in z.files else None)
                 return TrainingImage(scene.id, scene.family, spp, inputs, z["reference"], z["reference_var"])
         except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError):
             cpath.unlink(missing_ok=True)  # a corrupt cache entry is recomputed
     try:
-        inputs, reference, reference_var = _compute(scene, spp)
+        inputs, reference, reference_var = _compute(scene, spp, config)
     except BufferError as exc:
         raise DataProblem(str(exc)) from None
     for name in ("color", "color_var", "features", "feature_var", "secondary"):
@@ -107,9 +116,10 @@ def load_image(scene: SceneEntry, spp: int, cache_dir: Path, code_digest: str) -
         cache_dir.mkdir(parents=True, exist_ok=True)
         with atomic_path(cpath, suffix=".npz") as tmp:
             with open(tmp, "wb") as f:
+                extra = {} if inputs.screen_offset is None else {"screen_offset": inputs.screen_offset}
                 np.savez(f, color=inputs.color, color_var=inputs.color_var, features=inputs.features,
                          feature_var=inputs.feature_var, secondary=inputs.secondary, spp=inputs.spp,
-                         reference=reference, reference_var=reference_var)
+                         reference=reference, reference_var=reference_var, **extra)
     except OSError as exc:
         if is_disk_full(exc):
             raise DiskFullError(cpath) from exc
@@ -143,11 +153,12 @@ def reference_weights(reference: np.ndarray, reference_var: np.ndarray | None, m
 
 
 def load_images(manifest: Manifest, scene_ids: list[str], spp_levels: tuple[int, ...], cache_dir: Path,
-                progress: bool = True) -> tuple[list[TrainingImage], list[str]]:
-    """Load every (scene, spp) item; returns (images, problems) where each problem names a skipped item."""
+                progress: bool = True, config=None) -> tuple[list[TrainingImage], list[str]]:
+    """Load every (scene, spp) item; returns (images, problems) where each problem names a skipped item.
+    ``config``: the lbf.features.config.FeatureConfig of the preprocessing (None: defaults)."""
     from tqdm import tqdm
 
-    digest = _feature_code_digest()
+    digest = _feature_code_digest(config)
     items = [(manifest.scene(s), spp) for s in scene_ids for spp in spp_levels]
     images, problems = [], []
     for scene, spp in tqdm(items, desc="features", unit="img", disable=not progress, leave=False):
@@ -155,14 +166,14 @@ def load_images(manifest: Manifest, scene_ids: list[str], spp_levels: tuple[int,
             problems.append(f"scene {scene.id}: spp {spp} not rendered")
             continue
         try:
-            images.append(load_image(scene, spp, cache_dir, digest))
+            images.append(load_image(scene, spp, cache_dir, digest, config))
         except DataProblem as exc:
             problems.append(str(exc))
     return images, problems
 
 
 def extra_images(primary: Manifest, extra: Manifest, scene_ids: list[str], spp_levels: tuple[int, ...],
-                 cache_dir: Path, progress: bool = True) -> tuple[list[TrainingImage], list[str]]:
+                 cache_dir: Path, progress: bool = True, config=None) -> tuple[list[TrainingImage], list[str]]:
     """The images of ``scene_ids`` in another dataset of the same scenes (``lbf train --extra-data``), at the
     levels of ``spp_levels`` it was made with; each image's ``source`` is that folder (resolved).
 
@@ -180,7 +191,7 @@ def extra_images(primary: Manifest, extra: Manifest, scene_ids: list[str], spp_l
     levels = tuple(s for s in spp_levels if made is None or s in made)
     present = [sid for sid in scene_ids if sid in theirs]
     problems = [f"--extra-data {extra.root}: no scene {sid}" for sid in scene_ids if sid not in theirs]
-    images, more = load_images(extra, present, levels, cache_dir, progress)
+    images, more = load_images(extra, present, levels, cache_dir, progress, config)
     tag = str(Path(extra.root).resolve())
     for im in images:
         im.source = tag

@@ -59,7 +59,10 @@ class NonFiniteTraining(LbfError):
 
 
 def filter_config_of(cfg: TrainConfig) -> FilterConfig:
-    return FilterConfig(radius=cfg.radius, variant=cfg.variant)
+    return FilterConfig(radius=cfg.radius, variant=cfg.variant, color_coefficient=cfg.color_coefficient,
+                        spatial=cfg.spatial, exponent_cutoff=cfg.exponent_cutoff,
+                        output_spike_ddof=cfg.output_spike_ddof,
+                        output_spike_min_neighbours=cfg.output_spike_min_neighbours)
 
 
 @contextlib.contextmanager
@@ -178,7 +181,8 @@ class _ImageBank:
 
         mode = "none" if cfg is None else cfg.image_weight
         self.image_weight = image_weights(images, mode, fcfg.radius, 0.01 if cfg is None else cfg.loss_epsilon,
-                                          None if cfg is None else cache_dir_for(cfg.data, cfg.cache))
+                                          None if cfg is None else cache_dir_for(cfg.data, cfg.cache),
+                                          None if cfg is None else cfg.feature_config())
         self.by_spp: dict[int, list[int]] = {}
         for i, im in enumerate(images):
             self.by_spp.setdefault(im.spp, []).append(i)
@@ -203,7 +207,8 @@ def _validate(net: LBFNet, images: list[TrainingImage], fcfg: FilterConfig) -> d
         for im in images:
             h, w = im.inputs.height, im.inputs.width
             theta = net(torch.from_numpy(im.inputs.secondary.reshape(h * w, -1))).numpy().reshape(h, w, -1)
-            out = remove_output_spikes(apply_filter(im.inputs, np.ascontiguousarray(theta, np.float32), fcfg))
+            out = remove_output_spikes(apply_filter(im.inputs, np.ascontiguousarray(theta, np.float32), fcfg),
+                                       ddof=fcfg.output_spike_ddof, min_neighbours=fcfg.output_spike_min_neighbours)
             rel.append(metrics.relmse(out, im.reference))
             ps.append(metrics.psnr(out, im.reference))
             ss.append(metrics.ssim(out, im.reference))
@@ -285,15 +290,17 @@ def load_data(cfg: TrainConfig, manifest: Manifest, paths: RunPaths, log: Callab
     cache = cache_dir_for(cfg.data, cfg.cache)
     show = cfg.progress and dctx.is_rank0
     with dctx.rank0_first():  # the feature cache is built once, by rank 0
-        train_images, problems = load_images(manifest, train_ids, cfg.spp, cache, show)
-        val_images, val_problems = (load_images(manifest, val_ids, cfg.spp, cache, show) if dctx.is_rank0
+        train_images, problems = load_images(manifest, train_ids, cfg.spp, cache, show, cfg.feature_config())
+        val_images, val_problems = (load_images(manifest, val_ids, cfg.spp, cache, show, cfg.feature_config())
+                                    if dctx.is_rank0
                                     else ([], []))
     problems += val_problems
     for folder in cfg.extra_data:  # the same scenes from other datasets (e.g. adaptively sampled levels)
         extra = load_manifest(folder)
         with dctx.rank0_first():
-            more, more_problems = extra_images(manifest, extra, train_ids, cfg.spp, cache, show)
-            more_val, more_val_problems = (extra_images(manifest, extra, val_ids, cfg.spp, cache, show)
+            more, more_problems = extra_images(manifest, extra, train_ids, cfg.spp, cache, show, cfg.feature_config())
+            more_val, more_val_problems = (extra_images(manifest, extra, val_ids, cfg.spp, cache, show,
+                                                        cfg.feature_config())
                                            if dctx.is_rank0 else ([], []))
         train_images += more
         val_images += more_val
@@ -475,6 +482,7 @@ def checkpoint_payload(cfg: TrainConfig, state: TrainState) -> dict[str, Any]:
     fcfg = filter_config_of(cfg)
     cfg_dict = config_to_dict(cfg)
     return {**state.net.to_checkpoint(), "filter_config": dataclasses.asdict(fcfg),
+            "feature_config": dataclasses.asdict(cfg.feature_config()),
             "feature_names": list(ch.SECONDARY_FEATURE_NAMES), "theta_names": list(fcfg.theta_names),
             "train_config": cfg_dict, "train_config_digest": config_digest(cfg_dict, RESUMABLE_FIELDS),
             "lbf_version": __version__, "epoch": state.epoch, "best_val_relmse": state.best,

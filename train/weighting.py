@@ -55,17 +55,19 @@ def baseline_error(image, radius: int, eps: float) -> float:
     return max(err, 1e-12)
 
 
-def image_weights(images: list, mode: str, radius: int, eps: float, cache_dir: Path | None = None) -> list[float]:
+def image_weights(images: list, mode: str, radius: int, eps: float, cache_dir: Path | None = None,
+                  feature_config=None) -> list[float]:
     """One loss weight per image (mode 'none': all 1; 'baseline': G / b_i, b_i = baseline_error, G their
     geometric mean). The baselines are cached in ``cache_dir`` (JSON keyed by scene, spp, source dataset of an
-    --extra-data image, radius, ε and the feature-cache digest), so a rerun does not filter the images again."""
+    --extra-data image, radius, ε and the feature-cache digest of ``feature_config``, the images' preprocessing),
+    so a rerun does not filter the images again."""
     if mode == "none" or not images:
         return [1.0] * len(images)
     if mode not in IMAGE_WEIGHT_MODES:
         raise ValueError(f"image weight mode must be one of {IMAGE_WEIGHT_MODES}, got {mode!r}")
     from lbf.train.data import _feature_code_digest
 
-    tag = hashlib.sha256(json.dumps([BASELINE_FORMAT, radius, eps, _feature_code_digest()]).encode()).hexdigest()[:12]
+    tag = hashlib.sha256(json.dumps([BASELINE_FORMAT, radius, eps, _feature_code_digest(feature_config)]).encode()).hexdigest()[:12]
     path = None if cache_dir is None else Path(cache_dir) / f"image_baselines_{tag}.json"
     known: dict[str, float] = {}
     if path is not None and path.exists():

@@ -2,7 +2,8 @@
 
 numpy + numba only (``lbf denoise`` runs it without torch). Public API:
 
-- ``prepare_inputs(buffers) -> FilterInputs``
+- ``prepare_inputs(buffers, config=FeatureConfig()) -> FilterInputs`` (lbf.features.config: the switches
+  between ours and the LBF authors' choices)
 - ``PREPROCESS_HALO``: context (pixels) a tile needs so that its interior
   matches the full-image result exactly
 - ``spikes.remove_output_spikes(image)``: post-filter spike removal
@@ -17,7 +18,8 @@ from lbf import channels as ch
 from lbf.buffers import PixelBuffers
 from lbf.features._kernels import stack_planar, to_hwc
 from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
-from lbf.features.secondary import MAD_REACH, SECONDARY_REACH, secondary_planar
+from lbf.features.config import FeatureConfig
+from lbf.features.secondary import MAD_PER_CHANNEL_REACH, MAD_REACH, SECONDARY_REACH, secondary_planar
 from lbf.features.spikes import (COLOR_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS, VARIANCE_SPIKE_RADIUS, hwc_with_medians,
                                  remove_color_spikes_planar, remove_output_spikes, remove_variance_spikes_planar,
                                  spike_mask_planar)
@@ -25,7 +27,8 @@ from lbf.features._workspace import Workspace, borrowed, release_workspace
 from lbf.features.variance import VARIANCE_BOX_RADIUS, robust_variance, robust_variance_planar
 from lbf.filter_inputs import FilterInputs
 
-__all__ = ["PREPROCESS_HALO", "prepare_inputs", "release_workspace", "remove_output_spikes", "robust_variance"]
+__all__ = ["PREPROCESS_HALO", "FeatureConfig", "prepare_inputs", "release_workspace", "remove_output_spikes",
+           "robust_variance", "screen_offset"]
 
 #: Pixels of context preprocessing reads around a pixel: the variance-spike
 #: test (its 26-pixel window on the robust variance, itself a 10-pixel box)
@@ -37,6 +40,7 @@ PREPROCESS_HALO: int = max(
     VARIANCE_BOX_RADIUS + 1,  # colour variance, median-replaced at spikes
     VARIANCE_BOX_RADIUS + PREFILTER_REACH + SECONDARY_REACH,
     MAD_REACH,
+    MAD_PER_CHANNEL_REACH,
 )
 
 _GROUP_SIZES = tuple(len(ch.PRIMARY_FEATURES[g]) for g in ch.SECONDARY_GROUPS)
@@ -59,22 +63,39 @@ def variance_spike_mask(raw_var: np.ndarray, out: np.ndarray | None = None) -> n
     return spike_mask_planar(raw_var, VARIANCE_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS, out=out)
 
 
-def prepare_inputs(buffers: PixelBuffers) -> FilterInputs:
+def screen_offset(buffers: PixelBuffers) -> np.ndarray | None:
+    """(H, W, 2) float32 mean raster position of each pixel's samples (the screen feature's mean, x then y)
+    minus the pixel centre, or None when the buffers hold no screen mean.
+
+    The pixel is the one the mean lies in (floor of the mean; screen positions are absolute, so a tile gives
+    its pixels the same offsets as the whole image); clipped to [-0.5, 0.5]."""
+    stats = buffers.features.get(ch.SCREEN)
+    if stats is None or stats.mean is None:
+        return None
+    pos = np.asarray(stats.mean, dtype=np.float64)
+    return np.clip(pos - np.floor(pos) - 0.5, -0.5, 0.5).astype(np.float32)
+
+
+def prepare_inputs(buffers: PixelBuffers, config: FeatureConfig | None = None) -> FilterInputs:
     """Everything the LBF filter and network need from a noisy render.
 
     1. robust variance of every used feature's mean (colour and the five groups);
     2. colour spike removal (55x55 window, 10 sigma) on colour mean and its variance, then the same test
        on the colour variance alone (a surviving firefly's variance is replaced by its 3x3 median);
     3. NL-means prefilter of the five feature groups (means and variances);
-    4. the 36 secondary features (MAD from raw means, the rest from prefiltered ones).
+    4. the 36 secondary features (MAD from raw means, the rest from prefiltered ones);
+    plus the screen offsets (screen_offset) when the buffers have the screen feature.
+    ``config``: FeatureConfig (None: the defaults, ours); its "paper" preset (lbf.presets) switches steps 2-4
+    to the LBF authors' choices (docs/features.md, "Presets").
     Returns FilterInputs with float32 (H, W, C) arrays (new arrays). Work is planar (C, H, W) inside, in
     the process-wide scratch of lbf.features._workspace (reused by the next call: no fresh pages).
     """
+    cfg = FeatureConfig() if config is None else config
     with borrowed() as ws:
-        return _prepare(buffers, ws)
+        return _prepare(buffers, ws, cfg)
 
 
-def _prepare(buffers: PixelBuffers, ws: Workspace) -> FilterInputs:
+def _prepare(buffers: PixelBuffers, ws: Workspace, cfg: FeatureConfig) -> FilterInputs:
     """prepare_inputs with scratch from ``ws``.
 
     Slots and what they hold in turn (a slot is reused once its contents are dead):
@@ -90,17 +111,28 @@ def _prepare(buffers: PixelBuffers, ws: Workspace) -> FilterInputs:
     d_slot = ws.planar("D", nf + _NG, h, w)  # its largest use first: the later views share these pages
     half1 = _stack_planar(buffers, ch.HALF1, d_slot[:_NC])
     rvar = robust_variance_planar(var, half0, half1, out=d_slot[:_NC], half_var=half0)
-    # colour: spikes of the mean (window test) -> median of mean and variance; variance spikes -> median variance
-    spikes = spike_mask_planar(mean[:3], COLOR_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS)
-    vspikes = variance_spike_mask(rvar[:3])
-    color = hwc_with_medians(mean[:3], spikes)
-    color_var = hwc_with_medians(rvar[:3], spikes if vspikes is None else spikes | vspikes)
+    if cfg.color_spike_test == "variance":
+        # the LBF authors' rule: only the colour variance is tested (its own window) and replaced
+        vspikes = spike_mask_planar(rvar[:3], VARIANCE_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS, ddof=cfg.spike_ddof)
+        color = to_hwc(mean[:3])
+        color_var = hwc_with_medians(rvar[:3], vspikes)
+    elif cfg.spike_ddof == 0:
+        # colour: spikes of the mean (window test) -> median of mean and variance; variance spikes -> median variance
+        spikes = spike_mask_planar(mean[:3], COLOR_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS)
+        vspikes = variance_spike_mask(rvar[:3])
+        color = hwc_with_medians(mean[:3], spikes)
+        color_var = hwc_with_medians(rvar[:3], spikes if vspikes is None else spikes | vspikes)
+    else:
+        spikes = spike_mask_planar(mean[:3], COLOR_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS, ddof=cfg.spike_ddof)
+        vspikes = spike_mask_planar(rvar[:3], VARIANCE_SPIKE_RADIUS, COLOR_SPIKE_SIGMAS, ddof=cfg.spike_ddof)
+        color = hwc_with_medians(mean[:3], spikes)
+        color_var = hwc_with_medians(rvar[:3], spikes | vspikes)
     raw = mean[3:]
     feats = ws.planar("B", nf, h, w)
     feat_var = ws.planar("C", nf, h, w)
-    nlm_prefilter_planar(raw, rvar[3:], _GSTART, out=(feats, feat_var))
+    nlm_prefilter_planar(raw, rvar[3:], _GSTART, out=(feats, feat_var), count_outside=cfg.prefilter_count_outside)
     # the sampling-rate feature is per pixel (1/n of each pixel's own count; constant when uniform)
     secondary = secondary_planar(raw, feats, feat_var, buffers.pixel_spp, _GSTART,
-                                 out=ws.planar("S", 36, h, w), scratch=d_slot)
+                                 out=ws.planar("S", 36, h, w), scratch=d_slot, mad=cfg.mad)
     return FilterInputs(color=color, color_var=color_var, features=to_hwc(feats), feature_var=to_hwc(feat_var),
-                        secondary=to_hwc(secondary), spp=buffers.spp)
+                        secondary=to_hwc(secondary), spp=buffers.spp, screen_offset=screen_offset(buffers))

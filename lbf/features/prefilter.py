@@ -11,6 +11,9 @@ Per feature group g with C channels, for a pixel i and each offset o in the
 
 then f~_i = sum_o W f_(i+o) / sum_o W and v~_i = sum_o W v_(i+o) / sum_o W.
 
+``count_outside`` (FeatureConfig.prefilter_count_outside, the LBF authors' code): the patch and weight means
+divide by the full 49 and 25 instead, the pairs with a pixel outside the image counted with 0.
+
 The variance is filtered with the *same* (not squared) weights: it stays an
 estimate of the per-pixel variance of the unfiltered mean, only less noisy.
 Squared weights would give the variance of the filtered value, which shrinks
@@ -185,7 +188,7 @@ def _box_weight(s: np.ndarray, inv_ny: np.float32, inv_bx: np.ndarray, out: np.n
 
 @nb.njit(**_OPTS)
 def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray, R: int,
-         strip: int, block: int, om: np.ndarray, ov: np.ndarray) -> None:
+         strip: int, block: int, count_outside: bool, om: np.ndarray, ov: np.ndarray) -> None:
     """Planar (C, H, W) NL-means of work items [start, stop) into om, ov; see the module docstring.
 
     The final weight is symmetric, W(i, o) = W(i + o, -o) (pixel pairs, patch
@@ -269,9 +272,14 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                     if lvc1 <= lvc0:
                         continue
                     nx = lvc1 - lvc0
-                    for x in range(lw):
-                        inv_px[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, P, gvc0, gvc1)))
-                        inv_bx[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, B, gvc0, gvc1)))
+                    if count_outside:
+                        for x in range(lw):
+                            inv_px[x] = _F1 / np.float32(2 * P + 1)
+                            inv_bx[x] = _F1 / np.float32(2 * B + 1)
+                    else:
+                        for x in range(lw):
+                            inv_px[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, P, gvc0, gvc1)))
+                            inv_bx[x] = _F1 / np.float32(max(1, _overlap(cx0 + x, B, gvc0, gvc1)))
                     a0 = max(lvc0, bx0)  # p in the tile
                     a1 = min(lvc1, bx1)
                     b0 = max(lvc0, bx0 - ox)  # p + o in the tile
@@ -303,7 +311,7 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                         for x in range(B + lvc1, B + lw):
                             out[x] = _F0
                         _sum7_rows(d, y - dr0, P, vsum[P:P + lw])
-                        inv_ny = _F1 / np.float32(_overlap(y, P, 0, vr1))
+                        inv_ny = _F1 / np.float32(2 * P + 1 if count_outside else _overlap(y, P, 0, vr1))
                         _patch_weight(vsum[lvc0:lvc1 + 2 * P], inv_ny, inv_px[lvc0:lvc1], out[B + lvc0:B + lvc1])
                     for y in range(wr1 - wr0 + B, wr1 - wr0 + 2 * B):
                         for x in range(lw + 2 * B):
@@ -314,7 +322,7 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                         pair_in_tile = y + oy < y1 and b1 > b0
                         if not (in_tile or pair_in_tile):
                             continue
-                        inv_ny = _F1 / np.float32(_overlap(y, B, 0, vr1))
+                        inv_ny = _F1 / np.float32(2 * B + 1 if count_outside else _overlap(y, B, 0, vr1))
                         _sum5_rows(wimg, y - wr0, wrow[:lw + 2 * B])
                         _box_weight(wrow[:lw + 2 * B], inv_ny, inv_bx[:lw], wfin[:lw])
                         if in_tile:  # p gets w · f(p + o)
@@ -331,7 +339,8 @@ def _nlm(start: int, stop: int, m: np.ndarray, v: np.ndarray, gstart: np.ndarray
                         ov[c, y0 + yy, x0 + x] = acc_v[c, yy, x] / wsum[g, yy, x]
 
 
-def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...], *,
+                  count_outside: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """NL-means prefilter of stacked feature groups.
 
     mean, var: (H, W, C) float32, C = sum(group_sizes); channels of group g are
@@ -341,14 +350,15 @@ def nlm_prefilter(mean: np.ndarray, var: np.ndarray, group_sizes: tuple[int, ...
     if mean.shape != var.shape or mean.ndim != 3 or mean.shape[-1] != sum(group_sizes):
         raise ValueError(f"mean {mean.shape} / var {var.shape} do not match groups {group_sizes}")
     gstart = np.concatenate([[0], np.cumsum(group_sizes)]).astype(np.int64)
-    om, ov = nlm_prefilter_planar(to_planar(mean), to_planar(var), gstart)
+    om, ov = nlm_prefilter_planar(to_planar(mean), to_planar(var), gstart, count_outside=count_outside)
     return to_hwc(om), to_hwc(ov)
 
 
 def nlm_prefilter_planar(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, *, strip: int = _STRIP,
-                         block: int = _BLOCK, out: tuple[np.ndarray, np.ndarray] | None = None
-                         ) -> tuple[np.ndarray, np.ndarray]:
+                         block: int = _BLOCK, out: tuple[np.ndarray, np.ndarray] | None = None,
+                         count_outside: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Planar (C, H, W) float32 version; gstart (G+1,) int64 first channel of each group.
+    ``count_outside``: see the module docstring (FeatureConfig.prefilter_count_outside).
 
     Work items are tiles of ``strip`` x ``block`` output pixels (the result does not depend on them).
     ``out``: (mean, var) C-contiguous (C, H, W) float32 arrays to write into (not overlapping m, v)."""
@@ -363,5 +373,5 @@ def nlm_prefilter_planar(m: np.ndarray, v: np.ndarray, gstart: np.ndarray, *, st
             raise ValueError(f"out arrays {om.shape}/{ov.shape} do not fit {m.shape}")
     h, w = m.shape[1:]
     items = -(-h // strip) * -(-w // block)
-    run(_nlm, items, m, v, gstart, NLM_SEARCH_RADIUS, strip, block, om, ov)
+    run(_nlm, items, m, v, gstart, NLM_SEARCH_RADIUS, strip, block, bool(count_outside), om, ov)
     return om, ov

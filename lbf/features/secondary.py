@@ -17,6 +17,8 @@ BLOCK7_RADIUS = 3       # 7x7 statistics
 #: Pixels of context the secondary features need around a pixel of their inputs.
 MAD_REACH = MAD_BLOCK // 2 + 1   # block rows y-4..y+3, 2x2 average reaches y+4, 3x3 dilation one more
 SECONDARY_REACH = BLOCK7_RADIUS      # on the prefiltered features
+#: The same for the "per_channel" MAD (FeatureConfig.mad): 3x3 max (1), even-aligned 2x2 mean (1 more), block (4)
+MAD_PER_CHANNEL_REACH = 1 + 1 + MAD_BLOCK // 2
 _MAD_SCALE = 0.6745
 
 
@@ -114,6 +116,69 @@ def _mad_small(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
                         vals[n] = abs(hh)
                         n += 1
                 out[c, y, x] = _median(vals, n) / _MAD_SCALE
+
+
+@nb.njit(inline="always", **_OPTS)
+def _mirror(i: int, n: int) -> int:
+    """Index i reflected into [0, n) about the borders, the edge pixel repeated (-1 -> 0, n -> n - 1, period 2n)."""
+    i = i % (2 * n)
+    return i if i < n else 2 * n - 1 - i
+
+
+@nb.njit(**_OPTS)
+def _mad_mirrored(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
+    """Items (channel, row) [start, stop) of out (C, H, W): median(|HH|)/0.6745 of the 16 2x2 cells of the 8x8
+    block rows y-4..y+3, columns x-4..x+3, positions outside the image mirrored (_mirror)."""
+    nc, h, w = a.shape
+    vals = np.empty(16, np.float32)
+    for item in range(start, stop):
+        c = item // h
+        y = item % h
+        for x in range(w):
+            n = 0
+            for i in range(4):
+                y0 = _mirror(y - MAD_BLOCK // 2 + 2 * i, h)
+                y1 = _mirror(y - MAD_BLOCK // 2 + 2 * i + 1, h)
+                for j in range(4):
+                    x0 = _mirror(x - MAD_BLOCK // 2 + 2 * j, w)
+                    x1 = _mirror(x - MAD_BLOCK // 2 + 2 * j + 1, w)
+                    vals[n] = abs(np.float32(0.5) * (a[c, y0, x0] - a[c, y0, x1] - a[c, y1, x0] + a[c, y1, x1]))
+                    n += 1
+            out[c, y, x] = _median(vals, 16) / _MAD_SCALE
+
+
+@nb.njit(**_OPTS)
+def _avg2_even(start: int, stop: int, a: np.ndarray, out: np.ndarray) -> None:
+    """(C, H, W) rows [start, stop): mean over the fixed 2x2 block of even-aligned pixels holding (y, x),
+    rows 2⌊y/2⌋, 2⌊y/2⌋+1 and columns likewise (truncated at an odd image size)."""
+    nc, h, w = a.shape
+    for y in range(start, stop):
+        y0 = y - y % 2
+        for c in range(nc):
+            for x in range(w):
+                x0 = x - x % 2
+                s = np.float32(0.0)
+                n = 0
+                for yy in range(y0, min(y0 + 2, h)):
+                    for xx in range(x0, min(x0 + 2, w)):
+                        s += a[c, yy, xx]
+                        n += 1
+                out[c, y, x] = s / n
+
+
+def mad_per_channel(raw: np.ndarray, gstart: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The "per_channel" MAD feature (FeatureConfig.mad; the LBF authors' code): (C, H, W) raw feature means ->
+    (G, H, W) float32. Per channel: median(|HH|)/0.6745 of the mirrored 8x8 block (_mad_mirrored), the mean over
+    the even-aligned 2x2 block, the truncated 3x3 max; then the mean over each group's channels.
+    The 2x2 grid is anchored at pixel (0, 0): tiles must start at even coordinates (lbf denoise's do)."""
+    a = np.ascontiguousarray(raw, dtype=np.float32)
+    nc, h, w = a.shape
+    mad = np.empty_like(a)
+    run(_mad_mirrored, nc * h, a, mad)
+    avg = np.empty_like(a)
+    run(_avg2_even, h, mad, avg)
+    run(_dilate3, h, avg, mad)
+    return _group_mean_planar(mad, gstart, False, out=out)
 
 
 def _mad_raw(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -315,9 +380,11 @@ def sampling_rate(spp: float | np.ndarray) -> np.ndarray | np.float32:
 
 
 def secondary_planar(raw: np.ndarray, m: np.ndarray, v: np.ndarray, spp: float | np.ndarray,
-                     gstart: np.ndarray, out: np.ndarray | None = None, scratch: np.ndarray | None = None
-                     ) -> np.ndarray:
+                     gstart: np.ndarray, out: np.ndarray | None = None, scratch: np.ndarray | None = None,
+                     mad: str = "group") -> np.ndarray:
     """Planar version of secondary_features: (C, H, W) float32 inputs -> (36, H, W) float32.
+
+    ``mad``: FeatureConfig.mad, "group" (ours) or "per_channel" (mad_per_channel).
 
     ``spp``: samples per pixel, a number (uniform) or an (H, W) per-pixel count map.
     ``out``: a C-contiguous (36, H, W) float32 array to write into; ``scratch``: a C-contiguous
@@ -331,9 +398,14 @@ def secondary_planar(raw: np.ndarray, m: np.ndarray, v: np.ndarray, spp: float |
         scratch = np.empty((nc + ng, h, w), np.float32)
     gstart = np.ascontiguousarray(gstart, dtype=np.int64)
     wait_for("secondary")  # a cold cache's compile helper may be compiling these kernels
-    mad, gm = scratch[:nc], scratch[nc:nc + ng]
-    _group_mean_planar(_mad_raw(raw, out=mad), gstart, False, out=gm)
-    _avg2_dilate3(gm, out=out[0:5], scratch=scratch[:ng])  # the MAD channels are free again
+    if mad == "per_channel":
+        mad_per_channel(raw, gstart, out=out[0:5])
+    elif mad == "group":
+        mad_c, gm = scratch[:nc], scratch[nc:nc + ng]
+        _group_mean_planar(_mad_raw(raw, out=mad_c), gstart, False, out=gm)
+        _avg2_dilate3(gm, out=out[0:5], scratch=scratch[:ng])  # the MAD channels are free again
+    else:
+        raise ValueError(f"mad must be 'group' or 'per_channel', got {mad!r}")
     _group_mean_planar(m, gstart, False, out=out[5:10])
     _group_mean_planar(v, gstart, True, out=out[10:15])
     out[15:30] = 0.0

@@ -1,8 +1,8 @@
 """Spike (firefly) removal: before filtering on the noisy colour, after filtering on the output.
 
 Both detectors compare a pixel to the mean and *population* standard deviation
-(1/n, not 1/(n-1)) of its neighbours with the pixel itself excluded, per
-channel; a pixel that deviates in any channel has every channel replaced by
+(1/n, not 1/(n-1); ``ddof=1``: the sample std, as the LBF authors' code) of its
+neighbours with the pixel itself excluded, per channel; a pixel that deviates in any channel has every channel replaced by
 its truncated 3x3 median (centre included; even counts at borders average the
 two middle values). Medians read the input image, never already-replaced
 pixels, so the result does not depend on the scan order.
@@ -74,9 +74,10 @@ def _box_row64(a: np.ndarray, c: int, y: int, r: int, square: bool, row: np.ndar
 
 
 @nb.njit(**_OPTS)
-def _spike_rows(start: int, stop: int, c: np.ndarray, r: int, k: float, flag: np.ndarray) -> None:
+def _spike_rows(start: int, stop: int, c: np.ndarray, r: int, k: float, ddof: int, flag: np.ndarray) -> None:
     """Rows [start, stop) of flag (H, W) bool, zeroed: the window test of _flag_window_rows with the float64
-    (2r+1)^2 window sums of c (float32 (C, H, W)) and c^2 computed per row (no full-size sums)."""
+    (2r+1)^2 window sums of c (float32 (C, H, W)) and c^2 computed per row (no full-size sums); the variance
+    with 1/(n - ddof) (ddof 0 or 1; with 1 a pixel needs two neighbours to be tested)."""
     prefer_512_bit()
     nc, h, w = c.shape
     row = np.empty(w + 2 * r, np.float64)
@@ -89,12 +90,14 @@ def _spike_rows(start: int, stop: int, c: np.ndarray, r: int, k: float, flag: np
         ny = np.float64(min(h, y + r + 1) - max(0, y - r))
         for x in range(w):
             n = ny * np.float64(min(x + r, w - 1) - max(x - r, 0) + 1) - 1.0
-            if n < 1.0:
+            if n < 1.0 + ddof:
                 continue
             for ch in range(nc):
                 v = np.float64(c[ch, y, x])
                 mu = (s[ch, x] - v) / n
                 var = (q[ch, x] - v * v) / n - mu * mu
+                if ddof:
+                    var = var * (n / (n - 1.0))
                 sigma = np.sqrt(var) if var > 0.0 else 0.0
                 dev = abs(v - mu)
                 if dev > k * sigma + _REL_TOL * abs(mu):
@@ -102,16 +105,17 @@ def _spike_rows(start: int, stop: int, c: np.ndarray, r: int, k: float, flag: np
                     break
 
 
-def spike_mask_planar(c: np.ndarray, radius: int, sigmas: float, out: np.ndarray | None = None) -> np.ndarray:
-    """(H, W) bool: pixels of planar float32 c (C, H, W) more than ``sigmas`` population std of the (2r+1)^2
-    window without the centre away from the window mean, in any channel (float64 window sums).
-    ``out``: an (H, W) bool array to write into."""
+def spike_mask_planar(c: np.ndarray, radius: int, sigmas: float, out: np.ndarray | None = None,
+                      ddof: int = 0) -> np.ndarray:
+    """(H, W) bool: pixels of planar float32 c (C, H, W) more than ``sigmas`` population std (``ddof=1``: sample
+    std) of the (2r+1)^2 window without the centre away from the window mean, in any channel (float64 window
+    sums). ``out``: an (H, W) bool array to write into."""
     c = np.ascontiguousarray(c, dtype=np.float32)
     if out is None:
         out = np.zeros(c.shape[1:], np.bool_)
     else:
         out[...] = False
-    run(_spike_rows, c.shape[1], c, int(radius), float(sigmas), out)
+    run(_spike_rows, c.shape[1], c, int(radius), float(sigmas), int(ddof), out)
     return out
 
 
@@ -163,9 +167,11 @@ def _replace_flagged(a: np.ndarray, flag: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(**_OPTS)
-def _flag_neighbours_rows(start: int, stop: int, c: np.ndarray, k: float, flag: np.ndarray) -> None:
+def _flag_neighbours_rows(start: int, stop: int, c: np.ndarray, k: float, ddof: int, min_nb: int,
+                          flag: np.ndarray) -> None:
     """Rows [start, stop) of flag (H, W) bool, zeroed: any channel deviates from the mean of its (up to 8)
-    in-image neighbours by > k sigma."""
+    in-image neighbours by > k sigma (variance with 1/(n - ddof)); pixels with fewer than min_nb neighbours
+    are not tested."""
     nc, h, w = c.shape
     for y in range(start, stop):
         for x in range(w):
@@ -181,20 +187,22 @@ def _flag_neighbours_rows(start: int, stop: int, c: np.ndarray, k: float, flag: 
                         s += v
                         q += v * v
                         n += 1
-                if n < _MIN_NEIGHBOURS:
+                if n < min_nb:
                     continue
                 mu = s / n
                 var = q / n - mu * mu
+                if ddof:
+                    var = var * (n / (n - 1.0))
                 sigma = np.sqrt(var) if var > 0.0 else 0.0
                 if abs(c[ch, y, x] - mu) > k * sigma + _REL_TOL * abs(mu):
                     flag[y, x] = True
                     break
 
 
-def _flag_neighbours(c: np.ndarray, k: float) -> np.ndarray:
+def _flag_neighbours(c: np.ndarray, k: float, ddof: int = 0, min_neighbours: int = _MIN_NEIGHBOURS) -> np.ndarray:
     """(H, W) bool: any channel deviates from the mean of its (up to 8) in-image neighbours by > k sigma."""
     flag = np.zeros(c.shape[1:], np.bool_)
-    run(_flag_neighbours_rows, c.shape[1], c, float(k), flag)
+    run(_flag_neighbours_rows, c.shape[1], c, float(k), int(ddof), int(min_neighbours), flag)
     return flag
 
 
@@ -256,18 +264,23 @@ def remove_variance_spikes_planar(raw_var: np.ndarray, color_var: np.ndarray, ra
     return out, mask
 
 
-def remove_output_spikes(image: np.ndarray, sigmas: float = OUTPUT_SPIKE_SIGMAS) -> np.ndarray:
+def remove_output_spikes(image: np.ndarray, sigmas: float = OUTPUT_SPIKE_SIGMAS, *, ddof: int = 0,
+                         min_neighbours: int = _MIN_NEIGHBOURS) -> np.ndarray:
     """Post-filter spike removal of a (H, W, 3) float32 image -> (H, W, 3) float32.
 
     A pixel is a spike when, in any channel, it is more than ``sigmas`` times
-    the population std of its 8 neighbours (5 at edges; centre excluded)
-    away from their mean; it then gets its 3x3 median in every channel.
-    Corner pixels (3 neighbours) are never flagged.
+    the population std (``ddof=1``: the sample std) of its 8 neighbours (5 at
+    edges, 3 at corners; centre excluded) away from their mean; it then gets
+    its 3x3 median in every channel. Pixels with fewer than ``min_neighbours``
+    neighbours are not tested (default 5: corner pixels are never flagged;
+    3: every pixel, as the LBF authors' code; FilterConfig.output_spike_*).
     """
     img = np.asarray(image, dtype=np.float32)
     if img.ndim != 3:
         raise ValueError(f"expected an (H, W, C) image, got shape {img.shape}")
     wait_for("output_spikes")  # a cold cache's compile helper may be compiling these kernels
     p = _planar(img)
-    mask = _flag_neighbours(p, float(sigmas))
+    if ddof not in (0, 1) or not 2 <= min_neighbours <= 8:
+        raise ValueError(f"ddof must be 0 or 1 and min_neighbours in [2, 8], got {ddof}, {min_neighbours}")
+    mask = _flag_neighbours(p, float(sigmas), int(ddof), int(min_neighbours))
     return _hwc(_replace_flagged(p, mask))

@@ -80,20 +80,38 @@ def pack_image(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, radius: int)
     return pk
 
 
+def pack_positions(offset: np.ndarray, radius: int) -> np.ndarray:
+    """(H, NB, 2, BLOCK) copy of planar screen offsets (2, H, W) in pack_image's block layout (0 in the padding),
+    for the "mean_position" spatial term."""
+    h, w = offset.shape[1], offset.shape[2]
+    nb = (w - 1 + CHUNK * (row_chunks(radius) - 1)) // CHUNK + 1
+    wp = nb * CHUNK + CHUNK
+    flat = np.zeros((h, 2, wp), offset.dtype)
+    xs = slice(radius, min(wp, radius + w))
+    flat[:, :, xs] = np.moveaxis(offset, 1, 0)[..., :xs.stop - radius]
+    pp = np.empty((h, nb, 2, BLOCK), offset.dtype)
+    for b in range(nb):
+        pp[:, b] = flat[:, :, b * CHUNK:b * CHUNK + BLOCK]
+    return pp
+
+
 #: Variants of the colour term (an int so the kernels specialise on it): bilateral λ·C (no θ),
 #: bilateral_color θ6·λ·C, nlm θ6·d²_nlm.
 V_BILATERAL, V_COLOR, V_NLM = 0, 1, 2
 
 
 @njit(inline="always", fastmath=True, error_model="numpy")
-def _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, kbase, nreal, variant, grad):
+def _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, kbase, nreal, variant, grad, pseg, dyf, meanpos):
     """Add CHUNK neighbours of one window row to the per-lane sums ``acc`` (flat, rows of CHUNK: W, Σw·c̄ (3),
     then per θ t: S_t, M_t0..M_t2).
 
     seg: flat view of a packed block from the chunk's first column (channel q of lane k at q·BLOCK + k);
     nd: the chunk's nlm distances (nlm only); cen: the centre's 13 features, 13 coefficients 1/max(floor, σ²),
     colour (3), variance + eps (3); th: θ of the pixel (K); lanef[k] = k in the dtype; dy2 = dy², lane k is
-    horizontal offset k + kbase, real for k < nreal. Branch-free: variant and grad are constants after inlining."""
+    horizontal offset k + kbase, real for k < nreal. Branch-free: variant and grad are constants after inlining.
+    meanpos (a constant too): the spatial distance is of the mean sample positions, p_j − p_i = offset + the
+    neighbour's screen offset (pseg: the packed positions from the chunk's first column; x of lane k at k, y at
+    BLOCK + k) − the centre's (cen[32], cen[33]); dyf the vertical offset."""
     zero = cutoff - cutoff
     one = zero + 1
     f0, f1, f2, f3, f4, f5, f6, f7, f8, f9, f10, f11, f12 = (cen[0], cen[1], cen[2], cen[3], cen[4], cen[5],
@@ -134,7 +152,12 @@ def _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, kbase, nreal, 
         d = f12 - seg[(P_F + 12) * BLOCK + k]
         g5 = a12 * d * d
         dx = lanef[k] + kbase  # (an int + a float32 would be a float64)
-        s2 = dy2 + dx * dx
+        if meanpos:
+            ddx = dx + (pseg[k] - cen[32])  # p_j − p_i
+            ddy = dyf + (pseg[BLOCK + k] - cen[33])
+            s2 = ddx * ddx + ddy * ddy
+        else:
+            s2 = dy2 + dx * dx
         cj0 = seg[(P_C + 0) * BLOCK + k]
         cj1 = seg[(P_C + 1) * BLOCK + k]
         cj2 = seg[(P_C + 2) * BLOCK + k]
@@ -182,7 +205,7 @@ def _moment(acc, i, wd, dc0, dc1, dc2):
 
 @njit(inline="always", fastmath=True, error_model="numpy")
 def _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-            variant, grad):
+            variant, grad, pp, meanpos):
     """Pixels [start, stop) of the variant kernels below (their shared body)."""
     h, nb = pk.shape[0], pk.shape[1]
     nth = theta.shape[1]
@@ -190,9 +213,10 @@ def _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fva
     nch = -(-(2 * radius + 1) // CHUNK)
     dt = theta.dtype
     acc = np.empty(nacc * CHUNK, dt)
-    cen = np.empty(32, dt)
+    cen = np.empty(34, dt)
     lanef = np.arange(CHUNK).astype(dt)
     flat = pk.reshape(h * nb * P_NCH * BLOCK)
+    pflat = pp.reshape(pp.size)
     ndf = ndist.reshape(ndist.size)
     nd_row = nch * CHUNK
     for n in range(start, stop):
@@ -206,23 +230,36 @@ def _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fva
         for c in range(3):
             cen[26 + c] = flat[(y * nb * P_NCH + P_C + c) * BLOCK + cb]
             cen[29 + c] = flat[(y * nb * P_NCH + P_V + c) * BLOCK + cb] + eps
+        if meanpos:
+            pb = b * 2 * BLOCK + u - b * CHUNK
+            cen[32] = pflat[y * nb * 2 * BLOCK + pb]
+            cen[33] = pflat[y * nb * 2 * BLOCK + pb + BLOCK]
+        else:
+            cen[32] = 0.0
+            cen[33] = 0.0
         th = theta[n]
         for i in range(nacc * CHUNK):
             acc[i] = 0.0
         for dy in range(max(-radius, -y), min(radius, h - 1 - y) + 1):
             dy2 = dt.type(dy * dy)
+            dyf = dt.type(dy)
             r = dy + radius
             for c in range(nch):
                 s = x + c * CHUNK  # padded column of the chunk's first lane
                 base = ((y + dy) * nb + s // CHUNK) * P_NCH * BLOCK + s % CHUNK
                 seg = flat[base:base + P_NCH * BLOCK]
+                if meanpos:
+                    pbase = ((y + dy) * nb + s // CHUNK) * 2 * BLOCK + s % CHUNK
+                    pseg = pflat[pbase:pbase + 2 * BLOCK]
+                else:
+                    pseg = pflat[0:1]
                 if variant == V_NLM:
                     o = (n * (2 * radius + 1) + r) * nd_row + c * CHUNK
                     nd = ndf[o:o + CHUNK]
                 else:
                     nd = ndf[0:CHUNK]
                 _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, dt.type(c * CHUNK - radius),
-                              2 * radius + 1 - c * CHUNK, variant, grad)
+                              2 * radius + 1 - c * CHUNK, variant, grad, pseg, dyf, meanpos)
         for i in range(nacc):
             t = 0.0
             for k in range(CHUNK):
@@ -235,47 +272,56 @@ def _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fva
                 mom[n, (i - 4) // 4, (i - 4) % 4] = t
 
 
+@njit(inline="always", fastmath=True, error_model="numpy")
+def _dispatch(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom, grad,
+              pp, meanpos, variant):
+    """_pixels with grad and meanpos as compile-time constants (four specialised copies per variant)."""
+    if meanpos:
+        if grad:
+            _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
+                    variant, True, pp, True)
+        else:
+            _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
+                    variant, False, pp, True)
+    elif grad:
+        _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
+                variant, True, pp, False)
+    else:
+        _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
+                variant, False, pp, False)
+
+
 @njit(cache=True, fastmath=True, nogil=True, error_model="numpy")
 def pixels_bilateral(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-                     grad):
+                     grad, pp, meanpos):
     """The "bilateral" training filter at pixels [start, stop) of (ys, xs) with theta (N, 6): out (N, 3) the
     filtered colour, den (N,) Σ_j w_ij and, if grad, mom (N, 6, 4) [S_t, M_t0, M_t1, M_t2].
 
     pk: pack_image(...) (H, NB, P_NCH, BLOCK); fvar (13, H, W) feature variances; ndist unused (any (CHUNK,)
-    array); scalars in theta's dtype."""
+    array); scalars in theta's dtype; pp: pack_positions(...) when meanpos (the "mean_position" spatial
+    term), else any 1-element array of the dtype."""
     _prefer_512_bit()
-    if grad:
-        _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-                V_BILATERAL, True)
-    else:
-        _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-                V_BILATERAL, False)
+    _dispatch(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom, grad,
+              pp, meanpos, V_BILATERAL)
 
 
 @njit(cache=True, fastmath=True, nogil=True, error_model="numpy")
 def pixels_color(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-                 grad):
+                 grad, pp, meanpos):
     """pixels_bilateral for the "bilateral_color" variant: theta (N, 7), mom (N, 7, 4)."""
     _prefer_512_bit()
-    if grad:
-        _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-                V_COLOR, True)
-    else:
-        _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-                V_COLOR, False)
+    _dispatch(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom, grad,
+              pp, meanpos, V_COLOR)
 
 
 @njit(cache=True, fastmath=True, nogil=True, error_model="numpy")
-def pixels_nlm(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom, grad):
+def pixels_nlm(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom, grad,
+               pp, meanpos):
     """pixels_bilateral for the "nlm" variant: theta (N, 7), mom (N, 7, 4), ndist (N, 2r+1, row_chunks(r)·CHUNK)
-    the nlm distances of each window row, zero-padded."""
+    the nlm distances of each window row, zero-padded (meanpos must be False: FilterConfig refuses it)."""
     _prefer_512_bit()
-    if grad:
-        _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-                V_NLM, True)
-    else:
-        _pixels(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom,
-                V_NLM, False)
+    _dispatch(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom, grad,
+              pp, False, V_NLM)
 
 
 KERNELS = {"bilateral": pixels_bilateral, "bilateral_color": pixels_color, "nlm": pixels_nlm}

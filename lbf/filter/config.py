@@ -13,10 +13,16 @@ VARIANTS: Final[tuple[str, ...]] = ("bilateral", "nlm", "bilateral_color")
 #: Variants with a 7th per-pixel parameter, and its name.
 EXTRA_THETA: Final[dict[str, str]] = {"nlm": ch.THETA_NLM_COLOR, "bilateral_color": ch.THETA_COLOR_WEIGHT}
 
-#: A neighbour whose exponent is >= this gets weight 0 in both implementations. The centre pixel
-#: always has exponent 0 (weight 1), so skipping changes an output by at most
+#: A neighbour whose exponent is >= this gets weight 0 in both implementations (FilterConfig.exponent_cutoff's
+#: default). The centre pixel always has exponent 0 (weight 1), so skipping changes an output by at most
 #: (2r+1)² · exp(-30) ≈ 2.8e-10 (r=27) of the largest colour difference in the window: exact in float32.
 EXPONENT_CUTOFF: Final[float] = 30.0
+#: The largest exponent cutoff the float32 kernels support: exp(−87) ≈ 1.6e-38 is the last weight in
+#: float32's normal range (their fast exp builds 2^n from exponent bits). The "paper" preset's "no cutoff".
+MAX_EXPONENT_CUTOFF: Final[float] = 87.0
+#: Spatial distance of the filter: "pixel" (‖Δ pixel index‖², pixel centres) or "mean_position"
+#: (‖p̄_i − p̄_j‖², p̄ the per-pixel mean raster position of the samples: the LBF authors' code).
+SPATIAL_MODES: Final[tuple[str, ...]] = ("pixel", "mean_position")
 
 #: Added to the colour variance sum in the colour distance (avoids 0/0 on noise-free pixels).
 COLOR_VAR_EPS: Final[float] = 1e-10
@@ -44,6 +50,18 @@ class FilterConfig:
     nlm_patch_radius: int = field(default=3, metadata={"help": "patch radius of the 'nlm' colour distance (3 = 7x7)"})
     feature_var_floor: float = field(default=1e-4, metadata={
         "help": "feature distances divide by max(floor, centre pixel's prefiltered variance)"})
+    spatial: str = field(default="pixel", metadata={
+        "help": "spatial term: 'pixel' (squared distance of the pixel centres) or 'mean_position' (of the pixels' "
+                "mean sample raster positions, the screen feature; LBF authors' code)", "choices": SPATIAL_MODES})
+    exponent_cutoff: float = field(default=EXPONENT_CUTOFF, metadata={
+        "help": f"neighbours whose exponent is >= this get weight 0 (at most {MAX_EXPONENT_CUTOFF:g}: the end of "
+                f"float32's normal range, i.e. no cutoff)"})
+    output_spike_ddof: int = field(default=0, metadata={
+        "help": "post-filter spike test: standard deviation of the neighbours with 1/(n - ddof) (0: population, "
+                "1: sample std as in the LBF authors' code)"})
+    output_spike_min_neighbours: int = field(default=5, metadata={
+        "help": "post-filter spike test: pixels with fewer in-image neighbours are not tested (5: image corners "
+                "are skipped; 3: every pixel, as in the LBF authors' code)"})
 
     def __post_init__(self) -> None:
         if not isinstance(self.radius, int) or self.radius < 0:
@@ -56,6 +74,17 @@ class FilterConfig:
             raise ValueError(f"feature_var_floor must be > 0, got {self.feature_var_floor!r}")
         if not self.color_coefficient >= 0:
             raise ValueError(f"color_coefficient must be >= 0, got {self.color_coefficient!r}")
+        if self.spatial not in SPATIAL_MODES:
+            raise ValueError(f"spatial must be one of {', '.join(SPATIAL_MODES)}, got {self.spatial!r}")
+        if self.spatial == "mean_position" and self.variant == "nlm":
+            raise ValueError("spatial 'mean_position' is implemented for the bilateral variants, not 'nlm'")
+        if not 0 < self.exponent_cutoff <= MAX_EXPONENT_CUTOFF:
+            raise ValueError(f"exponent_cutoff must be in (0, {MAX_EXPONENT_CUTOFF:g}], got {self.exponent_cutoff!r}")
+        if self.output_spike_ddof not in (0, 1):
+            raise ValueError(f"output_spike_ddof must be 0 or 1, got {self.output_spike_ddof!r}")
+        if not isinstance(self.output_spike_min_neighbours, int) or not 2 <= self.output_spike_min_neighbours <= 8:
+            raise ValueError(f"output_spike_min_neighbours must be an integer in [2, 8], "
+                             f"got {self.output_spike_min_neighbours!r}")
 
     @property
     def num_theta(self) -> int:

@@ -262,7 +262,7 @@ def _flush(acc, row, src, stride, x0, n, w):
 
 
 @njit(**_BILATERAL_OPTS)
-def _filter_bilateral(start, stop, pk, radius, band_h, accs):
+def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
     """"bilateral" variant, sums of bands [start, stop) of band_h rows into accs (bands, 4, band_h + radius, W).
 
     pk (_NCH, H, W) float32: the packed channels (_F.._M above). A band computes each pixel pair (p, p + o)
@@ -278,7 +278,6 @@ def _filter_bilateral(start, stop, pk, radius, band_h, accs):
     r = radius
     nring = r + 1
     zero = np.float32(0.0)
-    cutoff = _CUTOFF2
     ra = _aligned(_NCH * CA)
     aa = _aligned(4 * CA)
     ring = _aligned(nring * _NCH * CB)
@@ -370,6 +369,51 @@ def _finish_bilateral(start, stop, accs, band_h, radius, out):
                 inv = np.float32(1.0) / s[0]
                 for c in range(3):
                     out[y, x, c] = s[1 + c] * inv
+
+
+# ---------------------------------------------------------------- mean sample positions: direct per-pixel sums
+
+@njit(**_KERNEL_OPTS)
+def _filter_direct(start, stop, col, cvar, feat, coef, theta0, lam, off, radius, cutoff, out):
+    """The bilateral variants with the "mean_position" spatial term, rows [start, stop) of out (H, W, 3).
+
+    Every centre sums its own window (no pair symmetry: the spatial term ‖(j − i) + o_j − o_i‖², o the screen
+    offsets off (2, H, W), is symmetric, but this path is kept plain): e = θ0·s² + Σ_q coef_q·(f_iq − f_jq)²
+    + λ_i·Σ_c (c_ic − c_jc)² / (ε + σ²_ic + σ²_jc), w = exp(−e) below ``cutoff``, else 0; sums in float64.
+    col/cvar (3, H, W), feat/coef (13, H, W), theta0/lam (H, W), all float32."""
+    h, w = col.shape[1], col.shape[2]
+    nq = feat.shape[0]
+    eps = np.float32(COLOR_VAR_EPS)
+    for y in range(start, stop):
+        for x in range(w):
+            oxi, oyi = off[0, y, x], off[1, y, x]
+            t0, li = theta0[y, x], lam[y, x]
+            den = 0.0
+            s0 = 0.0
+            s1 = 0.0
+            s2c = 0.0
+            for yj in range(max(0, y - radius), min(h, y + radius + 1)):
+                for xj in range(max(0, x - radius), min(w, x + radius + 1)):
+                    ddx = np.float32(xj - x) + (off[0, yj, xj] - oxi)
+                    ddy = np.float32(yj - y) + (off[1, yj, xj] - oyi)
+                    e = t0 * (ddx * ddx + ddy * ddy)
+                    for q in range(nq):
+                        d = feat[q, y, x] - feat[q, yj, xj]
+                        e += coef[q, y, x] * d * d
+                    cd = np.float32(0.0)
+                    for c in range(3):
+                        d = col[c, y, x] - col[c, yj, xj]
+                        cd += d * d / (eps + cvar[c, y, x] + cvar[c, yj, xj])
+                    e += li * cd
+                    if e < cutoff:
+                        wgt = np.float64(_exp_neg(e))
+                        den += wgt
+                        s0 += wgt * col[0, yj, xj]
+                        s1 += wgt * col[1, yj, xj]
+                        s2c += wgt * col[2, yj, xj]
+            out[y, x, 0] = s0 / den
+            out[y, x, 1] = s1 / den
+            out[y, x, 2] = s2c / den
 
 
 # ---------------------------------------------------------------- nlm: per tile and offset
@@ -561,11 +605,19 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         theta_nlm = np.ascontiguousarray(theta[..., 6])
         out = np.empty((h, w, 3), np.float32)
         run(_filter_nlm, -(-h // tile_h) * -(-w // tile_w), col, feat, coef, theta0, theta_nlm, col_pad, var_pad,
-            pad, config.radius, config.nlm_patch_radius, np.float32(EXPONENT_CUTOFF), tile_h, tile_w, out)
+            pad, config.radius, config.nlm_patch_radius, np.float32(config.exponent_cutoff), tile_h, tile_w, out)
         return out
-    pk = _pack(col, cvar, feat, coef, theta0, color_coefficients(theta, config))
+    lam = color_coefficients(theta, config)
+    if config.spatial == "mean_position":
+        if inputs.screen_offset is None:
+            raise ValueError("spatial 'mean_position' needs FilterInputs.screen_offset (the buffers' screen feature)")
+        out = np.empty((h, w, 3), np.float32)
+        run(_filter_direct, h, col, cvar, feat, coef, theta0, lam, _planar(inputs.screen_offset), config.radius,
+            np.float32(config.exponent_cutoff), out)
+        return out
+    pk = _pack(col, cvar, feat, coef, theta0, lam, config.exponent_cutoff)
     del col, cvar, feat, coef, theta0  # the packed copy is all the kernel reads
-    return _run_bilateral(pk, config.radius)
+    return _run_bilateral(pk, config.radius, cutoff=config.exponent_cutoff)
 
 
 def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndarray, theta0: np.ndarray,
@@ -583,9 +635,14 @@ def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndar
 _LOG2E64 = 1.4426950408889634
 
 
-def _pack(col, cvar, feat, coef, theta0, lam) -> np.ndarray:
+def _cutoff2(cutoff: float) -> np.float32:
+    """The exponent cutoff in the base-2 exponents of the bilateral kernel."""
+    return _CUTOFF2 if cutoff == EXPONENT_CUTOFF else np.float32(cutoff * _LOG2E64)
+
+
+def _pack(col, cvar, feat, coef, theta0, lam, cutoff: float = EXPONENT_CUTOFF) -> np.ndarray:
     """(_NCH, H, W) float32: the per-pixel channels of the bilateral kernel (_F.._M), the exponent factors
-    times log2(e)."""
+    times log2(e); ``cutoff`` the exponent cutoff (FilterConfig.exponent_cutoff)."""
     h, w = theta0.shape
     pk = np.empty((_NCH, h, w), np.float32)
     pk[_F:_F + FEATURE_CHANNELS] = feat
@@ -594,11 +651,11 @@ def _pack(col, cvar, feat, coef, theta0, lam) -> np.ndarray:
     pk[_V:_V + 3] = cvar
     np.multiply(theta0, np.float32(_LOG2E64), out=pk[_T], casting="unsafe")
     np.multiply(lam, np.float32(_LOG2E64), out=pk[_L], casting="unsafe")
-    pk[_M] = _CUTOFF2
+    pk[_M] = _cutoff2(cutoff)
     return pk
 
 
-def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H) -> np.ndarray:
+def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H, cutoff: float = EXPONENT_CUTOFF) -> np.ndarray:
     h, w = pk.shape[1], pk.shape[2]
     radius, band_h = int(radius), int(band_h)
     if band_h < 1:
@@ -607,7 +664,7 @@ def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H) -> np.ndar
     # rows band_h .. band_h + radius of a band's sums: the partial sums of the rows below it
     accs = np.empty((bands, 4, min(band_h + radius, h), w), np.float32)
     out = np.empty((h, w, 3), np.float32)
-    run(_filter_bilateral, bands, pk, radius, band_h, accs)
+    run(_filter_bilateral, bands, pk, radius, band_h, _cutoff2(cutoff), accs)
     run(_finish_bilateral, bands, accs, band_h, radius, out)
     return out
 

@@ -5,12 +5,14 @@ For a centre pixel i with parameters θ_i (channels.THETA_NAMES order, plus THET
 outside the image skipped), w_ij = exp(−e_ij),
 
     e_ij = θ0·‖p_i−p_j‖² + Σ_k θk·D_k(i,j) + colour term,
+    p = the pixel centre (config.spatial "pixel") or the pixel's mean sample position ("mean_position":
+        pixel centre + FilterInputs.screen_offset),
     D_k(i,j) = Σ_q∈k (f_iq − f_jq)² / max(floor, σ²_iq)            (centre variance only)
     colour term = λ·Σ_c (c_ic − c_jc)² / (1e-10 + σ²_ic + σ²_jc)     ("bilateral")
                 = θ_colour·λ·Σ_c (c_ic − c_jc)² / (1e-10 + σ²_ic + σ²_jc)  ("bilateral_color", θ_colour the 7th θ)
                 = θ_nlm · d²_nlm(i,j)                                  ("nlm", see nlm_color_distance)
 
-and w_ij = 0 when e_ij >= config.EXPONENT_CUTOFF (same rule as lbf.filter.fast).
+and w_ij = 0 when e_ij >= config.exponent_cutoff (same rule as lbf.filter.fast).
 
 Two backends compute exactly this (tested against each other and against hand-computed values):
 - "numba" (default): lbf.filter._kernels, threads over the N pixels, per-pixel buffers only, on a packed
@@ -30,7 +32,7 @@ import numpy as np
 import torch
 
 from lbf import channels as ch
-from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig
+from lbf.filter.config import COLOR_VAR_EPS, FilterConfig
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
 #: Upper bound on the elements of one chunk's largest temporary (neighbours × 13 feature channels).
@@ -48,9 +50,11 @@ class ImageTensors:
     feature_var: torch.Tensor  # (H*W, 13) their variances
     height: int
     width: int
+    screen_offset: torch.Tensor | None = None  # (H*W, 2) mean sample position − pixel centre (x, y), or None
     planar: dict = field(default_factory=dict, repr=False, compare=False)  # name -> (C, H, W) ndarray
     _padded: dict = field(default_factory=dict, repr=False, compare=False)  # pad -> padded colour/var
     _packed: dict = field(default_factory=dict, repr=False, compare=False)  # radius -> _kernels.pack_image
+    _packed_pos: dict = field(default_factory=dict, repr=False, compare=False)  # radius -> pack_positions
 
     @property
     def dtype(self) -> torch.dtype:
@@ -76,6 +80,17 @@ class ImageTensors:
             self._packed[radius] = _kernels.pack_image(pl["color"], pl["color_var"], pl["features"], radius)
         return self._packed[radius]
 
+    def packed_positions(self, radius: int) -> np.ndarray:
+        """The screen offsets in the training kernels' block layout (_kernels.pack_positions), cached per radius."""
+        if "screen_offset" not in self.planar:
+            raise ValueError("spatial 'mean_position' needs FilterInputs.screen_offset (the buffers' screen feature)")
+        if radius not in self._packed_pos:
+            from lbf.filter import _kernels
+
+            self._packed_pos.clear()
+            self._packed_pos[radius] = _kernels.pack_positions(self.planar["screen_offset"], radius)
+        return self._packed_pos[radius]
+
 
 def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32) -> ImageTensors:
     """Wrap ``inputs`` (float32 HWC arrays) as tensors of ``dtype`` (float32 or float64) for filter_pixels."""
@@ -92,8 +107,12 @@ def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32) -> I
 
     names = {"color": inputs.color, "color_var": inputs.color_var, "features": inputs.features,
              "feature_var": inputs.feature_var}
+    off = inputs.screen_offset
+    if off is not None:
+        names["screen_offset"] = off
     return ImageTensors(flat(inputs.color), flat(inputs.color_var), flat(inputs.features),
-                        flat(inputs.feature_var), h, w, planar={k: planar(v) for k, v in names.items()})
+                        flat(inputs.feature_var), h, w, None if off is None else flat(off),
+                        planar={k: planar(v) for k, v in names.items()})
 
 
 def _group_matrix(dtype: torch.dtype) -> torch.Tensor:
@@ -189,7 +208,15 @@ def _chunk_terms(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, cen: dic
     j = (jy.clamp(0, h - 1) * w + jx.clamp(0, w - 1))
     fj = img.features[j]                                          # (N, M, 13)
     dfeat = ((cen["f"][:, None, :] - fj) ** 2 * cen["a"][:, None, :]) @ gmat  # (N, M, 5)
-    s2 = (dy * dy + dx * dx).to(img.dtype)[None, :, None].expand(ys.shape[0], -1, 1)
+    if config.spatial == "mean_position":
+        if img.screen_offset is None:
+            raise ValueError("spatial 'mean_position' needs FilterInputs.screen_offset (the buffers' screen feature)")
+        oi, oj = img.screen_offset[cen["idx"]][:, None, :], img.screen_offset[j]
+        ddx = dx.to(img.dtype)[None, :] + (oj[..., 0] - oi[..., 0])  # p_j − p_i
+        ddy = dy.to(img.dtype)[None, :] + (oj[..., 1] - oi[..., 1])
+        s2 = (ddx * ddx + ddy * ddy)[..., None]
+    else:
+        s2 = (dy * dy + dx * dx).to(img.dtype)[None, :, None].expand(ys.shape[0], -1, 1)
     cols = [s2, dfeat]
     cj = img.color[j]
     if config.variant == "nlm":
@@ -205,11 +232,12 @@ def _chunk_terms(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, cen: dic
     return torch.cat(cols, dim=-1), const, valid, cj
 
 
-def _weights(d: torch.Tensor, const: torch.Tensor | None, valid: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+def _weights(d: torch.Tensor, const: torch.Tensor | None, valid: torch.Tensor, theta: torch.Tensor,
+             cutoff: float) -> torch.Tensor:
     e = torch.einsum("nmk,nk->nm", d, theta)
     if const is not None:
         e = e + const
-    keep = valid & (e < EXPONENT_CUTOFF)
+    keep = valid & (e < cutoff)
     return torch.where(keep, torch.exp(-e), torch.zeros((), dtype=e.dtype))
 
 
@@ -225,7 +253,7 @@ class _FilterFunction(torch.autograd.Function):
         for k0, k1 in _chunks(dy.shape[0], FEATURE_CHANNELS, n):
             d, const, valid, cj = _chunk_terms(img, ys, xs, cen, dy[k0:k1], dx[k0:k1],
                                                None if nlm is None else nlm[:, k0:k1], config, gmat)
-            wgt = _weights(d, const, valid, theta)
+            wgt = _weights(d, const, valid, theta, config.exponent_cutoff)
             num += torch.einsum("nm,nmc->nc", wgt, cj)
             den += wgt.sum(1)
         out = num / den[:, None]
@@ -245,7 +273,7 @@ class _FilterFunction(torch.autograd.Function):
         for k0, k1 in _chunks(dy.shape[0], FEATURE_CHANNELS, ys.shape[0]):
             d, const, valid, cj = _chunk_terms(img, ys, xs, cen, dy[k0:k1], dx[k0:k1],
                                                None if nlm is None else nlm[:, k0:k1], config, gmat)
-            wgt = _weights(d, const, valid, theta)
+            wgt = _weights(d, const, valid, theta, config.exponent_cutoff)
             hh = ((cj - out[:, None, :]) * grad_out[:, None, :]).sum(-1)   # (N, M)
             grad -= torch.einsum("nm,nmk->nk", wgt * hh, d)
         grad /= den[:, None]
@@ -283,9 +311,11 @@ def _numba_forward(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta:
     out = np.empty((n, 3), npdt)
     den = np.empty(n, npdt)
     mom = np.empty((n if grad else 1, k, 4), npdt)
+    meanpos = config.spatial == "mean_position"
+    pp = img.packed_positions(r) if meanpos else np.zeros(1, npdt)
     _parallel.run(_kernels.KERNELS[config.variant], n, pk, ys.numpy(), xs.numpy(), theta, r,
-                  dt(config.color_coefficient), dt(config.feature_var_floor), dt(COLOR_VAR_EPS), dt(EXPONENT_CUTOFF),
-                  pl["feature_var"], ndist, out, den, mom, grad)
+                  dt(config.color_coefficient), dt(config.feature_var_floor), dt(COLOR_VAR_EPS),
+                  dt(config.exponent_cutoff), pl["feature_var"], ndist, out, den, mom, grad, pp, meanpos)
     return out, den, mom
 
 

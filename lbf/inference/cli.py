@@ -152,7 +152,7 @@ def run(args: argparse.Namespace) -> str:
         _limit_numba_threads(args.threads)
     method = cls(**options)  # load and validate the model before reading a large input
     tm = time.perf_counter()
-    reads = method_reads(cls)
+    reads = method_reads(method)  # the instance: a model's pipeline may read more (the screen positions)
     bands = _band_rows(cls, args, inp, method)
     if bands:  # a large uncompressed file: checked band by band, then denoised reading one band at a time
         info, counts = _scan_bands(inp, reads, bands)

@@ -77,6 +77,8 @@ class _FilterDenoiser:
     #: screen positions (lbf.features.prepare_inputs); error_estimate also needs only these
     reads = tuple(ch.stat_key(f, s) for f in (ch.COLOR, *ch.SECONDARY_GROUPS) for s in ch.STATS)
     config: Any
+    #: lbf.features.config.FeatureConfig of the preprocessing (None: the defaults)
+    feature_config: Any = None
     tile: int
     progress: bool
 
@@ -93,10 +95,11 @@ class _FilterDenoiser:
         from lbf.features.spikes import remove_output_spikes
         from lbf.filter.fast import apply_filter
 
-        inputs = prepare_inputs(buffers)
+        inputs = prepare_inputs(buffers, self.feature_config)
         theta = self.theta_for(inputs)
         filtered = apply_filter(inputs, theta, self.config)
-        return np.asarray(remove_output_spikes(filtered), np.float32)
+        return np.asarray(remove_output_spikes(filtered, ddof=self.config.output_spike_ddof,
+                                               min_neighbours=self.config.output_spike_min_neighbours), np.float32)
 
     def denoise(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W, 3) float32 denoised colour, tiled when the image exceeds ``tile``."""
@@ -132,7 +135,9 @@ class _FilterDenoiser:
         whole estimate runs on the s x s block-merged buffers (exact merged statistics, each coarse
         pixel holding its block's samples) with the window radius divided by s (the same footprint
         in the image), and the coarse map is interpolated bilinearly back: about s^4 times cheaper in
-        the filter, s^2 in the feature preparation and the network.
+        the filter, s^2 in the feature preparation and the network. The coarse filter uses pixel
+        centres for its spatial term (spatial 'mean_position' is for the full-resolution output only: the
+        merged buffers' screen positions are in fine pixels).
         """
         from lbf.sampling import auto_estimate_scale, downsample_buffers, upsample_map
 
@@ -141,7 +146,7 @@ class _FilterDenoiser:
         if s <= 1:
             return self._dual_buffer_estimate(buffers, self.config)
         coarse = downsample_buffers(buffers, s)
-        cfg = replace(self.config, radius=max(1, -(-int(self.config.radius) // s)))
+        cfg = replace(self.config, radius=max(1, -(-int(self.config.radius) // s)), spatial="pixel")
         with _single_thread_if_small(coarse.height * coarse.width):
             est = self._dual_buffer_estimate(coarse, cfg)
         return upsample_map(est, s, (buffers.height, buffers.width))
@@ -153,14 +158,16 @@ class _FilterDenoiser:
         from lbf.filter.fast import apply_filter
         from lbf.sampling import relative_error
 
-        inputs = prepare_inputs(buffers)
+        inputs = prepare_inputs(buffers, self.feature_config)
         theta = self.theta_for(inputs)
         c = buffers[ch.COLOR]
         halves = []
         for half in (c.half0, c.half1):
             hin = replace(inputs, color=np.ascontiguousarray(half, np.float32),
                           color_var=np.ascontiguousarray(2.0 * inputs.color_var, np.float32))
-            halves.append(np.asarray(remove_output_spikes(apply_filter(hin, theta, config)), np.float64))
+            halves.append(np.asarray(remove_output_spikes(
+                apply_filter(hin, theta, config), ddof=config.output_spike_ddof,
+                min_neighbours=config.output_spike_min_neighbours), np.float64))
         return relative_error((halves[0] - halves[1]) ** 2 / 4.0, (halves[0] + halves[1]) / 2.0)
 
 
@@ -180,6 +187,9 @@ class LBFDenoiser(_FilterDenoiser):
         path = default_model_path() if model is None else Path(model)
         self.model = ThetaModel(path, threads=threads)
         self.config = self.model.filter_config
+        self.feature_config = self.model.feature_config  # the model's preprocessing (e.g. the "paper" preset)
+        if self.config.spatial == "mean_position":  # the filter's spatial term reads the screen positions
+            self.reads = type(self).reads + (ch.stat_key(ch.SCREEN, ch.MEAN),)
         self.tile, self.progress = int(tile), bool(progress)
 
     def theta_for(self, inputs: Any) -> np.ndarray:

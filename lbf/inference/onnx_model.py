@@ -37,6 +37,9 @@ KEY_TRAIN_DIGEST = "lbf.train_config_sha256"  # sha256 of the training config, c
 KEY_VERSION = "lbf.version"                   # project version that exported the model
 KEY_OPSET = "lbf.opset"
 KEY_ARCH = "lbf.architecture"                 # JSON of LBFNet.init_kwargs without the statistics
+#: JSON dict of lbf.features.config.FeatureConfig (the preprocessing the network was trained on); optional:
+#: models exported before it existed used the defaults
+KEY_FEATURE_CONFIG = "lbf.feature_config"
 #: predict() pads rows to a multiple of this many pixels. onnxruntime's vector kernels can round a pixel
 #: differently (1 ulp) depending on its position in the flattened batch; with padded rows a pixel's position
 #: modulo 64 is its column modulo 64, so tiles whose origins are multiples of 64 reproduce the untiled theta
@@ -78,11 +81,13 @@ class ModelInfo:
     version: str
     opset: int
     metadata: dict[str, str]
+    feature_config: Any = None  # lbf.features.config.FeatureConfig (the defaults when the metadata has none)
 
 
 def parse_metadata(meta: dict[str, str], where: str) -> ModelInfo:
     """Validate an exported model's metadata_props; raise ModelError naming the problem."""
     from lbf.config import config_from_dict
+    from lbf.features.config import FeatureConfig
     from lbf.filter.config import FilterConfig
 
     missing = [k for k in REQUIRED_KEYS if k not in meta]
@@ -108,7 +113,12 @@ def parse_metadata(meta: dict[str, str], where: str) -> ModelInfo:
     if len(theta) != config.num_theta or theta != want:
         raise ModelError(f"{where}: model predicts {len(theta)} filter parameters {list(theta)}, "
                          f"the {config.variant!r} filter needs {config.num_theta} {list(want)}")
-    return ModelInfo(where, features, theta, config, meta[KEY_TRAIN_DIGEST], meta[KEY_VERSION], opset, dict(meta))
+    try:
+        fc = config_from_dict(FeatureConfig, json.loads(meta.get(KEY_FEATURE_CONFIG, "{}")))
+    except (ValueError, TypeError) as exc:
+        raise ModelError(f"{where}: feature config in the model does not match this code ({exc})") from None
+    return ModelInfo(where, features, theta, config, meta[KEY_TRAIN_DIGEST], meta[KEY_VERSION], opset, dict(meta),
+                     fc)
 
 
 class ThetaModel:
@@ -152,6 +162,11 @@ class ThetaModel:
     def filter_config(self) -> Any:
         """The lbf.filter.config.FilterConfig the network was trained with."""
         return self.info.filter_config
+
+    @property
+    def feature_config(self) -> Any:
+        """The lbf.features.config.FeatureConfig of the preprocessing the network was trained on."""
+        return self.info.feature_config
 
     @property
     def num_theta(self) -> int:
