@@ -125,9 +125,11 @@ def test_prepare_inputs_variance_only_spike_rule():
     paper = prepare_inputs(b, presets.feature_config("paper"))
     assert ours.color[30, 30, 0] < 50  # our colour-mean test removed it
     np.testing.assert_array_equal(paper.color, mean)  # the authors' rule keeps every mean
-    assert paper.color_var[30, 30].max() < 1.0 < ours.color_var.max() * 0 + 1e4  # variance replaced
-    assert paper.color_var[30, 30].max() == pytest.approx(float(np.median(paper.color_var[29:32, 29:32, 0])),
-                                                          rel=10)
+    from lbf.features.variance import robust_variance
+
+    rv = robust_variance(feats[ch.COLOR])
+    assert rv[30, 30].min() > 100 * rv[0:10, 0:10].max()  # a variance spike
+    np.testing.assert_array_equal(paper.color_var[30, 30], np.median(rv[29:32, 29:32], axis=(0, 1)))
 
 
 # ---------------------------------------------------------------- 2. MAD per channel, mirrored blocks
@@ -408,7 +410,6 @@ def test_paper_features_differ_from_ours():
     ours, paper = prepare_inputs(b), prepare_inputs(b, presets.feature_config("paper"))
     assert not np.array_equal(ours.secondary[..., 0:5], paper.secondary[..., 0:5])  # MAD
     assert not np.array_equal(ours.features, paper.features)  # prefilter at the border
-    np.testing.assert_array_equal(ours.secondary[..., 5:], ours.secondary[..., 5:])
 
 
 def test_model_carries_the_preset(tmp_path):
