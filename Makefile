@@ -9,11 +9,11 @@ demo: setup
 
 # Fast suite (everything but the `slow` marker) plus the browser test; CI runs this.
 test:
-	bash scripts/setup.sh --browser
+	bash scripts/setup.sh --browser --test-kernels
 	.venv/bin/python -m pytest -m "not slow" -q
 
 test-all:
-	bash scripts/setup.sh --browser
+	bash scripts/setup.sh --browser --test-kernels
 	.venv/bin/python -m pytest -q
 
 # Benchmarks are separate scripts (minutes each); their commands and results are in docs/benchmarks.md.

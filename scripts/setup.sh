@@ -4,7 +4,21 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 want_browser=0
-for a in "$@"; do [ "$a" = "--browser" ] && want_browser=1; done
+want_test_kernels=0
+for a in "$@"; do
+  [ "$a" = "--browser" ] && want_browser=1
+  [ "$a" = "--test-kernels" ] && want_test_kernels=1
+done
+jobs=$(nproc 2>/dev/null || echo 1)
+
+# --test-kernels: the training filter's kernels in float32 and float64 (what the test suite compiles),
+# in one process per core; a few seconds when they are cached. Runs even when the venv is up to date.
+warm_test_kernels() {
+  [ "$want_test_kernels" = 1 ] || return 0
+  echo "setup: compiling the training filter kernels for the tests (lbf warmup --train-variants, $jobs jobs)"
+  .venv/bin/lbf warmup -q --jobs "$jobs" --methods --train-variants bilateral bilateral_color nlm \
+    --train-dtypes float32 float64 || echo "setup: training-kernel warmup failed; the tests will compile them" >&2
+}
 
 apt_install() {
   if [ "$(id -u)" != 0 ]; then echo "setup: need root to apt-get install $*; install them by hand" >&2; return 0; fi
@@ -29,6 +43,7 @@ fi
 stamp=.venv/.lbf-setup-stamp
 digest=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$digest" ] && .venv/bin/python -c "import torch, lbf" 2>/dev/null; then
+  warm_test_kernels
   exit 0
 fi
 echo "setup: installing torch==2.13.0 (CPU) and the project into .venv"
@@ -38,6 +53,7 @@ echo "setup: installing torch==2.13.0 (CPU) and the project into .venv"
 # Compile the numba kernels of every method once into the user cache (~/.cache/lbf/numba), so the
 # first `lbf denoise` does not spend tens of seconds compiling; a no-op when they are cached.
 echo "setup: compiling numba kernels into the cache (lbf warmup; minutes once, seconds afterwards)"
-.venv/bin/lbf warmup -q || echo "setup: lbf warmup failed; the first denoise will compile instead" >&2
+.venv/bin/lbf warmup -q --jobs "$jobs" || echo "setup: lbf warmup failed; the first denoise will compile instead" >&2
 echo "$digest" > "$stamp"
+warm_test_kernels
 echo "setup: done (.venv/bin/lbf)"

@@ -265,7 +265,33 @@ def test_warmup_refuses_methods_without_kernels():
     proc = subprocess.run(LBF + ["warmup", "--methods", "oidn"], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip() == ("lbf warmup: error: --methods oidn: no numba kernels to warm; "
-                                   "choose from lbf cbf sure lwr nlm rpf")
+                                   "choose from lbf cbf sure lwr nlm rpf amld rhf gem rdfc nfor")
+
+
+def test_warmup_work_items_and_bad_jobs():
+    from lbf import warmup
+
+    args = warmup.build_parser().parse_args(["--methods", "nlm", "sure", "nlm", "--train-variants", "nlm",
+                                             "--train-dtypes", "float32", "float64", "--jobs", "2"])
+    assert warmup._work_items(args) == [
+        ["--methods", "--train-variants", "nlm", "--train-dtypes", "float32"],
+        ["--methods", "--train-variants", "nlm", "--train-dtypes", "float64"],
+        ["--methods", "nlm"], ["--methods", "sure"]]
+    proc = subprocess.run(LBF + ["warmup", "--jobs", "0"], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.strip() == "lbf warmup: error: --jobs 0: must be at least 1"
+
+
+def test_warmup_in_parallel_processes_reports_each_unit():
+    """Two child processes (the training filter of one variant in float32, and one method); `make test` warms
+    these first, so here they are normally cache hits, but the test holds either way."""
+    proc = subprocess.run(LBF + ["warmup", "--jobs", "2", "--methods", "nlm", "--train-variants", "bilateral"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines[0].startswith("lbf warmup: train bilateral float32: ")
+    assert lines[1].startswith("lbf warmup: nlm: ")
+    assert lines[2].startswith("lbf warmup: 2 unit(s) in 2 processes, ")
+    assert len(lines) == 3
 
 
 @pytest.mark.slow  # compiles the NLM kernels in a fresh cache: ~10 s idle, a minute on a loaded machine

@@ -307,7 +307,7 @@ def pixels_bilateral(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cu
 
     pk: pack_image(...) (H, NB, P_NCH, BLOCK); fvar (13, H, W) feature variances; ndist unused (any (CHUNK,)
     array); scalars in theta's dtype; pp: pack_positions(...) when meanpos (the "mean_position" spatial
-    term), else any 1-element array of the dtype."""
+    term), else any (1, 1, 1, 1) array of the dtype (the same type, so the same compiled signature)."""
     _prefer_512_bit()
     _dispatch(start, stop, pk, ys, xs, theta, radius, lam, floor, eps, cutoff, fvar, ndist, out, den, mom, grad,
               pp, meanpos, V_BILATERAL)

@@ -214,13 +214,15 @@ def _aligned(n):
 
 
 @njit(inline="always", error_model="numpy")
-def _copy_row(dst, stride, pk, y, x0, n):
-    """dst[ch·stride + k] = pk[ch, y, x0 + k] for k < n (0 outside the image, limit −1 there)."""
+def _copy_row(dst, stride, pk, y, x0, n, nch, limit_ch):
+    """dst[ch·stride + k] = pk[ch, y, x0 + k] for ch < nch, k < n (0 outside the image, but −1 in channel
+    limit_ch: the pair limit of a pixel outside the image rejects every partner). Inlined, so nch and
+    limit_ch are the caller's compile-time constants."""
     w = pk.shape[2]
     zero = np.float32(0.0)
     qlo, qhi = max(0, x0), min(w, x0 + n)
-    for ch in range(_NCH):
-        fill = np.float32(-1.0) if ch == _M else zero
+    for ch in range(nch):
+        fill = np.float32(-1.0) if ch == limit_ch else zero
         d = dst[ch * stride:ch * stride + n]
         for k in range(min(n, qlo - x0)):
             d[k] = fill
@@ -296,12 +298,12 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
                             continue
                         if slot_row[s] >= 0:
                             _flush(acc, slot_row[s] - y0, abr[s * 4 * CB:], CB, boff, CB, w)
-                        _copy_row(ring[s * _NCH * CB:(s + 1) * _NCH * CB], CB, pk, yb, boff, CB)
+                        _copy_row(ring[s * _NCH * CB:(s + 1) * _NCH * CB], CB, pk, yb, boff, CB, _NCH, _M)
                         ab = abr[s * 4 * CB:(s + 1) * 4 * CB]
                         for k in range(4 * CB):
                             ab[k] = zero
                         slot_row[s] = yb
-                    _copy_row(ra, CA, pk, y, c0, CA)
+                    _copy_row(ra, CA, pk, y, c0, CA, _NCH, _M)
                     for k in range(4 * CA):
                         aa[k] = zero
                     for dy in range(0, min(r, h - 1 - y) + 1):
@@ -451,25 +453,6 @@ def _pair_pass_nlm(ra, rb, aa, ab, dd, n, s2):
 
 
 @njit(inline="always", error_model="numpy")
-def _copy_row_nlm(dst, stride, pk, y, x0, n):
-    """dst[ch·stride + k] = pk[ch, y, x0 + k] for k < n (0 outside the image, limit −1 there)."""
-    w = pk.shape[2]
-    zero = np.float32(0.0)
-    qlo, qhi = max(0, x0), min(w, x0 + n)
-    for ch in range(_NNCH):
-        fill = np.float32(-1.0) if ch == _NM else zero
-        d = dst[ch * stride:ch * stride + n]
-        for k in range(min(n, qlo - x0)):
-            d[k] = fill
-        if qhi > qlo:
-            src = pk[ch, y, qlo:qhi]
-            for k in range(qhi - qlo):
-                d[qlo - x0 + k] = src[k]
-        for k in range(max(0, qhi - x0), n):
-            d[k] = fill
-
-
-@njit(inline="always", error_model="numpy")
 def _copy_color_row(dst, stride, col, cvar, y, x0, n):
     """dst[c·stride + k] = col[c, y', x'] and dst[(3 + c)·stride + k] = cvar[c, y', x'] for k < n, (y', x') =
     (y, x0 + k) clamped into the image (patch pixels outside it take the nearest border value)."""
@@ -547,9 +530,9 @@ def _filter_nlm(start, stop, pk, col, cvar, radius, patch_r, band_h, accs):
                 gw = -(-(sw + 2 * pr) // _VEC) * _VEC  # g columns: the first partners' plus the patch margin
                 boff = C0 + lo  # rb/ab index = column − boff (ab: − (c0 + lo))
                 for i in range(y1 - y0):
-                    _copy_row_nlm(ra[i * _NNCH * SC:(i + 1) * _NNCH * SC], SC, pk, y0 + i, C0, SC)
+                    _copy_row(ra[i * _NNCH * SC:(i + 1) * _NNCH * SC], SC, pk, y0 + i, C0, SC, _NNCH, _NM)
                 for i in range(ye - y0):
-                    _copy_row_nlm(rb[i * _NNCH * _SB:(i + 1) * _NNCH * _SB], _SB, pk, y0 + i, boff, _SB)
+                    _copy_row(rb[i * _NNCH * _SB:(i + 1) * _NNCH * _SB], _SB, pk, y0 + i, boff, _SB, _NNCH, _NM)
                 for i in range(y1 - y0 + 2 * pr):
                     _copy_color_row(ga[i * 6 * _GA:(i + 1) * 6 * _GA], _GA, col, cvar, y0 - pr + i, C0 - pr, _GA)
                 for i in range(ye - y0 + 2 * pr):

@@ -332,7 +332,9 @@ def _numba_forward(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta:
     den = np.empty(n, npdt)
     mom = np.empty((n if grad else 1, k, 4), npdt)
     meanpos = config.spatial == "mean_position"
-    pp = img.packed_positions(r) if meanpos else np.zeros(1, npdt)
+    # A 4-d placeholder of the packed positions' type when unused: one compiled signature per variant and
+    # dtype then serves both spatial terms (a 1-d one compiled every kernel body a second time).
+    pp = img.packed_positions(r) if meanpos else np.zeros((1, 1, 1, 1), npdt)
     _parallel.run(_kernels.KERNELS[config.variant], n, pk, ys.numpy(), xs.numpy(), theta, r,
                   dt(config.color_coefficient), dt(config.feature_var_floor), dt(COLOR_VAR_EPS),
                   dt(config.exponent_cutoff), pl["feature_var"], ndist, out, den, mom, grad, pp, meanpos)
