@@ -34,10 +34,11 @@ def _fixed_theta_loss(inputs, reference, ys, xs, fcfg, theta):
     return oracle._relmse(pred, reference[ys, xs], 0.01)
 
 
-@pytest.mark.parametrize("variant", ["bilateral", "nlm"])
-def test_oracle_loss_decreases_and_ends_below_the_fixed_theta(tiny_inputs, variant):
+@pytest.mark.parametrize("variant, distance", [("bilateral", "linear"), ("nlm", "linear"),
+                                               ("bilateral", "compressed")])
+def test_oracle_loss_decreases_and_ends_below_the_fixed_theta(tiny_inputs, variant, distance):
     inputs, ref = tiny_inputs
-    fcfg = FilterConfig(radius=4, variant=variant)
+    fcfg = FilterConfig(radius=4, variant=variant, color_distance=distance)
     ys, xs = oracle.score_pixels(4, 16, 16, 1)
     start = oracle.fixed_theta(variant)
     fit = oracle.fit_theta(inputs, ref, ys, xs, fcfg, start, oracle.FitSettings(iterations=20, lr=0.3,

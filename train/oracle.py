@@ -38,7 +38,7 @@ from lbf import channels as ch
 from lbf.config import (add_config_arguments, check_same_config, config_from_args, config_to_dict, load_config,
                         save_config)
 from lbf.errors import UsageError, run_cli
-from lbf.filter.config import TYPICAL_THETA, FilterConfig
+from lbf.filter.config import COLOR_DISTANCES, TYPICAL_THETA, FilterConfig
 from lbf.filter_inputs import FilterInputs
 from lbf.model import SOFTPLUS_CAP
 
@@ -77,6 +77,9 @@ class OracleConfig:
     second_reference: str = field(default="", metadata=_h(
         "folder with an independent <scene_id>/reference.exr per scene; every method is also scored on it"))
     model: str = field(default="", metadata=_h("ONNX model of the 'lbf' row (empty: the shipped default)"))
+    color_distance: str = field(default="linear", metadata=_h(
+        "colour distance of the bilateral oracle (lbf.filter.config; the nlm variant always uses linear)",
+        choices=COLOR_DISTANCES))
     threads: int = field(default=0, metadata=_h("torch threads (0: torch's default)"))
     progress: bool = field(default=True, metadata=_h("print one line per (scene, spp)"))
 
@@ -265,7 +268,8 @@ def evaluate_image(cfg: OracleConfig, scene: Any, spp: int, denoisers: dict[str,
             continue
         if inputs is None:
             inputs = prepare_inputs(buffers)
-        fcfg = FilterConfig(radius=cfg.radius, variant=variant)
+        fcfg = FilterConfig(radius=cfg.radius, variant=variant,
+                            color_distance=cfg.color_distance if variant != "nlm" else "linear")
         t0 = time.perf_counter()
         fit = fit_theta(inputs, ref_a, ys, xs, fcfg, fixed_theta(variant, cfg.nlm_start),
                         FitSettings(cfg.iterations, cfg.lr, eps, cfg.chunk_pixels))
