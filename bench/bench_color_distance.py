@@ -1,12 +1,14 @@
-"""The bilateral colour term's distance, linear vs compressed, with the same θ: relMSE per scene and spp.
+"""The bilateral colour term's distances (linear, compressed, ...) with the same θ: relMSE per scene and spp.
 
 For every scene of a dataset and every noisy level: the fixed-θ ablation (cbf) and the LBF model (θ from
 --model, trained with whatever distance its metadata names) filtered once with each colour distance, the rest
 of the pipeline (preprocessing, post-filter spike removal) unchanged. Prints one line per (scene, spp) and the
-geometric mean over scenes of compressed / linear per spp. Measures what the distance alone changes (no
+geometric mean over scenes of each distance's relMSE over the first one's (--distances, default linear
+compressed) per spp. Measures what the distance alone changes (no
 retraining); docs/benchmarks.md, "the compressed colour distance".
 
 Usage: python bench/bench_color_distance.py --data DATASET [--model M.onnx] [--spp 4 8 16 32] [--border 8]
+       [--distances linear compressed compressed_local] [--methods cbf lbf]
 """
 from __future__ import annotations
 
@@ -20,13 +22,12 @@ import numpy as np
 
 from lbf.dataset import load_manifest
 from lbf.exr import read_buffers, read_reference
+from lbf.filter.config import COLOR_DISTANCES
 from lbf.features import prepare_inputs
 from lbf.features.spikes import remove_output_spikes
 from lbf.filter.fast import apply_filter
 from lbf.inference.method import FixedThetaDenoiser, LBFDenoiser
 from lbf.metrics import crop_border, relmse
-
-DISTANCES = ("linear", "compressed")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,9 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", default=None, help="ONNX model of the lbf rows (default: the shipped one)")
     p.add_argument("--spp", type=int, nargs="+", default=[4, 8, 16, 32])
     p.add_argument("--border", type=int, default=8, help="pixels cropped at each side before scoring")
+    p.add_argument("--distances", nargs="+", default=["linear", "compressed"], choices=COLOR_DISTANCES,
+                   help="colour distances to run; the geometric means are over the first one")
+    p.add_argument("--methods", nargs="+", default=["cbf", "lbf"], choices=("cbf", "lbf"))
     args = p.parse_args(argv)
-    methods = {"cbf": FixedThetaDenoiser(), "lbf": LBFDenoiser(model=args.model)}
-    ratios: dict[tuple[str, int], list[float]] = {}
+    DISTANCES = args.distances  # noqa: N806
+    methods = {m: FixedThetaDenoiser() if m == "cbf" else LBFDenoiser(model=args.model) for m in args.methods}
+    ratios: dict[tuple[str, str, int], list[float]] = {}
     manifest = load_manifest(args.data)
     print("scene spp " + " ".join(f"{m}-{d}" for m in methods for d in DISTANCES))
     for scene in manifest.scenes:
@@ -50,13 +55,15 @@ def main(argv: list[str] | None = None) -> int:
                 errs = [relmse(crop_border(remove_output_spikes(
                     apply_filter(inputs, theta, replace(method.config, color_distance=d))), args.border), ref)
                     for d in DISTANCES]
-                ratios.setdefault((name, spp), []).append(errs[1] / errs[0])
+                for d, e in zip(DISTANCES[1:], errs[1:]):
+                    ratios.setdefault((name, d, spp), []).append(e / errs[0])
                 row += errs
             print(f"{scene.id} {spp} " + " ".join(f"{e:.5f}" for e in row), flush=True)
-    for spp in args.spp:
-        geo = {m: math.exp(np.mean(np.log(ratios[m, spp]))) for m in methods}
-        print(f"geo-mean compressed/linear at {spp} spp over {len(ratios['cbf', spp])} scenes: "
-              + ", ".join(f"{m} {g:.3f}" for m, g in geo.items()))
+    for d in DISTANCES[1:]:
+        for spp in args.spp:
+            geo = {m: math.exp(np.mean(np.log(ratios[m, d, spp]))) for m in methods}
+            print(f"geo-mean {d}/{DISTANCES[0]} at {spp} spp over {len(manifest.scenes)} scenes: "
+                  + ", ".join(f"{m} {g:.3f}" for m, g in geo.items()))
     return 0
 
 

@@ -8,7 +8,8 @@ tests/test_shipped_model.py fails if the feature extraction changes without retr
 ``--set-color-distance MODE`` changes the installed model's filter instead (no run, no retraining): the
 bilateral colour term's distance in the ONNX metadata and default.json, with the reason recorded under
 "changes". The network's weights stay as trained. Used when a filter change measured better with the shipped
-θ on validation scenes (docs/benchmarks.md).
+θ on validation scenes (docs/benchmarks.md). With ``--models-dir DIR`` it rewrites DIR/default.onnx and
+DIR/default.json (a copy to measure before installing) instead of the installed pair.
 """
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from lbf.filter.config import COLOR_DISTANCES
 
 MODELS = Path(__file__).resolve().parent.parent / "lbf" / "models"
 
@@ -36,14 +39,17 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("run", type=Path, nargs="?", help="training run folder")
     p.add_argument("--command", help="the lbf train command that produced the run (recorded; needed with RUN)")
-    p.add_argument("--set-color-distance", choices=("linear", "compressed"),
+    p.add_argument("--set-color-distance", choices=COLOR_DISTANCES,
                    help="instead of installing a run: set the installed model's colour distance (FilterConfig)")
     p.add_argument("--why", default="", help="with --set-color-distance: the reason, recorded in default.json")
+    p.add_argument("--models-dir", type=Path, default=MODELS,
+                   help="with --set-color-distance: the folder of default.onnx + default.json to rewrite "
+                        "(default: the installed model's)")
     args = p.parse_args(argv)
     if args.set_color_distance:
         if args.run is not None or not args.why:
             p.error("--set-color-distance takes no RUN and needs --why")
-        return set_color_distance(args.set_color_distance, args.why)
+        return set_color_distance(args.set_color_distance, args.why, args.models_dir)
     if args.run is None or not args.command:
         p.error("RUN and --command are required (or --set-color-distance)")
     MODELS.mkdir(parents=True, exist_ok=True)
@@ -65,8 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def set_color_distance(mode: str, why: str) -> int:
-    """Rewrite the installed model's filter config (ONNX metadata + default.json) with color_distance = mode."""
+def set_color_distance(mode: str, why: str, models: Path = MODELS) -> int:
+    """Rewrite the model's filter config (ONNX metadata + default.json in ``models``) with color_distance = mode."""
     import json
 
     import onnx
@@ -76,7 +82,7 @@ def set_color_distance(mode: str, why: str) -> int:
     from lbf.fsutil import write_json_atomic
     from lbf.inference.onnx_model import KEY_FILTER, canonical_json
 
-    onnx_path, info_path = MODELS / "default.onnx", MODELS / "default.json"
+    onnx_path, info_path = models / "default.onnx", models / "default.json"
     model = onnx.load(str(onnx_path))
     props = {p.key: p for p in model.metadata_props}
     before = config_from_dict(FilterConfig, json.loads(props[KEY_FILTER].value))

@@ -1,5 +1,6 @@
-"""The bilateral colour term's "compressed" colour distance: the transform, hand-computed weights, the three
-implementations against each other, and the highlight leak it removes (the rising-error case of issue 12)."""
+"""The bilateral colour term's "compressed" and "compressed_local" colour distances: the transforms,
+hand-computed weights, the three implementations against each other, the highlight leak both remove (the
+rising-error case of issue 12) and the lone firefly "compressed" keeps and "compressed_local" averages away."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 from lbf.filter import fast
-from lbf.filter.config import COLOR_VAR_EPS, FilterConfig, distance_color
+from lbf.filter.config import COLOR_VAR_EPS, FilterConfig, distance_color, local_level
 from lbf.filter_inputs import FilterInputs
 
 torch = pytest.importorskip("torch")
@@ -18,6 +19,7 @@ from lbf.filter import torch_filter as tf  # noqa: E402
 from test_filter import random_inputs  # noqa: E402
 
 COMPRESSED = FilterConfig(color_distance="compressed")
+LOCAL = FilterConfig(color_distance="compressed_local")
 
 
 def test_distance_color_by_hand():
@@ -39,6 +41,10 @@ def test_config_rejects_unknown_distance_and_nlm():
         FilterConfig(color_distance="log")
     with pytest.raises(ValueError, match="nlm"):
         FilterConfig(variant="nlm", color_distance="compressed")
+    with pytest.raises(ValueError, match="nlm"):
+        FilterConfig(variant="nlm", color_distance="compressed_local")
+    with pytest.raises(ValueError, match="mean_position"):
+        FilterConfig(spatial="mean_position", color_distance="compressed_local")
     assert FilterConfig().color_distance == "linear"  # the LBF paper's term stays the default
 
 
@@ -65,28 +71,96 @@ def test_hand_computed_1x2_compressed(backend):
     np.testing.assert_allclose(lin[0, 0, 0], (1.0 + wl * 3.0) / (1 + wl), rtol=1e-6)
 
 
+def test_local_level_and_distance_by_hand():
+    """m = min(c, brightest 8-neighbour), outside the image 0: a lone peak drops to its brightest neighbour, two
+    bright neighbours confirm each other down to the dimmer one, everything else keeps its own colour; the
+    variance is var·(1+m)^-4 next to the compressed u = c/(1+c)."""
+    c = np.array([[0.0, 0.5, 0.0],
+                  [0.25, 9.0, 3.0],
+                  [0.0, 0.0, 0.0]], np.float32)[None].repeat(3, 0)
+    c[1, 0, 0] = 2.0  # channel 1: a second peak in a corner, its brightest neighbour is 9
+    m = local_level(c)
+    want = np.array([[0.0, 0.5, 0.0],
+                     [0.25, 3.0, 3.0],
+                     [0.0, 0.0, 0.0]], np.float32)
+    np.testing.assert_array_equal(m[0], want)
+    np.testing.assert_array_equal(m[2], want)
+    want[0, 0] = 2.0
+    np.testing.assert_array_equal(m[1], want)
+    single = np.array([[[7.0]]], np.float32)  # no neighbour at all: level 0
+    np.testing.assert_array_equal(local_level(single), [[[0.0]]])
+    v = np.full_like(c, 16.0)
+    u, dv = distance_color(c, v, "compressed_local")
+    np.testing.assert_array_equal(u, distance_color(c, v, "compressed")[0])
+    np.testing.assert_allclose(dv[0, 1], [16 / 1.25 ** 4, 16 / 4 ** 4, 16 / 4 ** 4], rtol=1e-6)
+    np.testing.assert_allclose(dv[0, 0], [16.0, 16 / 1.5 ** 4, 16.0], rtol=1e-6)
+    assert u.dtype == dv.dtype == np.float32
+    with pytest.raises(ValueError, match="planar"):
+        distance_color(c[0], v[0], "compressed_local")
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_hand_computed_1x3_compressed_local(backend):
+    """Three pixels in a row, r = 1, θ = 0: a firefly (c = 15, var 50) between dim pixels (c = 1 and 0.5,
+    var 0.01). Its level is its brightest neighbour's, 1, so its compared variance is 50/2⁴ (the
+    "compressed" one: 50/16⁴); written out weight by weight."""
+    f32 = np.float32
+    cs, vs = [1.0, 15.0, 0.5], [0.01, 50.0, 0.01]
+    color = np.array([[[c] * 3 for c in cs]], f32)
+    var = np.array([[[v] * 3 for v in vs]], f32)
+    inp = FilterInputs(color, var, np.zeros((1, 3, 13), f32), np.ones((1, 3, 13), f32),
+                       np.zeros((1, 3, 36), f32), 4)
+    lam = 0.5
+    theta = np.zeros((1, 3, 6), f32)
+    u = [c / (1 + c) for c in cs]
+
+    def expected(levels):
+        dv = [v / (1 + m) ** 4 for v, m in zip(vs, levels)]
+        out = []
+        for i in range(3):
+            js = [j for j in (i - 1, i, i + 1) if 0 <= j < 3]
+            w = [np.exp(-lam * 3 * (u[i] - u[j]) ** 2 / (COLOR_VAR_EPS + dv[i] + dv[j])) for j in js]
+            out.append(sum(wk * cs[j] for wk, j in zip(w, js)) / sum(w))
+        return out
+
+    want_local = expected([1.0, 1.0, 0.5])  # pixel 0: min(1, 15); firefly: min(15, max(1, 0.5)); pixel 2: own
+    want_cmp = expected(cs)
+    for cfg, want in ((replace(LOCAL, radius=1, color_coefficient=lam), want_local),
+                      (replace(COMPRESSED, radius=1, color_coefficient=lam), want_cmp)):
+        got = tf.filter_image(inp, theta, cfg, dtype=torch.float64, backend=backend)
+        np.testing.assert_allclose(got[0, :, 0], want, rtol=1e-6)
+        np.testing.assert_allclose(fast.apply_filter(inp, theta, cfg)[0, :, 0], want, rtol=1e-5)
+    # the firefly keeps most of itself with "compressed" and is pulled far down with "compressed_local"
+    assert want_cmp[1] > 14.0 and want_local[1] < 7.0
+
+
+@pytest.mark.parametrize("mode", ["compressed", "compressed_local"])
 @pytest.mark.parametrize("h, w, radius", [(17, 75, 5), (6, 140, 27)])
-def test_compressed_fast_matches_both_training_backends(rng, h, w, radius):
+def test_compressed_fast_matches_both_training_backends(rng, h, w, radius, mode):
     """The inference kernel (bands, packed compared colour) against the numba and torch training filters, on
     HDR-ish colour (a bright block), odd sizes and a window wider than the image."""
     inp = random_inputs(rng, h, w)
     color = inp.color.copy()
     color[2:5, 3:7] *= 40.0
+    color[h // 2, w - 5] = 60.0  # a lone firefly
     inp = replace(inp, color=color, color_var=inp.color_var * (1 + color) ** 2)
-    cfg = replace(COMPRESSED, radius=radius)
+    cfg = FilterConfig(radius=radius, color_distance=mode)
     theta = (0.05 * rng.random((h, w, 6))).astype(np.float32)
     got = fast.apply_filter(inp, theta, cfg)
     for backend in ("numba", "torch"):
         np.testing.assert_allclose(got, tf.filter_image(inp, theta, cfg, backend=backend), rtol=1e-4, atol=1e-6)
-    assert np.abs(got - fast.apply_filter(inp, theta, replace(cfg, color_distance="linear"))).max() > 1e-2
+    others = [d for d in ("linear", "compressed", "compressed_local") if d != mode]
+    for other in others:
+        assert np.abs(got - fast.apply_filter(inp, theta, replace(cfg, color_distance=other))).max() > 1e-2
 
 
-def test_compressed_gradient_matches_torch_autograd(rng):
-    """∂ĉ/∂θ of the numba backward (moments) equals torch's for the compressed term."""
+@pytest.mark.parametrize("mode", ["compressed", "compressed_local"])
+def test_compressed_gradient_matches_torch_autograd(rng, mode):
+    """∂ĉ/∂θ of the numba backward (moments) equals torch's for the compressed terms."""
     h, w = 9, 11
     inp = random_inputs(rng, h, w)
     inp = replace(inp, color=inp.color * 5, color_var=inp.color_var * 30)
-    cfg = replace(COMPRESSED, radius=3)
+    cfg = FilterConfig(radius=3, color_distance=mode)
     img = tf.image_tensors(inp, torch.float64)
     ys, xs = (torch.from_numpy(a.ravel()) for a in np.mgrid[0:h, 0:w])
     theta = torch.from_numpy((0.05 * rng.random((h * w, 6))))
@@ -119,10 +193,12 @@ def _highlight_scene(rng: np.random.Generator, spp: int) -> tuple[FilterInputs, 
     return inp, truth.astype(f32)
 
 
-def test_compressed_keeps_a_noisy_highlight_out_of_its_dim_surroundings(rng):
+@pytest.mark.parametrize("mode", ["compressed", "compressed_local"])
+def test_compressed_keeps_a_noisy_highlight_out_of_its_dim_surroundings(rng, mode):
     """The rising-error case of issue 12 in miniature: with the linear term, a bright and very noisy highlight
     looks close to its dim neighbours (its own variance makes the colour distance small) and is averaged into
-    them; with the compressed term the ring around it stays near its true 0.5."""
+    them; with the compressed terms the ring around it stays near its true 0.5 ("compressed_local" too: the
+    four highlight pixels confirm each other's level)."""
     spp = 32
     inp, truth = _highlight_scene(rng, spp)
     theta = np.zeros((24, 24, 6), np.float32)
@@ -131,9 +207,49 @@ def test_compressed_keeps_a_noisy_highlight_out_of_its_dim_surroundings(rng):
     ring[7:15, 7:15] = True
     ring[10:12, 10:12] = False
     lin = fast.apply_filter(inp, theta, FilterConfig(radius=6))
-    cmp_ = fast.apply_filter(inp, theta, replace(COMPRESSED, radius=6))
+    cmp_ = fast.apply_filter(inp, theta, FilterConfig(radius=6, color_distance=mode))
     rel = lambda img: float(np.mean((img[ring] - truth[ring]) ** 2 / (truth[ring] ** 2 + 0.01)))  # noqa: E731
     # measured over generator seeds 0-5: linear 0.50-1.45 (ring mean 0.86-1.11), compressed 2e-5-0.0095
     assert rel(lin) > 0.3
     assert rel(cmp_) < 0.02
     assert rel(cmp_) < rel(lin) / 25
+
+
+def test_compressed_local_averages_away_a_lone_firefly(rng):
+    """The 4-spp regression of "compressed" in miniature (held-out 0006_indirect): a dim background (true 0.5)
+    with lone fireflies, pixels one of whose 4 samples carried 160 (mean 40.4, sample variance of the mean
+    1600). With "compressed" a firefly's own derivative (1+c)⁻² makes its compared variance tiny, so it rejects
+    its dim neighbours and survives the filter; with "compressed_local" its level is its brightest neighbour's,
+    it keeps a large variance and takes its neighbourhood in, as with the linear term. Spike tests off (filter
+    only): the fireflies stand for those the pre-filter test misses."""
+    f32 = np.float32
+    h = w = 32
+    spp = 4
+    truth = np.full((h, w, 3), 0.5)
+    mean = truth + rng.standard_normal((h, w, 3)) * np.sqrt(0.05 / spp)
+    var = np.full((h, w, 3), 0.05 / spp)
+    flies = [(5, 6), (8, 25), (16, 16), (24, 9), (26, 27)]
+    for y, x in flies:
+        mean[y, x] = 0.5 + 160.0 / spp - 0.5 / spp
+        var[y, x] = (120.0 ** 2 + 3 * 40.0 ** 2) / 3 / spp  # sample variance / spp = 1600
+    inp = FilterInputs(mean.clip(0).astype(f32), var.astype(f32), np.zeros((h, w, 13), f32),
+                       np.ones((h, w, 13), f32), np.zeros((h, w, 36), f32), spp)
+    theta = np.zeros((h, w, 6), np.float32)
+    theta[..., 0] = 0.02
+    out = {d: fast.apply_filter(inp, theta, FilterConfig(radius=6, color_distance=d))
+           for d in ("linear", "compressed", "compressed_local")}
+    at = lambda img: np.array([img[y, x, 0] for y, x in flies])  # noqa: E731
+    rel = lambda img: float(np.mean((img - truth) ** 2 / (truth ** 2 + 0.01)))  # noqa: E731
+    # measured over generator seeds 0-5: firefly outputs compressed 15.4-17.5, compressed_local 0.87-0.97,
+    # linear 0.88-0.99; image relMSE compressed 4.55-4.67, compressed_local 0.30-0.31, linear 0.28-0.29
+    assert at(out["compressed"]).min() > 10.0
+    assert at(out["compressed_local"]).max() < 3.0
+    assert rel(out["compressed_local"]) < rel(out["compressed"]) / 5
+    assert rel(out["compressed_local"]) < 1.5 * rel(out["linear"])
+
+
+def test_compressed_local_widens_the_tile_halo_by_one_pixel():
+    """Each pixel's compared variance depends on its 8 neighbours: one more pixel of tile halo."""
+    from lbf.inference.method import pipeline_halo
+
+    assert pipeline_halo(LOCAL) == pipeline_halo(COMPRESSED) + 1

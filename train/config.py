@@ -48,7 +48,7 @@ class TrainConfig:
         "what the bilateral colour term compares: the linear colour (the LBF paper's) or the compressed c/(1+c) "
         "with its variance mapped by the derivative (docs/filter.md; measured better, docs/benchmarks.md); auto: "
         "compressed for the bilateral variants, linear for nlm (whose patch distance is linear only)",
-        choices=("auto", "linear", "compressed")))
+        choices=("auto", "linear", "compressed", "compressed_local")))
     radius: int = field(default=27, metadata=_h("filter window radius r (window (2r+1)^2)"))
     loss_epsilon: float = field(default=0.01, metadata=_h("epsilon of the relative-MSE loss"))
     seed: int = field(default=0, metadata=_h("seed of the validation split, initialisation and pixel sampling"))
@@ -124,7 +124,7 @@ class TrainConfig:
             (0 < self.lr_min_factor <= 1, f"--lr-min-factor {self.lr_min_factor}: must be in (0, 1]"),
             (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"--hidden {list(self.hidden)}: sizes >= 1"),
             (self.radius >= 1, f"--radius {self.radius}: must be at least 1"),
-            (self.color_distance != "compressed" or self.variant != "nlm",
+            (self.color_distance in ("auto", "linear") or self.variant != "nlm",
              f"--color-distance {self.color_distance}: the nlm variant's patch distance is linear only; "
              f"use linear or auto with --variant nlm"),
             (self.loss_epsilon > 0, f"--loss-epsilon {self.loss_epsilon}: must be > 0"),

@@ -17,8 +17,10 @@ EXTRA_THETA: Final[dict[str, str]] = {"nlm": ch.THETA_NLM_COLOR, "bilateral_colo
 
 #: How the bilateral colour term compares two colours: "linear" (the LBF paper: the difference of the
 #: colour means over the sum of their variances) or "compressed" (the same on c/(1+c), each variance mapped by
-#: the derivative squared, 1/(1+c)^4: a bright, very noisy neighbour no longer looks close to a dim centre).
-COLOR_DISTANCES: Final[tuple[str, ...]] = ("linear", "compressed")
+#: the derivative squared, 1/(1+c)^4: a bright, very noisy neighbour no longer looks close to a dim centre) or
+#: "compressed_local" (the same u, the derivative taken at the pixel's colour capped at its brightest 8-neighbour:
+#: a lone firefly keeps a large variance and is averaged away, a highlight of two or more pixels stays apart).
+COLOR_DISTANCES: Final[tuple[str, ...]] = ("linear", "compressed", "compressed_local")
 
 #: A neighbour whose exponent is >= this gets weight 0 in both implementations (FilterConfig.exponent_cutoff's
 #: default). The centre pixel always has exponent 0 (weight 1), so skipping changes an output by at most
@@ -59,7 +61,9 @@ class FilterConfig:
         "help": "feature distances divide by max(floor, centre pixel's prefiltered variance)"})
     color_distance: str = field(default="linear", metadata={
         "help": "bilateral colour term on the 'linear' colour (LBF) or 'compressed' c/(1+c) with the variance "
-                "mapped by the derivative (keeps bright, noisy highlights out of dim neighbours; not for 'nlm')",
+                "mapped by the derivative (keeps bright, noisy highlights out of dim neighbours; not for 'nlm'); "
+                "'compressed_local': the derivative at the colour capped at its brightest 8-neighbour (a lone "
+                "firefly is not kept apart)",
         "choices": COLOR_DISTANCES})
     spatial: str = field(default="pixel", metadata={
         "help": "spatial term: 'pixel' (squared distance of the pixel centres) or 'mean_position' (of the pixels' "
@@ -125,18 +129,39 @@ class FilterConfig:
 
 
 def distance_color(color: np.ndarray, color_var: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """The colour and variance the bilateral colour term compares, from planar or HWC float arrays.
+    """The colour and variance the bilateral colour term compares, from planar (3, H, W) or HWC float arrays
+    ("compressed_local": planar only, it looks at each pixel's 8 neighbours).
 
     "linear": the inputs themselves (no copy). "compressed": u = c/(1+c) and var·(1+c)^-4 (the variance of u
     to first order), with c clamped at 0; same shape and dtype as the inputs. Values in [0, 1) for u.
+    "compressed_local": the same u and var·(1+m)^-4 with m = local_level(c): the derivative of the compression
+    taken at a colour no pixel can raise on its own (docs/filter.md).
     """
     if mode == "linear":
         return color, color_var
-    if mode != "compressed":
+    if mode not in COLOR_DISTANCES:
         raise ValueError(f"color_distance must be one of {', '.join(COLOR_DISTANCES)}, got {mode!r}")
     dt = np.result_type(color.dtype, np.float32)
     c = np.maximum(color, 0).astype(dt, copy=False)
     g = (1 / (1 + c)).astype(dt, copy=False)  # du/dc = g^2
     u = c * g  # c/(1+c), accurate also for small c (1 - g is not)
+    if mode == "compressed_local":
+        g = (1 / (1 + local_level(c))).astype(dt, copy=False)
     g2 = g * g
     return u, (color_var * (g2 * g2)).astype(dt, copy=False)
+
+
+def local_level(c: np.ndarray) -> np.ndarray:
+    """min(c_i, max of c over the 8 neighbours of i) per channel, for planar (C, H, W) c >= 0; neighbours
+    outside the image count as 0. A pixel brighter than all its neighbours (a firefly) gets its brightest
+    neighbour's level; any other pixel keeps its own colour. Same dtype as ``c``."""
+    if c.ndim != 3:
+        raise ValueError(f"compressed_local needs planar (C, H, W) colour, got shape {c.shape}")
+    h, w = c.shape[1:]
+    p = np.pad(c, ((0, 0), (1, 1), (1, 1)))
+    top = np.zeros_like(c)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy != 1 or dx != 1:
+                np.maximum(top, p[:, dy:dy + h, dx:dx + w], out=top)
+    return np.minimum(c, top)

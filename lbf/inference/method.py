@@ -54,6 +54,8 @@ def pipeline_halo(config: Any) -> int:
         extra = config.nlm_patch_radius + BAND_H
     else:
         extra = 0
+    if config.color_distance == "compressed_local":
+        extra += 1  # the compared variance looks at the 8 neighbours (lbf.filter.config.local_level)
     return int(PREPROCESS_HALO) + int(config.radius) + int(extra) + SPIKE_HALO
 
 
