@@ -41,3 +41,29 @@ def test_feature_code_unchanged_since_training(shipped):
     then = np.array(shipped["feature_fingerprint"])
     np.testing.assert_allclose(now, then, rtol=1e-4, atol=1e-7,
                                err_msg="feature extraction changed since the shipped model was trained: retrain")
+
+
+def test_set_color_distance_rewrites_a_copy_in_models_dir(shipped, tmp_path):
+    """ship_model.py --set-color-distance MODE --models-dir DIR rewrites DIR's pair (the ONNX metadata the
+    denoiser reads and default.json's filter config and "changes"), not the installed model."""
+    import importlib.util
+    import shutil
+    import sys
+
+    from lbf.inference.method import LBFDenoiser
+
+    spec = importlib.util.spec_from_file_location("ship_model", MODELS.parent.parent / "scripts" / "ship_model.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["ship_model"] = mod
+    spec.loader.exec_module(mod)
+    for name in ("default.onnx", "default.json"):
+        shutil.copy(MODELS / name, tmp_path / name)
+    before = (MODELS / "default.onnx").read_bytes()
+    assert mod.main(["--set-color-distance", "compressed_local", "--why", "a test",
+                     "--models-dir", str(tmp_path)]) == 0
+    assert (MODELS / "default.onnx").read_bytes() == before
+    assert LBFDenoiser(model=tmp_path / "default.onnx").config.color_distance == "compressed_local"
+    info = json.loads((tmp_path / "default.json").read_text())
+    assert info["filter_config"]["color_distance"] == "compressed_local"
+    assert info["changes"][-1]["color_distance"] == [shipped["filter_config"]["color_distance"], "compressed_local"]
+    assert info["changes"][-1]["why"] == "a test"

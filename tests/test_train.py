@@ -641,6 +641,10 @@ def test_color_distance_auto_resolves_by_variant_and_old_runs_resume_linear(data
     assert filter_config_of(_cfg(dataset, tmp_path / "b", variant="nlm")).color_distance == "linear"
     with pytest.raises(UsageError, match="nlm"):
         _cfg(dataset, tmp_path / "c", variant="nlm", color_distance="compressed").validate()
+    with pytest.raises(UsageError, match="nlm"):
+        _cfg(dataset, tmp_path / "c", variant="nlm", color_distance="compressed_local").validate()
+    assert filter_config_of(_cfg(dataset, tmp_path / "d", color_distance="compressed_local")).color_distance \
+        == "compressed_local"
     old = tmp_path / "old"
     old.mkdir()
     saved = config_to_dict(_cfg(dataset, old))
