@@ -143,13 +143,20 @@ def main(argv=None) -> int:
 
 
 def _variant(strat: str) -> tuple[str, dict]:
-    """``lbf~r4~i2~q90`` -> ("lbf", {smoothing radius 4, 2 iterations, clip quantile 0.9}); ``~q100``: no clip.
+    """``lbf~r4~i2~q90`` -> ("lbf", {smoothing radius 4, 2 iterations, clip quantile 0.9}); ``~q100``: no clip;
+    ``~sqrt``: the allocation rule ``sqrt`` (lbf.sampling.allocate).
 
     A plain name has no options (the defaults of render_adaptive).
     """
     name, *opts = strat.split("~")
     keys = {"r": "smooth_radius", "i": "iterations", "q": "clip_quantile"}
-    return name, {keys[o[0]]: (int(o[1:]) / 100.0 if o[0] == "q" else int(o[1:])) for o in opts}
+    out = {}
+    for o in opts:
+        if o == "sqrt":  # lbf.sampling.allocate's rule "sqrt"
+            out["allocation"] = "sqrt"
+        else:
+            out[keys[o[0]]] = int(o[1:]) / 100.0 if o[0] == "q" else int(o[1:])
+    return name, out
 
 
 def _write_json(path, obj) -> None:

@@ -127,14 +127,15 @@ def render_adaptive(scene, budget: int, seed: int, *, strategy: str = "lbf", ini
                     iterations: int = 1, max_spp: int | None = None, max_depth: int = 8,
                     set_time: SetTime | None = None, time_strata: int = 1, method: Any = None,
                     smooth_radius: int = 2, threshold: float | None = None,
-                    clip_quantile: float | None | str = "default",
+                    clip_quantile: float | None | str = "default", allocation: str = "proportional",
                     progress: Callable[[str], None] | None = None, sensor: int = 0) -> AdaptiveResult:
     """Adaptively sampled buffers with a mean of exactly ``budget`` samples per pixel.
 
     strategy: see lbf.sampling (uniform, threshold, or a method with error_estimate; ``method``
     may pass an instance, else it is created with default options). max_spp: per-pixel cap
     (default 4 x budget). clip_quantile: where a method's error map is clipped (lbf.sampling.clip_error;
-    "default": lbf.sampling.DEFAULT_CLIP_QUANTILE, None: not clipped). Raises lbf.errors.UsageError on a
+    "default": lbf.sampling.DEFAULT_CLIP_QUANTILE, None: not clipped). allocation: lbf.sampling.allocate's
+    rule (``proportional`` or ``sqrt``). Raises lbf.errors.UsageError on a
     bad budget or strategy.
     """
     from lbf import sampling
@@ -160,7 +161,8 @@ def render_adaptive(scene, budget: int, seed: int, *, strategy: str = "lbf", ini
         if clip_quantile != "default":
             kw["clip_quantile"] = clip_quantile
         weights = sampling.strategy_weights(strategy, current, method, smooth_radius=smooth_radius, **kw)
-        add = sampling.allocate(weights, prog.counts, new, max_spp=max_spp)
+        add = sampling.allocate(weights, prog.counts, new, max_spp=max_spp,
+                                rule=allocation if strategy not in sampling.STRATEGIES else sampling.PROPORTIONAL)
         t_est += time.perf_counter() - t0
         t0 = time.perf_counter()
         prog.add(add)

@@ -34,6 +34,13 @@ UNIFORM = "uniform"
 THRESHOLD = "threshold"
 #: Strategies that need no denoiser.
 STRATEGIES: tuple[str, ...] = (UNIFORM, THRESHOLD)
+#: Allocation rules of ``allocate``: new samples proportional to the weights, or the final counts that
+#: minimise the expected error sum (``optimal_targets``).
+PROPORTIONAL = "proportional"
+SQRT = "sqrt"
+ALLOCATIONS: tuple[str, ...] = (PROPORTIONAL, SQRT)
+
+
 #: Cycles' default adaptive-sampling noise threshold.
 DEFAULT_THRESHOLD = 0.01
 #: Weight of a converged pixel in the threshold strategy (only used once the others are full).
@@ -261,20 +268,64 @@ def _fill(weights: np.ndarray, total: int, caps: np.ndarray) -> np.ndarray:
     return x.reshape(np.shape(weights))
 
 
-def allocate(weights: np.ndarray, counts: np.ndarray, new_samples: int, *, max_spp: int) -> np.ndarray:
-    """Even per-pixel sample counts to add, proportional to ``weights``, spending ``new_samples`` exactly.
+def allocate(weights: np.ndarray, counts: np.ndarray, new_samples: int, *, max_spp: int,
+             rule: str = PROPORTIONAL) -> np.ndarray:
+    """Even per-pixel sample counts to add, spending ``new_samples`` exactly.
 
     weights: (H, W) >= 0; counts: (H, W) current per-pixel counts (even); new_samples: even total
-    to add; max_spp: per-pixel maximum of the final count. Returns (H, W) int64, even, >= 0,
-    summing to ``new_samples``. Raises ValueError when the maximum leaves too little room.
+    to add; max_spp: per-pixel maximum of the final count. rule ``proportional``: the new samples
+    proportional to ``weights``; ``sqrt``: the weights are expected errors at the current counts and
+    the final counts minimise their expected sum (``optimal_targets``). Returns (H, W) int64, even,
+    >= 0, summing to ``new_samples``. Raises ValueError when the maximum leaves too little room.
     """
     if new_samples < 0 or new_samples % 2:
         raise ValueError(f"new_samples must be even and >= 0, got {new_samples}")
+    if rule not in ALLOCATIONS:
+        raise ValueError(f"unknown allocation rule {rule!r}; choose one of {', '.join(ALLOCATIONS)}")
     counts = np.asarray(counts, np.int64)
     caps = np.maximum((int(max_spp) - counts) // 2, 0)
-    pairs = _fill(np.maximum(np.nan_to_num(np.asarray(weights, np.float64), nan=0.0, posinf=0.0), 0.0),
-                  new_samples // 2, caps)
+    w = np.maximum(np.nan_to_num(np.asarray(weights, np.float64), nan=0.0, posinf=0.0), 0.0)
+    if rule == SQRT and new_samples > 0 and 2 * int(caps.sum()) >= new_samples:
+        w = optimal_targets(w, counts, float(new_samples), counts + 2 * caps) - counts
+    pairs = _fill(w, new_samples // 2, caps)
     return 2 * pairs
+
+
+def optimal_targets(error: np.ndarray, counts: np.ndarray, new_samples: float, caps: np.ndarray) -> np.ndarray:
+    """(H, W) float64 final counts N minimising sum_i e_i n_i / N_i with n <= N <= caps, sum(N - n) = new.
+
+    ``error`` e_i is the expected error of pixel i at its current count n_i; a pixel's error falls as
+    1 / count, so e_i n_i / N_i is its expected error after N_i samples. The minimum (Lagrange) is
+    N_i = clip(c sqrt(e_i n_i), n_i, cap_i) with c found by bisection: the final count grows with the
+    square root of the error, not linearly, and pixels whose target is below their count get nothing.
+    """
+    e = np.nan_to_num(np.maximum(np.asarray(error, np.float64), 0.0), nan=0.0, posinf=0.0)
+    n = np.asarray(counts, np.float64)
+    caps = np.maximum(np.asarray(caps, np.float64), n)
+    s = np.sqrt(e * n)
+    need = float(new_samples)
+    if need <= 0.0:
+        return n.copy()
+    if need > float((caps - n).sum()):
+        raise ValueError(f"cannot place {need} samples in a capacity of {float((caps - n).sum())}")
+    if not (s > 0).any():
+        return n + (caps - n) * (need / float((caps - n).sum()))
+
+    def added(c: float) -> float:
+        return float((np.clip(c * s, n, caps) - n).sum())
+
+    lo, hi = 0.0, 1.0
+    while added(hi) < need:
+        hi *= 2.0
+        if hi > 1e300:
+            break
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if added(mid) < need:
+            lo = mid
+        else:
+            hi = mid
+    return np.clip(hi * s, n, caps)
 
 
 def schedule(budget: int, initial_spp: int, iterations: int, npix: int) -> list[int]:

@@ -225,3 +225,34 @@ def test_budget_is_met_exactly_with_clipped_weights(rng, quantile):
         assert add.sum() == new and (add % 2 == 0).all() and (add >= 0).all()
         counts += add
     assert counts.sum() == budget * h * w and counts.max() <= 4 * budget
+
+
+@pytest.mark.parametrize("budget,initial,iters", [(8, 4, 1), (16, 4, 3), (32, 8, 2)])
+def test_sqrt_rule_meets_the_budget_exactly_with_even_counts_under_the_cap(rng, budget, initial, iters):
+    h, w = 17, 23
+    counts = np.full((h, w), initial, np.int64)
+    for new in sampling.schedule(budget, initial, iters, h * w):
+        weights = rng.lognormal(0.0, 2.0, (h, w))
+        weights[rng.random((h, w)) < 0.3] = 0.0
+        add = sampling.allocate(weights, counts, new, max_spp=4 * budget, rule=sampling.SQRT)
+        assert add.sum() == new and (add % 2 == 0).all() and (add >= 0).all()
+        counts += add
+    assert counts.sum() == budget * h * w
+    assert counts.max() <= 4 * budget and (counts % 2 == 0).all()
+
+
+def test_sqrt_rule_targets_the_square_root_of_the_error_by_hand():
+    # e n = 4 * (1, 4, 16, 64), sqrt 2, 4, 8, 16; 4 samples each and 24 to add: pixel 0's target 2c stays
+    # below its 4, the others solve (4c - 4) + (8c - 4) + (16c - 4) = 24, c = 9/7 (targets 5.1, 10.3, 20.6)
+    e = np.array([[1.0, 4.0, 16.0, 64.0]])
+    counts = np.full((1, 4), 4, np.int64)
+    n_final = sampling.optimal_targets(e, counts, 24.0, np.full((1, 4), 100.0))
+    c = 36.0 / 28.0
+    np.testing.assert_allclose(n_final, [[4.0, 4 * c, 8 * c, 16 * c]], rtol=1e-9)
+    add = sampling.allocate(e, counts, 24, max_spp=100, rule=sampling.SQRT)
+    assert add.sum() == 24 and add[0, 0] == 0 and add[0, 1] < add[0, 2] < add[0, 3]
+    # the proportional rule gives the largest error far more: 24 * 64 / 85 = 18 of 24
+    prop = sampling.allocate(e, counts, 24, max_spp=100)
+    assert prop[0, 3] > add[0, 3]
+    with pytest.raises(ValueError, match="allocation rule"):
+        sampling.allocate(e, counts, 24, max_spp=100, rule="cubic")
