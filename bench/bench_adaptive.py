@@ -124,8 +124,10 @@ def main(argv=None) -> int:
                     row["model"] = str(args.model)
                 for dn, d in dens.items():
                     t1 = time.perf_counter()
-                    row[dn] = relmse(d.denoise(bufs), ref)
+                    out = d.denoise(bufs)
                     row[f"{dn}_s"] = time.perf_counter() - t1
+                    row[dn] = relmse(out, ref)
+                    row[f"{dn}_trim"] = trimmed_relmse(out, ref)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
         if args.out:  # after every scene, so an interrupted run keeps what it measured
@@ -191,8 +193,27 @@ def _reference(args, name, render):
     return ref
 
 
+#: Share of the pixels ``trimmed_relmse`` leaves out (the largest per-pixel errors).
+TRIM_FRACTION = 0.001
+
+
+def trimmed_relmse(estimate, reference, fraction: float = TRIM_FRACTION) -> float:
+    """relMSE without the ``fraction`` of pixels with the largest per-pixel relMSE (fireflies).
+
+    A diagnostic beside relMSE: at 8 spp one pixel's firefly can hold half of an image's relMSE.
+    """
+    from lbf.metrics import relmse_map
+
+    e = np.sort(relmse_map(estimate, reference).astype(np.float64).ravel())
+    keep = e.size - int(fraction * e.size)
+    return float(e[:keep].mean())
+
+
 def summarize(rows, args) -> dict:
-    """Geometric mean over scenes of relMSE(strategy + denoiser) / relMSE(uniform + same denoiser)."""
+    """Geometric mean over scenes of relMSE(strategy + denoiser) / relMSE(uniform + same denoiser).
+
+    Also for ``DENOISER_trim`` (``trimmed_relmse``) where the rows have it.
+    """
     out = {}
     for b in args.budgets:
         init, budget = (int(v) for v in b.split(":"))
@@ -200,8 +221,9 @@ def summarize(rows, args) -> dict:
         key = lambda r: (r["scene"], r.get("render_seed"))  # noqa: E731
         uni = {key(r): r for r in sel if r["strategy"] == "uniform"}
         for strat in args.strategies:
-            for dn in args.denoisers:
-                ratios = [r[dn] / uni[key(r)][dn] for r in sel if r["strategy"] == strat and key(r) in uni]
+            for dn in list(args.denoisers) + [f"{d}_trim" for d in args.denoisers]:
+                ratios = [r[dn] / uni[key(r)][dn] for r in sel if r["strategy"] == strat and key(r) in uni
+                          and dn in r and dn in uni[key(r)]]
                 if ratios:
                     k = f"{init}->{budget} {strat}+{dn} / uniform+{dn}"
                     out[k] = math.exp(float(np.mean(np.log(ratios))))
