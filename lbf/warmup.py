@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
 
 from lbf.errors import UsageError
 
@@ -91,24 +92,30 @@ def warm_training(variant: str, dtype: str) -> tuple[float, float, int]:
     return time.perf_counter() - t0, timer.seconds, timer.kernels
 
 
+def _units(args: argparse.Namespace) -> list[tuple[str, list[str], Callable[[], tuple[float, float, int]]]]:
+    """The units of work, the long ones first (parallel jobs then finish together): (name, the arguments of
+    this command that do only that unit, the call that does it here)."""
+    units = [(f"train {v} {d}", ["--methods", "--train-variants", v, "--train-dtypes", d],
+              lambda v=v, d=d: warm_training(v, d))
+             for d in dict.fromkeys(args.train_dtypes) for v in dict.fromkeys(args.train_variants)]
+    return units + [(m, ["--methods", m], lambda m=m: warm(m)) for m in dict.fromkeys(args.methods)]
+
+
 def _work_items(args: argparse.Namespace) -> list[list[str]]:
     """One argument list of this command per unit of work (a training variant and dtype, or a method)."""
-    items = [["--methods", "--train-variants", v, "--train-dtypes", d]   # the long ones first: even finish
-             for d in dict.fromkeys(args.train_dtypes) for v in dict.fromkeys(args.train_variants)]
-    return items + [["--methods", m] for m in dict.fromkeys(args.methods)]
+    return [argv for _, argv, _ in _units(args)]
 
 
-def _run_parallel(args: argparse.Namespace) -> int:
-    """Each work item in its own ``lbf warmup`` process, ``args.jobs`` at a time; their reports in order."""
-    items = _work_items(args)
+def _run_parallel(items: list[list[str]], jobs: int, quiet: bool) -> int:
+    """Each work item in its own ``lbf warmup`` process, ``jobs`` at a time; their reports in order."""
 
     def child(item: list[str]) -> subprocess.CompletedProcess:
-        cmd = [sys.executable, "-m", "lbf", "warmup", *item] + (["-q"] if args.quiet else [])
+        cmd = [sys.executable, "-m", "lbf", "warmup", *item] + (["-q"] if quiet else [])
         return subprocess.run(cmd, capture_output=True, text=True)
 
     t0 = time.perf_counter()
     failed = 0
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
         for item, res in zip(items, pool.map(child, items)):
             # each child's own total line is left out: the summary below covers them
             sys.stderr.write("".join(line for line in res.stderr.splitlines(keepends=True)
@@ -116,8 +123,8 @@ def _run_parallel(args: argparse.Namespace) -> int:
             if res.returncode != 0:
                 failed += 1
                 print(f"{PROG}: {' '.join(item)} failed (exit {res.returncode})", file=sys.stderr)
-    if not args.quiet:
-        print(f"{PROG}: {len(items)} unit(s) in {args.jobs} processes, {time.perf_counter() - t0:.1f} s",
+    if not quiet:
+        print(f"{PROG}: {len(items)} unit(s) in {jobs} processes, {time.perf_counter() - t0:.1f} s",
               file=sys.stderr)
     return 1 if failed else 0
 
@@ -130,16 +137,14 @@ def main(argv: list[str] | None = None) -> int:
                          f"choose from {' '.join(NUMBA_METHODS)}")
     if args.jobs < 1:
         raise UsageError(f"--jobs {args.jobs}: must be at least 1")
-    if args.jobs > 1 and len(_work_items(args)) > 1:
-        return _run_parallel(args)
+    units = _units(args)
+    if args.jobs > 1 and len(units) > 1:
+        return _run_parallel([item for _, item, _ in units], args.jobs, args.quiet)
     from lbf._numba import configure_cache
 
     where = configure_cache() or "numba's default cache (next to the installed sources)"
     total = 0.0
-    units = [(m, lambda m=m: warm(m)) for m in dict.fromkeys(args.methods)]
-    units += [(f"train {v} {d}", lambda v=v, d=d: warm_training(v, d))
-              for d in dict.fromkeys(args.train_dtypes) for v in dict.fromkeys(args.train_variants)]
-    for name, run in units:
+    for name, _, run in units:
         dt, compiling, n = run()
         total += dt
         if not args.quiet:
