@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lbf.errors import UsageError
+from lbf.filter.config import COLOR_DISTANCES
 
 # Fields that may differ when resuming a run folder (everything else must match the saved config).
 RESUMABLE_FIELDS = ("epochs", "threads", "cache", "progress", "world_size")
@@ -48,7 +49,7 @@ class TrainConfig:
         "what the bilateral colour term compares: the linear colour (the LBF paper's) or the compressed c/(1+c) "
         "with its variance mapped by the derivative (docs/filter.md; measured better, docs/benchmarks.md); auto: "
         "compressed for the bilateral variants, linear for nlm (whose patch distance is linear only)",
-        choices=("auto", "linear", "compressed", "compressed_local")))
+        choices=("auto", *COLOR_DISTANCES)))
     radius: int = field(default=27, metadata=_h("filter window radius r (window (2r+1)^2)"))
     loss_epsilon: float = field(default=0.01, metadata=_h("epsilon of the relative-MSE loss"))
     seed: int = field(default=0, metadata=_h("seed of the validation split, initialisation and pixel sampling"))
