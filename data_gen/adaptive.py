@@ -135,7 +135,8 @@ def render_adaptive(scene, budget: int, seed: int, *, strategy: str = "lbf", ini
     may pass an instance, else it is created with default options). max_spp: per-pixel cap
     (default 4 x budget). clip_quantile: where a method's error map is clipped (lbf.sampling.clip_error;
     "default": lbf.sampling.DEFAULT_CLIP_QUANTILE, None: not clipped). allocation: lbf.sampling.allocate's
-    rule (``proportional`` or ``sqrt``). Raises lbf.errors.UsageError on a
+    rule (``proportional`` or ``sqrt``) for a method's error map; uniform and threshold weights are not error
+    estimates and always allocate proportionally. Raises lbf.errors.UsageError on a
     bad budget or strategy.
     """
     from lbf import sampling
