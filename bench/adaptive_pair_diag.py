@@ -59,7 +59,6 @@ def main(argv=None) -> int:
 
     init_mitsuba()
     import mitsuba as mi
-    from scipy.stats import spearmanr
 
     import lbf.datagen.integrator  # noqa: F401
     from lbf import sampling
@@ -103,7 +102,7 @@ def main(argv=None) -> int:
     res["adaptive_lbf"] = float(e_a.mean()) / res["uniform_lbf"]
     res["adaptive_oidn"] = relmse(oidn.denoise(ada), ref) / res["uniform_oidn"]
     for f in (1, 4, 8, 16):
-        res[f"spearman_b{f}"] = float(spearmanr(_blocks(est, f).ravel(), _blocks(e4, f).ravel()).statistic)
+        res[f"spearman_b{f}"] = sampling.spearman(_blocks(est, f), _blocks(e4, f))
     res["estimate_mean_over_true"] = float(est.mean() / e4.mean())
     res["top10_share_estimate"], res["top10_share_true"] = _top_share(est, 0.1), _top_share(e4, 0.1)
     _, orc = loop(lambda b: sampling.smooth_error(sampling.clip_error(e4, 0.9), 2))
