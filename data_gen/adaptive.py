@@ -102,14 +102,21 @@ class ProgressiveRender:
 
 
 def _chunks(counts: np.ndarray, limit: int) -> list[slice]:
-    """Consecutive slices of ``counts`` whose sums stay <= limit (a single larger pixel gets its own slice)."""
-    out, start, total = [], 0, 0
-    for i, c in enumerate(counts.tolist()):
-        if total + c > limit and i > start:
-            out.append(slice(start, i))
-            start, total = i, 0
-        total += c
-    out.append(slice(start, len(counts)))
+    """Consecutive slices of ``counts`` (>= 0) whose sums stay <= limit (a single larger pixel gets its own slice).
+
+    Greedy from the start, as a loop adding one pixel at a time would cut; the cuts are found with one
+    cumulative sum and a binary search per slice (a Python loop over every pixel cost ~15 ms per pass at 256 px).
+    """
+    c = np.asarray(counts, np.int64).reshape(-1)
+    if c.size == 0:
+        return [slice(0, 0)]
+    cum = np.concatenate([[0], np.cumsum(c)])
+    out, start = [], 0
+    while start < c.size:
+        # the furthest end with cum[end] - cum[start] <= limit, at least one pixel
+        end = max(int(np.searchsorted(cum, cum[start] + int(limit), side="right")) - 1, start + 1)
+        out.append(slice(start, end))
+        start = end
     return out
 
 

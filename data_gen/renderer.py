@@ -246,11 +246,14 @@ def feature_arrays(stats: dict[str, np.ndarray], h: int, w: int) -> dict[str, np
     """Per-pixel statistics (each (h*w, C_total), features in PRIMARY_FEATURES order) as the
     ``{feature}.{stat}`` -> (h, w, C) float32 arrays that buffers_from_arrays takes."""
     arrays: dict[str, np.ndarray] = {}
+    # one contiguous cast per statistic, then contiguous copies of its column slices (a cast of each strided
+    # slice took twice as long)
+    as32 = {stat: np.asarray(arr, np.float32) for stat, arr in stats.items()}
     start = 0
     for feat, comps in ch.PRIMARY_FEATURES.items():
         sl = slice(start, start + len(comps))
-        for stat, arr in stats.items():
-            arrays[f"{feat}.{stat}"] = arr[:, sl].reshape(h, w, len(comps)).astype(np.float32)
+        for stat, arr in as32.items():
+            arrays[ch.stat_key(feat, stat)] = np.ascontiguousarray(arr[:, sl]).reshape(h, w, len(comps))
         start += len(comps)
     return arrays
 

@@ -20,7 +20,7 @@ Strategies (``STRATEGIES`` plus every method of lbf.methods.METHODS that has an
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 from scipy.ndimage import maximum_filter, uniform_filter
@@ -152,24 +152,47 @@ def smooth_error(error: np.ndarray, radius: int = 2) -> np.ndarray:
     return uniform_filter(e, size=2 * radius + 1, mode="nearest") if radius > 0 else e
 
 
-def downsample_buffers(buffers: PixelBuffers, factor: int) -> PixelBuffers:
+def _block_sums(a: np.ndarray, f: int) -> np.ndarray:
+    """(H, W, C) float32, H and W multiples of f -> (H/f, W/f, C) float64 sums over f x f blocks.
+
+    Row blocks first (f contiguous slab additions), then column blocks: a few vector passes instead of
+    numpy's reduction over two strided axes, which was most of the estimate's time at 256 px.
+    """
+    h, w, c = a.shape
+    rows = a.reshape(h // f, f, w * c)
+    acc = rows[:, 0].astype(np.float64)
+    for i in range(1, f):
+        acc += rows[:, i]
+    cols = acc.reshape(h // f, w // f, f, c)
+    out = cols[:, :, 0].copy()
+    for j in range(1, f):
+        out += cols[:, :, j]
+    return out
+
+
+def downsample_buffers(buffers: PixelBuffers, factor: int, keys: Iterable[str] | None = None) -> PixelBuffers:
     """The buffers of a render ``factor`` times coarser: each block of factor x factor pixels merged.
 
     Merging is exact for the statistics: a block's mean (and half means) is the count-weighted mean
     of its pixels, its ``var`` (variance of the mean) sum(n_i^2 var_i) / (sum n_i)^2, its count the
     sum of the counts. The image is edge-padded to a multiple of ``factor``. Per-sample records are
-    dropped. Returns PixelBuffers of ceil(H/f) x ceil(W/f) with a per-pixel ``spp`` map.
+    dropped. ``keys``: merge only these ``feature.stat`` statistics (partial buffers, as ``lbf denoise``
+    reads them; None: every statistic present). Returns PixelBuffers of ceil(H/f) x ceil(W/f) with a
+    per-pixel ``spp`` map.
     """
     f = int(factor)
     if f < 1:
         raise ValueError(f"factor must be >= 1, got {factor}")
     h, w = buffers.height, buffers.width
     hc, wc = -(-h // f), -(-w // f)
+    wanted = None if keys is None else frozenset(keys)
+    if wanted is not None and buffers.loaded is not None and not wanted <= buffers.loaded:
+        raise ValueError(f"statistics {sorted(wanted - buffers.loaded)} are not loaded")
 
     def block_sum(a: np.ndarray) -> np.ndarray:  # (H, W, C) -> (hc, wc, C) sums over blocks, edge-padded
         if (hc * f, wc * f) != (h, w):
             a = np.pad(a, [(0, hc * f - h), (0, wc * f - w), (0, 0)], mode="edge")
-        return a.reshape(hc, f, wc, f, a.shape[-1]).sum(axis=(1, 3), dtype=np.float64)
+        return _block_sums(np.ascontiguousarray(a, np.float32), f)
 
     n = np.asarray(buffers.pixel_spp, np.float32)[..., None]  # (H, W, 1)
     total = block_sum(n)
@@ -178,12 +201,16 @@ def downsample_buffers(buffers: PixelBuffers, factor: int) -> PixelBuffers:
     arrays = {}
     for name, st in buffers.features.items():
         for stat in ch.STATS:
-            a = st.stat(stat)
+            key = ch.stat_key(name, stat)
+            a = getattr(st, stat) if wanted is None or key in wanted else None
+            if a is None:  # not wanted, or not loaded
+                continue
             if stat == ch.VAR:
-                arrays[f"{name}.{stat}"] = block_sum(n2 * a) * inv_total2
+                arrays[key] = block_sum(n2 * a) * inv_total2
             else:  # mean and the two half means: weighted by the pixel counts (halves hold n/2 each)
-                arrays[f"{name}.{stat}"] = block_sum(n * a) * inv_total
-    return buffers_from_arrays(arrays, 0, dict(buffers.attributes), spp_map=total[..., 0])
+                arrays[key] = block_sum(n * a) * inv_total
+    loaded = buffers.loaded if wanted is None else frozenset(arrays)
+    return buffers_from_arrays(arrays, 0, dict(buffers.attributes), spp_map=total[..., 0], loaded=loaded)
 
 
 #: The coarsest estimate keeps at least this many pixels on the shorter side.

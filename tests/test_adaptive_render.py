@@ -154,3 +154,13 @@ def test_padded_wavefronts_trace_the_same_samples(mi):
                                         int(counts.sum()), True, None, False)
     np.testing.assert_allclose(mean, s1 / counts[:, None], rtol=1e-6, atol=1e-9)
     assert np.abs(mean).sum() > 0 and mean.shape == (5, s1.shape[1]) and m2.shape == mean.shape
+
+
+def test_chunks_cut_greedily_and_give_an_oversized_pixel_its_own_slice():
+    from lbf.datagen.adaptive import _chunks
+
+    # limit 10: [3, 4, 2] = 9, then 12 alone (over the limit), then [5, 0, 5] = 10, then [1]
+    counts = np.array([3, 4, 2, 12, 5, 0, 5, 1])
+    assert _chunks(counts, 10) == [slice(0, 3), slice(3, 4), slice(4, 7), slice(7, 8)]
+    assert _chunks(np.array([], np.int64), 10) == [slice(0, 0)]
+    assert _chunks(np.array([2, 2]), 100) == [slice(0, 2)]

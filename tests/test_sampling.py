@@ -118,6 +118,35 @@ def test_downsample_merges_blocks_exactly_by_count(tiny_buffers):
     np.testing.assert_allclose(c[ch.NORMAL].var[0, 1], b[ch.NORMAL].var[0:2, 2:4].mean((0, 1)) / 4, rtol=1e-5)
 
 
+def test_downsample_of_selected_statistics_equals_the_full_merge(tiny_buffers):
+    from lbf import channels as ch
+
+    bufs, _ = tiny_buffers
+    counts = np.full((32, 32), 4.0)
+    counts[5:9, 3:11] = 10.0
+    b = _with_counts(bufs, counts).crop(0, 30, 0, 29)  # odd-sized blocks at two edges
+    keys = [ch.stat_key(ch.COLOR, s) for s in ch.STATS] + [ch.stat_key(ch.NORMAL, ch.VAR)]
+    part = sampling.downsample_buffers(b, 4, keys)
+    full = sampling.downsample_buffers(b, 4)
+    assert part.loaded == frozenset(keys) and ch.WORLD not in part.features
+    for key in keys:
+        feat, _, stat = key.partition(".")
+        np.testing.assert_array_equal(getattr(part[feat], stat), getattr(full[feat], stat))
+    assert part[ch.NORMAL].mean is None
+    np.testing.assert_array_equal(part.spp_map, full.spp_map)
+    with pytest.raises(ValueError, match="not loaded"):
+        sampling.downsample_buffers(part, 2, [ch.stat_key(ch.WORLD, ch.MEAN)])
+
+
+def test_block_sums_add_each_block():
+    a = np.arange(4 * 6 * 2, dtype=np.float32).reshape(4, 6, 2)
+    s = sampling._block_sums(a, 2)
+    assert s.shape == (2, 3, 2) and s.dtype == np.float64
+    # block (1, 2), channel 1: a[2:4, 4:6, 1] = 2*12+4*2+1 ... by hand: rows 2,3 cols 4,5
+    assert s[1, 2, 1] == (2 * 12 + 4 * 2 + 1) + (2 * 12 + 5 * 2 + 1) + (3 * 12 + 4 * 2 + 1) + (3 * 12 + 5 * 2 + 1)
+    np.testing.assert_array_equal(s, a.reshape(2, 2, 3, 2, 2).sum(axis=(1, 3), dtype=np.float64))
+
+
 def test_downsample_pads_odd_sizes_and_upsample_crops(tiny_buffers):
     bufs, _ = tiny_buffers
     b = bufs.crop(0, 7, 0, 10)

@@ -156,11 +156,16 @@ class _FilterDenoiser:
             else int(self.estimate_scale)
         if s <= 1:
             return self._dual_buffer_estimate(buffers, self.config)
-        coarse = downsample_buffers(buffers, s)
+        coarse = downsample_buffers(buffers, s, self._estimate_reads(buffers))
         cfg = replace(self.config, radius=max(1, -(-int(self.config.radius) // s)), spatial="pixel")
         with _single_thread_if_small(coarse.height * coarse.width):
             est = self._dual_buffer_estimate(coarse, cfg)
         return upsample_map(est, s, (buffers.height, buffers.width))
+
+    def _estimate_reads(self, buffers: PixelBuffers) -> tuple[str, ...]:
+        """The statistics the coarse estimate uses: preprocessing's (``reads``) without the screen position,
+        which the coarse filter's pixel-centre spatial term does not read; those ``buffers`` have loaded."""
+        return tuple(k for k in _FilterDenoiser.reads if buffers.loaded is None or k in buffers.loaded)
 
     def _dual_buffer_estimate(self, buffers: PixelBuffers, config: Any) -> np.ndarray:
         """The dual-buffer estimate of ``error_estimate`` on ``buffers`` with filter ``config``."""
