@@ -51,7 +51,7 @@ RESUMABLE_FIELDS = ("out", "workers", "progress", "ray_address", "ref_task_spp")
 
 #: Fields added after datasets were first made: a manifest without them was made with these values.
 NEW_FIELD_DEFAULTS = {"ref_target_error": 0.0, "ref_max_spp": 16384, "ref_error_epsilon": 0.01,
-                      "references_from": ""}
+                      "references_from": "", "noise_seed": 0}
 
 #: Config fields that define a scene and its reference: a dataset whose references another one reuses
 #: (--references-from) must have the same values.
@@ -103,6 +103,11 @@ class DatagenConfig:
         "--families, --res, --max-depth and reference flags) instead of rendering it, and render only the noisy "
         "levels, e.g. adaptively sampled levels of an existing dataset's scenes (docs/datagen.md); "
         "'': render the references"))
+    noise_seed: int = field(default=0, metadata=_h(
+        "extra key of the noisy levels' render seeds (not the references'): 0 is the usual realisation; "
+        "another value renders another, independent noise realisation of the same scenes, e.g. with "
+        "--references-from: more inputs per reference, or a second realisation for the cross-validated "
+        "oracle (python -m lbf.train.oracle --second-input)"))
     progress: bool = field(default=True, metadata=_h("show a progress bar over items"))
     ray_address: str = field(default="", metadata=_h(
         "render on the Ray cluster at this address (host:port of the head, or 'auto'); every (scene, spp "
@@ -147,6 +152,8 @@ class DatagenConfig:
             raise UsageError(f"--ref-max-spp {self.ref_max_spp} is below --ref-spp {self.ref_spp}")
         if not self.ref_error_epsilon > 0:
             raise UsageError(f"--ref-error-epsilon must be > 0, got {self.ref_error_epsilon}")
+        if self.noise_seed < 0:
+            raise UsageError(f"--noise-seed must be >= 0, got {self.noise_seed}")
         if self.ref_task_spp < 0:
             raise UsageError(f"--ref-task-spp must be >= 0, got {self.ref_task_spp}")
         if self.references_from and Path(self.references_from).resolve() == Path(self.out).resolve():
@@ -189,9 +196,12 @@ def scene_seed(dataset_seed: int, index: int) -> int:
     return _derive(dataset_seed, index)
 
 
-def item_seed(seed: int, item: str | int) -> int:
-    """Render seed of one item: the reference and each spp level draw independent samples."""
-    return _derive(seed, 1, 0 if item == REFERENCE_ITEM else int(item))
+def item_seed(seed: int, item: str | int, noise_seed: int = 0) -> int:
+    """Render seed of one item: the reference and each spp level draw independent samples; a nonzero
+    ``noise_seed`` gives the noisy levels another independent realisation (the reference keeps its seed)."""
+    if item == REFERENCE_ITEM:
+        return _derive(seed, 1, 0)
+    return _derive(seed, 1, int(item)) if int(noise_seed) == 0 else _derive(seed, 1, int(item), int(noise_seed))
 
 
 def scene_plan(cfg: DatagenConfig, index: int) -> tuple[str, str, int]:

@@ -68,7 +68,7 @@ def render_task(cfg_dict: dict[str, Any], index: int, item: str | int,
     cfg = _config_from_dict(cfg_dict)
     sid, _family, seed = scene_plan(cfg, index)
     spec, scene, set_time = _scene(cfg_dict, index)
-    rseed = item_seed(seed, item)
+    rseed = item_seed(seed, item, cfg.noise_seed)
     t0 = time.perf_counter()
     if item == REFERENCE_ITEM and passes is None:  # rendered in rounds to an error target: one task, whole
         result: Any = renderer.render_reference_converged(

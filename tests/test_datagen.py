@@ -14,6 +14,7 @@ from lbf.datagen import datagen
 from lbf.datagen.datagen import DatagenConfig, DatagenError, generate
 from lbf import exr
 from lbf.dataset import load_manifest
+from lbf.errors import UsageError
 
 TINY = dict(scenes=2, spp=(2, 4), ref_spp=16, res=(20, 16), seed=3, families=("motion", "glass"),
             samples_spp=(4,), progress=False)
@@ -266,6 +267,24 @@ def test_references_from_copies_references_and_renders_only_levels(tmp_path, mit
     again = generate(cfg)
     assert again.rendered == 0 and again.skipped == 4
     assert load_manifest(out).scenes[0].reference["copied_from"] == str(ms.scenes[0].reference_path)
+
+
+def test_noise_seed_renders_another_realisation_of_the_same_scenes(tmp_path, mitsuba_variant):
+    src = tmp_path / "src"
+    generate(_cfg(src, spp=(2,), samples_spp=(0,)))
+    out = tmp_path / "x"
+    generate(_cfg(out, spp=(2,), samples_spp=(0,), references_from=str(src), noise_seed=1))
+    m, ms = load_manifest(out), load_manifest(src)
+    assert m.config["noise_seed"] == 1 and ms.config["noise_seed"] == 0
+    for s, t in zip(m.scenes, ms.scenes):
+        assert s.id == t.id and s.seed == t.seed and s.params["item_seeds"]["spp2"] == datagen.item_seed(s.seed, 2, 1)
+        assert s.params["item_seeds"]["spp2"] != t.params["item_seeds"]["spp2"]
+        a, b = exr.read_buffers(s.buffer_path(2)), exr.read_buffers(t.buffer_path(2))
+        assert a.color.shape == b.color.shape and not np.array_equal(a.color, b.color)  # other samples
+        assert s.reference_path.read_bytes() == t.reference_path.read_bytes()
+    assert datagen.item_seed(7, "reference", 3) == datagen.item_seed(7, "reference")
+    with pytest.raises(UsageError, match="--noise-seed"):
+        _cfg(tmp_path / "bad", noise_seed=-1).validate()
 
 
 def test_references_from_refuses_other_scenes(tmp_path, mitsuba_variant):

@@ -82,3 +82,32 @@ def test_config_refuses_bad_values():
         oracle.OracleConfig(stride=0).validate()
     with pytest.raises(oracle.UsageError, match="--variants"):
         oracle.OracleConfig(variants=("box",)).validate()
+
+
+def test_apply_theta_reproduces_the_fitted_output(tiny_inputs):
+    inputs, ref = tiny_inputs
+    fcfg = FilterConfig(radius=3, variant="nlm")
+    ys, xs = oracle.score_pixels(3, 16, 16, 2)
+    fit = oracle.fit_theta(inputs, ref, ys, xs, fcfg, oracle.fixed_theta("nlm"),
+                           oracle.FitSettings(iterations=4, lr=0.3))
+    out = oracle.apply_theta(inputs, ys, xs, fit.theta, fcfg, chunk_pixels=7)
+    np.testing.assert_allclose(out, fit.output, rtol=1e-5, atol=1e-7)
+
+
+def test_second_input_scores_every_method_on_the_other_realisation(tmp_path):
+    """With the same dataset as its own 'second realisation' every relmse_x equals relmse_a (same θ, same
+    input); another dataset's scenes are refused by seed."""
+    from lbf.synthetic import write_synthetic_dataset
+
+    data = tmp_path / "d"
+    write_synthetic_dataset(data, scenes=1, size=24, spp_levels=(4,))
+    cfg = oracle.OracleConfig(data=str(data), out=str(tmp_path / "o"), spp=(4,), variants=("bilateral",),
+                              iterations=2, radius=2, border=4, stride=4, second_input=str(data), progress=False)
+    rows = oracle.run(cfg)
+    assert {r["method"] for r in rows} == {"noisy", "cbf", "lbf", "oidn", "oracle-bilateral"}
+    for r in rows:
+        assert r["relmse_x"] != "" and math.isclose(float(r["relmse_x"]), float(r["relmse_a"]), rel_tol=1e-5)
+    other = tmp_path / "e"
+    write_synthetic_dataset(other, scenes=1, size=24, spp_levels=(4,), seed=5)
+    with pytest.raises(oracle.UsageError, match="--second-input"):
+        oracle.run(oracle.OracleConfig(**{**cfg.__dict__, "out": str(tmp_path / "o2"), "second_input": str(other)}))

@@ -13,6 +13,12 @@ that noise too. ``second_reference`` names a folder with an independent referenc
 (``<scene_id>/reference.exr``, bench/render_second_reference.py); every method is then also scored
 against it, which the fit never saw.
 
+The input's own noise is followed too: a θ chosen per pixel knowing the reference can pick the neighbours
+whose noise happens to cancel. ``second_input`` names a dataset with another, independent noise realisation
+of the same scenes (``lbf datagen --references-from DATA --noise-seed 1``); the θ fitted on DATA's input is
+applied unchanged to that input, and every method is scored on it (column ``relmse_x``). That score is the
+ceiling without the fit following the noise: a network sees one input and cannot know its noise either.
+
 ``stride`` > 1 fits and scores the pixels of a regular sub-grid inside the border (every stride-th
 row and column): each pixel is fitted alone, so the sub-grid mean is an unbiased estimate of the
 whole image's, at 1/stride² the cost. Every method is scored on the same pixels.
@@ -46,8 +52,8 @@ from lbf.model import SOFTPLUS_CAP
 BASE_METHODS = ("noisy", "cbf", "lbf", "oidn")
 #: Starting θ below this is raised to it (softplus never reaches 0; the fixed θ has world = 0).
 THETA_FLOOR = 1e-4
-RESULT_FIELDS = ("scene", "family", "spp", "method", "relmse_a", "relmse_b", "relmse_a_full", "loss_start",
-                 "loss_end", "iterations", "seconds")
+RESULT_FIELDS = ("scene", "family", "spp", "method", "relmse_a", "relmse_b", "relmse_a_full", "relmse_x",
+                 "loss_start", "loss_end", "iterations", "seconds")
 #: Fields that may change between runs into the same --out (they choose what is computed, not how).
 RERUN_FIELDS = ("spp", "scenes", "variants", "threads", "progress")
 
@@ -76,6 +82,9 @@ class OracleConfig:
                              metadata=_h("starting NL-means colour θ of the 'nlm' variant"))
     second_reference: str = field(default="", metadata=_h(
         "folder with an independent <scene_id>/reference.exr per scene; every method is also scored on it"))
+    second_input: str = field(default="", metadata=_h(
+        "dataset with another noise realisation of the same scenes (lbf datagen --references-from DATA "
+        "--noise-seed 1): the fitted θ is applied to its input and every method scored on it (relmse_x)"))
     model: str = field(default="", metadata=_h("ONNX model of the 'lbf' row (empty: the shipped default)"))
     color_distance: str = field(default="linear", metadata=_h(
         "colour distance of the bilateral oracle (lbf.filter.config; the nlm variant always uses linear)",
@@ -197,6 +206,25 @@ def fit_theta(inputs: FilterInputs, reference: np.ndarray, ys: np.ndarray, xs: n
     return OracleFit(theta_out, out, best_out, loss_start, hist / max(n, 1))
 
 
+def apply_theta(inputs: FilterInputs, ys: np.ndarray, xs: np.ndarray, theta: np.ndarray, fcfg: FilterConfig,
+                chunk_pixels: int = 4096) -> np.ndarray:
+    """(N, 3) float32: the filter with θ (N, K) at pixels (ys, xs) of ``inputs`` (no fitting)."""
+    from lbf.filter.torch_filter import filter_pixels, image_tensors, nlm_color_distance
+
+    ys = np.asarray(ys, np.int64).reshape(-1)
+    xs = np.asarray(xs, np.int64).reshape(-1)
+    img = image_tensors(inputs, torch.float32)
+    out = np.empty((ys.shape[0], 3), np.float32)
+    with torch.no_grad():
+        for c0 in range(0, ys.shape[0], chunk_pixels):
+            c1 = min(ys.shape[0], c0 + chunk_pixels)
+            ty, tx = torch.from_numpy(ys[c0:c1]), torch.from_numpy(xs[c0:c1])
+            dist = nlm_color_distance(img, ty, tx, fcfg) if fcfg.variant == "nlm" else None
+            th = torch.from_numpy(np.ascontiguousarray(theta[c0:c1], np.float32))
+            out[c0:c1] = filter_pixels(img, ty, tx, th, fcfg, color_dist=dist).numpy()
+    return out
+
+
 def score_pixels(border: int, height: int, width: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
     """(ys, xs) int64 of the scored sub-grid: rows/columns border, border + stride, ... inside the crop."""
     gy = np.arange(border, height - border, stride)
@@ -234,12 +262,14 @@ def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def evaluate_image(cfg: OracleConfig, scene: Any, spp: int, denoisers: dict[str, Any], todo: set[str],
-                   ref_b: np.ndarray | None) -> list[dict[str, Any]]:
-    """Rows (RESULT_FIELDS) of every method in ``todo`` on one (scene, spp)."""
+                   ref_b: np.ndarray | None, second: Any = None) -> list[dict[str, Any]]:
+    """Rows (RESULT_FIELDS) of every method in ``todo`` on one (scene, spp); ``second``: the same scene's
+    entry in the --second-input dataset (scored in relmse_x)."""
     from lbf import exr
     from lbf.features import prepare_inputs
 
     buffers = exr.read_buffers(scene.buffer_path(spp))
+    buffers_x = exr.read_buffers(second.buffer_path(spp)) if second is not None else None
     ref_a = exr.read_reference(scene.reference_path).mean
     h, w = ref_a.shape[:2]
     ys, xs = score_pixels(cfg.border, h, w, cfg.stride)
@@ -247,12 +277,14 @@ def evaluate_image(cfg: OracleConfig, scene: Any, spp: int, denoisers: dict[str,
     eps = cfg.loss_epsilon
     rows = []
 
-    def row(method: str, at: np.ndarray, full: np.ndarray | None, seconds: float, **fit: Any) -> dict[str, Any]:
+    def row(method: str, at: np.ndarray, full: np.ndarray | None, seconds: float, at_x: np.ndarray | None = None,
+            **fit: Any) -> dict[str, Any]:
         return {"scene": scene.id, "family": scene.family, "spp": spp, "method": method,
                 "relmse_a": _relmse(at, ref_a[ys, xs], eps),
                 "relmse_b": "" if ref_b is None else _relmse(at, ref_b[ys, xs], eps),
                 "relmse_a_full": "" if full is None else _relmse(full[crop].reshape(-1, 3),
                                                                 ref_a[crop].reshape(-1, 3), eps),
+                "relmse_x": "" if at_x is None else _relmse(at_x, ref_a[ys, xs], eps),
                 "loss_start": fit.get("loss_start", ""), "loss_end": fit.get("loss_end", ""),
                 "iterations": fit.get("iterations", ""), "seconds": round(seconds, 3)}
 
@@ -260,8 +292,10 @@ def evaluate_image(cfg: OracleConfig, scene: Any, spp: int, denoisers: dict[str,
         if name in todo:
             t0 = time.perf_counter()
             img = np.asarray(denoisers[name].denoise(buffers), np.float32)
-            rows.append(row(name, img[ys, xs], img, time.perf_counter() - t0))
-    inputs = None
+            seconds = time.perf_counter() - t0
+            img_x = None if buffers_x is None else np.asarray(denoisers[name].denoise(buffers_x), np.float32)
+            rows.append(row(name, img[ys, xs], img, seconds, None if img_x is None else img_x[ys, xs]))
+    inputs = inputs_x = None
     for variant in cfg.variants:
         name = f"oracle-{variant}"
         if name not in todo:
@@ -273,7 +307,12 @@ def evaluate_image(cfg: OracleConfig, scene: Any, spp: int, denoisers: dict[str,
         t0 = time.perf_counter()
         fit = fit_theta(inputs, ref_a, ys, xs, fcfg, fixed_theta(variant, cfg.nlm_start),
                         FitSettings(cfg.iterations, cfg.lr, eps, cfg.chunk_pixels))
-        rows.append(row(name, fit.output, None, time.perf_counter() - t0, loss_start=float(fit.loss_start.mean()),
+        seconds = time.perf_counter() - t0
+        at_x = None
+        if buffers_x is not None:
+            inputs_x = prepare_inputs(buffers_x) if inputs_x is None else inputs_x
+            at_x = apply_theta(inputs_x, ys, xs, fit.theta, fcfg, cfg.chunk_pixels)
+        rows.append(row(name, fit.output, None, seconds, at_x, loss_start=float(fit.loss_start.mean()),
                         loss_end=float(fit.loss.mean()), iterations=cfg.iterations))
     return rows
 
@@ -299,6 +338,17 @@ def run(cfg: OracleConfig, log: Callable[[str], None] = print) -> list[dict[str,
     missing = sorted(set(cfg.scenes) - {s.id for s in manifest.scenes})
     if missing:
         raise UsageError(f"--scenes: {', '.join(missing)} not in {cfg.data}")
+    second: dict[str, Any] = {}
+    if cfg.second_input:
+        other = load_manifest(cfg.second_input)
+        by_id = {s.id: s for s in other.scenes}
+        for s in scenes:
+            t = by_id.get(s.id)
+            if t is None or t.seed != s.seed or not set(cfg.spp) <= set(t.spp):
+                raise UsageError(f"--second-input {cfg.second_input}: no scene {s.id} with seed {s.seed} and "
+                                 f"levels {' '.join(map(str, cfg.spp))} (make it with lbf datagen --references-from "
+                                 f"{cfg.data} --noise-seed 1 and the same scene flags)")
+            second[s.id] = t
     rpath = out / "results.csv"
     rows = _read_rows(rpath)
     done = {(r["scene"], int(r["spp"]), r["method"]) for r in rows}
@@ -315,7 +365,7 @@ def run(cfg: OracleConfig, log: Callable[[str], None] = print) -> list[dict[str,
             if cfg.second_reference:
                 ref_b = exr.read_reference(Path(cfg.second_reference) / scene.id / "reference.exr").mean
             t0 = time.perf_counter()
-            new = evaluate_image(cfg, scene, spp, denoisers, todo, ref_b)
+            new = evaluate_image(cfg, scene, spp, denoisers, todo, ref_b, second.get(scene.id))
             rows += new
             _write_rows(rpath, rows)
             if cfg.progress:
@@ -372,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     base = load_config(args.config, OracleConfig) if args.config else None
     cfg = config_from_args(OracleConfig, args, base)
     rows = _read_rows(Path(cfg.out) / "results.csv") if args.table_only else run(cfg)
-    for column in ("relmse_a", "relmse_b"):
+    for column in ("relmse_a", "relmse_b", "relmse_x"):
         if any(r.get(column, "") != "" for r in rows):
             print(summary_markdown(rows, column))
     return 0
