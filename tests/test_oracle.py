@@ -111,3 +111,24 @@ def test_second_input_scores_every_method_on_the_other_realisation(tmp_path):
     write_synthetic_dataset(other, scenes=1, size=24, spp_levels=(4,), seed=5)
     with pytest.raises(oracle.UsageError, match="--second-input"):
         oracle.run(oracle.OracleConfig(**{**cfg.__dict__, "out": str(tmp_path / "o2"), "second_input": str(other)}))
+
+
+def test_joint_fit_over_realisations_is_the_mean_loss(tiny_inputs):
+    from dataclasses import replace
+
+    inputs, ref = tiny_inputs
+    fcfg = FilterConfig(radius=3)
+    ys, xs = oracle.score_pixels(3, 16, 16, 3)
+    settings = oracle.FitSettings(iterations=3, lr=0.3)
+    start = oracle.fixed_theta("bilateral")
+    one = oracle.fit_theta(inputs, ref, ys, xs, fcfg, start, settings)
+    twice = oracle.fit_theta([inputs, inputs], ref, ys, xs, fcfg, start, settings)
+    np.testing.assert_allclose(twice.theta, one.theta, rtol=1e-6)  # the same problem, the same path
+    rng = np.random.default_rng(5)
+    other = replace(inputs, color=(inputs.color * (1 + 0.3 * rng.standard_normal(inputs.color.shape))).astype(np.float32))
+    other_alone = oracle.fit_theta(other, ref, ys, xs, fcfg, start, oracle.FitSettings(iterations=0))
+    joint = oracle.fit_theta([inputs, other], ref, ys, xs, fcfg, start, settings)
+    # the starting loss of the joint fit is the mean of the two inputs' starting losses
+    np.testing.assert_allclose(joint.loss_start, (one.loss_start + other_alone.loss_start) / 2, rtol=1e-5)
+    np.testing.assert_allclose(joint.output, oracle.apply_theta(inputs, ys, xs, joint.theta, fcfg), rtol=1e-5,
+                               atol=1e-7)  # the output is the first realisation's

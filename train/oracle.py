@@ -35,7 +35,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -82,6 +82,9 @@ class OracleConfig:
                              metadata=_h("starting NL-means colour θ of the 'nlm' variant"))
     second_reference: str = field(default="", metadata=_h(
         "folder with an independent <scene_id>/reference.exr per scene; every method is also scored on it"))
+    fit_inputs: tuple[str, ...] = field(default=(), metadata=_h(
+        "datasets with more noise realisations of the same scenes (lbf datagen --noise-seed K): θ is fitted to "
+        "the mean loss over DATA's input and theirs (scored as before; use --second-input for an unseen one)"))
     second_input: str = field(default="", metadata=_h(
         "dataset with another noise realisation of the same scenes (lbf datagen --references-from DATA "
         "--noise-seed 1): the fitted θ is applied to its input and every method scored on it (relmse_x)"))
@@ -146,14 +149,16 @@ def fixed_theta(variant: str, nlm_start: float = TYPICAL_THETA[ch.THETA_NLM_COLO
     return np.append(th, np.float32(nlm_start)).astype(np.float32) if variant == "nlm" else th
 
 
-def fit_theta(inputs: FilterInputs, reference: np.ndarray, ys: np.ndarray, xs: np.ndarray, fcfg: FilterConfig,
-              start: np.ndarray, settings: FitSettings = FitSettings(),
+def fit_theta(inputs: FilterInputs | Sequence[FilterInputs], reference: np.ndarray, ys: np.ndarray, xs: np.ndarray,
+              fcfg: FilterConfig, start: np.ndarray, settings: FitSettings = FitSettings(),
               on_step: Callable[[int, float], None] | None = None) -> OracleFit:
     """Fit θ per pixel at pixels (ys, xs) (int arrays (N,)) of ``inputs`` to ``reference`` (H, W, 3) float32.
 
-    ``start``: (K,) or (N, K) starting θ > 0 (raised to THETA_FLOOR), K = fcfg.num_theta. Pixels are
-    optimised in chunks of settings.chunk_pixels (independent problems); ``on_step(step, mean loss of
-    the chunk)`` is called after every evaluation.
+    ``inputs``: one FilterInputs, or several noise realisations of the same image: the loss is then the mean
+    over them for one θ per pixel (a θ that cannot follow one realisation's noise); the output is the
+    first one's. ``start``: (K,) or (N, K) starting θ > 0 (raised to THETA_FLOOR), K = fcfg.num_theta.
+    Pixels are optimised in chunks of settings.chunk_pixels (independent problems); ``on_step(step, mean
+    loss of the chunk)`` is called after every evaluation.
     """
     from lbf.filter.torch_filter import filter_pixels, image_tensors, nlm_color_distance
 
@@ -161,7 +166,11 @@ def fit_theta(inputs: FilterInputs, reference: np.ndarray, ys: np.ndarray, xs: n
     xs = np.asarray(xs, np.int64).reshape(-1)
     n, k = ys.shape[0], fcfg.num_theta
     start = np.broadcast_to(np.asarray(start, np.float32), (n, k))
-    img = image_tensors(inputs, torch.float32)
+    realisations = [inputs] if isinstance(inputs, FilterInputs) else list(inputs)
+    if not realisations:
+        raise ValueError("fit_theta needs at least one input")
+    inputs = realisations[0]
+    imgs = [image_tensors(r, torch.float32) for r in realisations]
     ref_all = torch.from_numpy(np.ascontiguousarray(reference, np.float32).reshape(-1, 3))
     theta_out = np.empty((n, k), np.float32)
     out = np.empty((n, 3), np.float32)
@@ -173,7 +182,7 @@ def fit_theta(inputs: FilterInputs, reference: np.ndarray, ys: np.ndarray, xs: n
         c1 = min(n, c0 + settings.chunk_pixels)
         ty, tx = torch.from_numpy(ys[c0:c1]), torch.from_numpy(xs[c0:c1])
         ref = ref_all[ty * inputs.width + tx]
-        dist = nlm_color_distance(img, ty, tx, fcfg) if fcfg.variant == "nlm" else None
+        dists = [nlm_color_distance(img, ty, tx, fcfg) if fcfg.variant == "nlm" else None for img in imgs]
         s = torch.from_numpy(np.maximum(start[c0:c1], THETA_FLOOR).astype(np.float32))
         z = _inverse_softplus(s.double()).float().requires_grad_(True)
         opt = torch.optim.Adam([z], lr=settings.lr)
@@ -182,8 +191,12 @@ def fit_theta(inputs: FilterInputs, reference: np.ndarray, ys: np.ndarray, xs: n
         best_pred = torch.zeros(c1 - c0, 3)
         for step in range(settings.iterations + 1):
             theta = torch.nn.functional.softplus(z.clamp(max=SOFTPLUS_CAP))
-            pred = filter_pixels(img, ty, tx, theta, fcfg, color_dist=dist)
-            per = ((pred - ref) ** 2 / (ref * ref + eps)).mean(1)
+            per = torch.zeros(c1 - c0)
+            for j, (img, dist) in enumerate(zip(imgs, dists)):
+                p = filter_pixels(img, ty, tx, theta, fcfg, color_dist=dist)
+                per = per + ((p - ref) ** 2 / (ref * ref + eps)).mean(1) / len(imgs)
+                if j == 0:
+                    pred = p
             with torch.no_grad():
                 per64 = per.detach().double()
                 better = per64 < best
@@ -262,9 +275,10 @@ def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def evaluate_image(cfg: OracleConfig, scene: Any, spp: int, denoisers: dict[str, Any], todo: set[str],
-                   ref_b: np.ndarray | None, second: Any = None) -> list[dict[str, Any]]:
+                   ref_b: np.ndarray | None, second: Any = None, fit_with: Sequence[Any] = ()) -> list[dict[str, Any]]:
     """Rows (RESULT_FIELDS) of every method in ``todo`` on one (scene, spp); ``second``: the same scene's
-    entry in the --second-input dataset (scored in relmse_x)."""
+    entry in the --second-input dataset (scored in relmse_x); ``fit_with``: its entries in the --fit-inputs
+    datasets (more realisations the θ is fitted to)."""
     from lbf import exr
     from lbf.features import prepare_inputs
 
@@ -301,7 +315,8 @@ def evaluate_image(cfg: OracleConfig, scene: Any, spp: int, denoisers: dict[str,
         if name not in todo:
             continue
         if inputs is None:
-            inputs = prepare_inputs(buffers)
+            inputs = [prepare_inputs(buffers)] + [prepare_inputs(exr.read_buffers(e.buffer_path(spp)))
+                                                  for e in fit_with]
         fcfg = FilterConfig(radius=cfg.radius, variant=variant,
                             color_distance=cfg.color_distance if variant != "nlm" else "linear")
         t0 = time.perf_counter()
@@ -338,17 +353,18 @@ def run(cfg: OracleConfig, log: Callable[[str], None] = print) -> list[dict[str,
     missing = sorted(set(cfg.scenes) - {s.id for s in manifest.scenes})
     if missing:
         raise UsageError(f"--scenes: {', '.join(missing)} not in {cfg.data}")
-    second: dict[str, Any] = {}
-    if cfg.second_input:
-        other = load_manifest(cfg.second_input)
-        by_id = {s.id: s for s in other.scenes}
+    def same_scenes(folder: str, flag: str) -> dict[str, Any]:
+        by_id = {s.id: s for s in load_manifest(folder).scenes}
         for s in scenes:
             t = by_id.get(s.id)
             if t is None or t.seed != s.seed or not set(cfg.spp) <= set(t.spp):
-                raise UsageError(f"--second-input {cfg.second_input}: no scene {s.id} with seed {s.seed} and "
-                                 f"levels {' '.join(map(str, cfg.spp))} (make it with lbf datagen --references-from "
-                                 f"{cfg.data} --noise-seed 1 and the same scene flags)")
-            second[s.id] = t
+                raise UsageError(f"{flag} {folder}: no scene {s.id} with seed {s.seed} and levels "
+                                 f"{' '.join(map(str, cfg.spp))} (make it with lbf datagen --references-from "
+                                 f"{cfg.data} --noise-seed K and the same scene flags)")
+        return by_id
+
+    second = same_scenes(cfg.second_input, "--second-input") if cfg.second_input else {}
+    fit_with = [same_scenes(f, "--fit-inputs") for f in cfg.fit_inputs]
     rpath = out / "results.csv"
     rows = _read_rows(rpath)
     done = {(r["scene"], int(r["spp"]), r["method"]) for r in rows}
@@ -365,7 +381,8 @@ def run(cfg: OracleConfig, log: Callable[[str], None] = print) -> list[dict[str,
             if cfg.second_reference:
                 ref_b = exr.read_reference(Path(cfg.second_reference) / scene.id / "reference.exr").mean
             t0 = time.perf_counter()
-            new = evaluate_image(cfg, scene, spp, denoisers, todo, ref_b, second.get(scene.id))
+            new = evaluate_image(cfg, scene, spp, denoisers, todo, ref_b, second.get(scene.id),
+                                 [f[scene.id] for f in fit_with])
             rows += new
             _write_rows(rpath, rows)
             if cfg.progress:
