@@ -16,8 +16,11 @@ against it, which the fit never saw.
 The input's own noise is followed too: a θ chosen per pixel knowing the reference can pick the neighbours
 whose noise happens to cancel. ``second_input`` names a dataset with another, independent noise realisation
 of the same scenes (``lbf datagen --references-from DATA --noise-seed 1``); the θ fitted on DATA's input is
-applied unchanged to that input, and every method is scored on it (column ``relmse_x``). That score is the
-ceiling without the fit following the noise: a network sees one input and cannot know its noise either.
+applied unchanged to that input, and every method is scored on it (column ``relmse_x``). That score has
+no noise fitting in it, but it is pessimistic: the θ map was tuned to DATA's noise and meets other noise.
+``fit_inputs`` fits θ to the mean loss over several realisations (the mean over K inputs tends, as K grows,
+to the best θ map that does not depend on the noise); scored on a realisation it never saw, that is an
+achievable error for a θ map that knows the scene but not the noise.
 
 ``stride`` > 1 fits and scores the pixels of a regular sub-grid inside the border (every stride-th
 row and column): each pixel is fitted alone, so the sub-grid mean is an unbiased estimate of the
