@@ -10,7 +10,7 @@ from lbf.errors import require, run_cli
 PROG = "lbf export"
 DESCRIPTION = """\
 Export the LBF network of a training run to ONNX. The graph maps raw secondary
-features (1, 36, H, W) to filter parameters theta (1, K, H, W) with dynamic H, W;
+features (1, F, H, W) (F = 36; 42 with --color-features) to theta (1, K, H, W), dynamic H, W;
 the feature standardisation is folded into the first layer and the model's
 metadata records the feature list, theta names, filter config, a sha256 of the
 training config and the project version, so `lbf denoise --model` can refuse a

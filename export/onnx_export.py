@@ -1,6 +1,6 @@
 """Export a trained LBF network to ONNX for torch-free inference (lbf.inference.onnx_model reads it).
 
-The graph takes ``features`` float32 (1, 36, H, W), the raw secondary features,
+The graph takes ``features`` float32 (1, F, H, W), the raw secondary features (F = 36, 42 with colour features),
 and returns ``theta`` float32 (1, K, H, W); H and W are dynamic. The per-pixel
 MLP becomes a chain of 1x1 convolutions, with the input standardisation
 z = (v - mu) / (sigma + 1e-6) folded into the first one:
@@ -26,7 +26,6 @@ import torch
 from torch import nn
 
 from lbf import __version__
-from lbf import channels as ch
 from lbf.errors import LbfError
 from lbf.filter.config import FilterConfig
 from lbf.fsutil import atomic_path
@@ -63,7 +62,7 @@ def _linears(net: LBFNet) -> list[nn.Linear]:
 
 
 class ConvMLP(nn.Module):
-    """LBFNet as 1x1 convolutions on NCHW with the standardisation folded in: (1, 36, H, W) -> (1, K, H, W)."""
+    """LBFNet as 1x1 convolutions on NCHW with the standardisation folded in: (1, F, H, W) -> (1, K, H, W)."""
 
     def __init__(self, net: LBFNet) -> None:
         super().__init__()
@@ -97,7 +96,7 @@ def build_metadata(ckpt: dict[str, Any], config: FilterConfig, net: LBFNet, opse
     arch = {k: v for k, v in net.init_kwargs.items() if k not in ("feature_mean", "feature_std")}
     meta = {
         om.KEY_FORMAT: om.FORMAT,
-        om.KEY_FEATURES: json.dumps(list(ch.SECONDARY_FEATURE_NAMES)),
+        om.KEY_FEATURES: json.dumps(list(checkpoint.feature_config_of(ckpt).feature_names)),
         om.KEY_THETA: json.dumps(list(config.theta_names)),
         om.KEY_FILTER: om.canonical_json(_config_dict(config)),
         om.KEY_TRAIN_DIGEST: checkpoint.config_digest(dict(ckpt["train_config"])),
@@ -130,7 +129,7 @@ def export_checkpoint(ckpt: dict[str, Any], out: str | os.PathLike, opset: int =
     net, config = validate_checkpoint(ckpt, where)
     net = net.eval()
     module = ConvMLP(net).eval()
-    dummy = torch.zeros(1, len(ch.SECONDARY_FEATURE_NAMES), 8, 8)
+    dummy = torch.zeros(1, int(net.init_kwargs["n_inputs"]), 8, 8)
     buf = io.BytesIO()
     # dynamo=False: the default exporter needs onnxscript, which is not installed; its deprecation notice is noise here.
     with torch.no_grad(), warnings.catch_warnings():
@@ -146,7 +145,7 @@ def export_checkpoint(ckpt: dict[str, Any], out: str | os.PathLike, opset: int =
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, v
     proto.producer_name, proto.producer_version = "lbf", __version__
-    proto.doc_string = ("LBF filter-parameter network: raw secondary features (1,36,H,W) -> theta (1,K,H,W); "
+    proto.doc_string = ("LBF filter-parameter network: raw secondary features (1,F,H,W) -> theta (1,K,H,W); "
                         "see lbf.inference.onnx_model")
     onnx.checker.check_model(proto)
     with atomic_path(out, suffix=".onnx") as tmp:
@@ -161,7 +160,7 @@ def verify_export(net: LBFNet, onnx_path: str | os.PathLike, height: int = 17, w
 
     mean, std = net.feature_mean.detach().double().numpy(), net.feature_std.detach().double().numpy()
     rng = np.random.default_rng(seed)
-    z = rng.standard_normal((height, width, len(ch.SECONDARY_FEATURE_NAMES)))
+    z = rng.standard_normal((height, width, int(net.init_kwargs["n_inputs"])))
     raw = (mean + 2.0 * z * std).astype(np.float32)  # +-2 sigma: saturating and linear regions
     got = ThetaModel(onnx_path, threads=1).predict(raw)
     with torch.no_grad():

@@ -74,6 +74,17 @@ SECONDARY_FEATURE_NAMES: Final[tuple[str, ...]] = (
     + tuple(f"gradient.{g}" for g in SECONDARY_GROUPS)
 )
 assert len(SECONDARY_FEATURE_NAMES) == 36
+#: Colour-noise features appended after the 36 when FeatureConfig.color_features is on (not in the LBF paper:
+#: its network never sees the colour; lbf.features.color, docs/features.md "Colour features").
+COLOR_FEATURE_NAMES: Final[tuple[str, ...]] = (
+    "color.rel_noise", "color.rel_noise_block7", "color.rel_contrast_block7",
+    "color.snr_block7", "color.snr_block21", "color.gradient_snr",
+)
+
+
+def secondary_feature_names(color_features: bool = False) -> tuple[str, ...]:
+    """The network's input names, in order: the 36 paper features, then COLOR_FEATURE_NAMES if asked."""
+    return SECONDARY_FEATURE_NAMES + (COLOR_FEATURE_NAMES if color_features else ())
 
 #: Names of the network outputs (filter parameters), in order.
 THETA_NAMES: Final[tuple[str, ...]] = ("spatial",) + SECONDARY_GROUPS

@@ -17,8 +17,9 @@ class FilterInputs:
     - ``features`` (H, W, 13): NL-means-prefiltered feature means of channels.SECONDARY_GROUPS
       concatenated in that order (world 3, normal 3, texture1 3, texture2 3, visibility 1);
     - ``feature_var`` (H, W, 13): their prefiltered variances (of the mean);
-    - ``secondary`` (H, W, 36): the 36 secondary features, channels.SECONDARY_FEATURE_NAMES order,
-      not standardised;
+    - ``secondary`` (H, W, F): the network's inputs, not standardised: the 36 secondary features
+      (channels.SECONDARY_FEATURE_NAMES order), F = 42 with the colour features after them
+      (FeatureConfig.color_features, channels.COLOR_FEATURE_NAMES);
     - ``spp``: samples per pixel of the input (the mean for adaptively sampled input; the
       per-pixel rate is the ``sampling_rate`` secondary feature);
     - ``screen_offset`` (H, W, 2) or None: the mean raster position of the pixel's samples (the ``screen``

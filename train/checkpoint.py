@@ -8,7 +8,7 @@ classes), so loading a file never runs code from it. Keys (format 2)::
     class, init_kwargs, state_dict      LBFNet.to_checkpoint()
     filter_config        FilterConfig as a dict
     feature_config       lbf.features.config.FeatureConfig as a dict (optional: the defaults when absent)
-    feature_names        the 36 secondary-feature names it was trained on
+    feature_names        the secondary-feature names it was trained on (36, or 42 with colour features)
     theta_names          the filter parameters it predicts, in order
     train_config         TrainConfig as a dict; train_config_digest: config_digest of it, resumable fields left out
     lbf_version, epoch, best_val_relmse
@@ -29,7 +29,6 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-from lbf import channels as ch
 from lbf.errors import DiskFullError, LbfError, is_disk_full, one_line
 from lbf.fsutil import atomic_path
 from lbf.inference.onnx_model import canonical_json, first_difference
@@ -147,9 +146,10 @@ def validate_checkpoint(ckpt: dict[str, Any], where: str = "checkpoint"):
     if missing:
         raise CheckpointError(f"{where}: lacks {', '.join(missing)} (not written by `lbf train`?)")
     names = tuple(ckpt["feature_names"])
-    if names != ch.SECONDARY_FEATURE_NAMES:
+    want = feature_config_of(ckpt, where).feature_names
+    if names != want:
         raise CheckpointError(f"{where}: trained on a different secondary-feature list than this code has "
-                              f"({first_difference(names, ch.SECONDARY_FEATURE_NAMES)}); retrain or use matching code")
+                              f"({first_difference(names, want)}); retrain or use matching code")
     try:
         config = config_from_dict(FilterConfig, dict(ckpt["filter_config"]))
     except (ValueError, TypeError) as exc:
@@ -166,8 +166,8 @@ def validate_checkpoint(ckpt: dict[str, Any], where: str = "checkpoint"):
         raise CheckpointError(f"{where}: theta_names {list(ckpt['theta_names'])} differ from "
                               f"{list(config.theta_names)}")
     n_in = net.init_kwargs["n_inputs"]
-    if n_in != len(ch.SECONDARY_FEATURE_NAMES):
-        raise CheckpointError(f"{where}: network takes {n_in} inputs, expected {len(ch.SECONDARY_FEATURE_NAMES)}")
+    if n_in != len(want):
+        raise CheckpointError(f"{where}: network takes {n_in} inputs, expected {len(want)}")
     return net, config
 
 

@@ -84,6 +84,9 @@ class TrainConfig:
                                                   choices=("group", "per_channel")))
     prefilter_count_outside: bool = field(default=False, metadata=_h(
         "NL-means feature prefilter: count out-of-image positions in its window means (LBF authors)"))
+    color_features: bool = field(default=False, metadata=_h(
+        "give the network 6 colour-noise features besides the paper's 36 (42 inputs; docs/features.md, "
+        "\"Colour features\")"))
     spatial: str = field(default="pixel", metadata=_h(
         "filter's spatial term: pixel (pixel centres) or mean_position (mean sample positions; LBF authors)",
         choices=("pixel", "mean_position")))
@@ -104,7 +107,8 @@ class TrainConfig:
         from lbf.features.config import FeatureConfig
 
         return FeatureConfig(color_spike_test=self.color_spike_test, spike_ddof=self.spike_ddof, mad=self.mad,
-                             prefilter_count_outside=self.prefilter_count_outside)
+                             prefilter_count_outside=self.prefilter_count_outside,
+                             color_features=self.color_features)
 
     def validate(self, scene_count: int | None = None) -> None:
         """Raise UsageError naming the first flag whose value cannot be trained with.

@@ -34,7 +34,6 @@ import numpy as np
 import torch
 
 from lbf import __version__
-from lbf import channels as ch
 from lbf.config import ConfigError, check_same_config, config_from_dict, config_to_dict, load_config, save_config
 from lbf.dataset import Manifest, load_manifest
 from lbf.errors import DiskFullError, LbfError, UsageError, is_disk_full
@@ -329,7 +328,7 @@ def fresh_state(cfg: TrainConfig, data: TrainData) -> TrainState:
     fcfg = filter_config_of(cfg)
     mean, std = fit_standardisation(data.train_images, seed=cfg.seed)
     extra = fcfg.theta_names[6] if fcfg.num_theta > 6 else None
-    net = LBFNet(n_inputs=len(ch.SECONDARY_FEATURE_NAMES), hidden=tuple(cfg.hidden), n_outputs=fcfg.num_theta,
+    net = LBFNet(n_inputs=len(cfg.feature_config().feature_names), hidden=tuple(cfg.hidden), n_outputs=fcfg.num_theta,
                  feature_mean=mean, feature_std=std, extra_theta=extra)
     return TrainState(net, torch.optim.Adam(net.parameters(), lr=cfg.lr), rng)
 
@@ -487,7 +486,7 @@ def checkpoint_payload(cfg: TrainConfig, state: TrainState) -> dict[str, Any]:
     cfg_dict = config_to_dict(cfg)
     return {**state.net.to_checkpoint(), "filter_config": dataclasses.asdict(fcfg),
             "feature_config": dataclasses.asdict(cfg.feature_config()),
-            "feature_names": list(ch.SECONDARY_FEATURE_NAMES), "theta_names": list(fcfg.theta_names),
+            "feature_names": list(cfg.feature_config().feature_names), "theta_names": list(fcfg.theta_names),
             "train_config": cfg_dict, "train_config_digest": config_digest(cfg_dict, RESUMABLE_FIELDS),
             "lbf_version": __version__, "epoch": state.epoch, "best_val_relmse": state.best,
             "metrics": dict(state.rows[-1]), "metrics_history": [dict(r) for r in state.rows],

@@ -17,6 +17,7 @@ import numpy as np
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers
 from lbf.features._kernels import stack_planar, to_hwc
+from lbf.features.color import COLOR_FEATURE_REACH, color_features
 from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
 from lbf.features.config import FeatureConfig
 from lbf.features.secondary import MAD_PER_CHANNEL_REACH, MAD_REACH, SECONDARY_REACH, secondary_planar
@@ -27,8 +28,8 @@ from lbf.features._workspace import Workspace, borrowed, release_workspace
 from lbf.features.variance import VARIANCE_BOX_RADIUS, robust_variance, robust_variance_planar
 from lbf.filter_inputs import FilterInputs
 
-__all__ = ["PREPROCESS_HALO", "FeatureConfig", "prepare_inputs", "release_workspace", "remove_output_spikes",
-           "robust_variance", "screen_offset"]
+__all__ = ["PREPROCESS_HALO", "FeatureConfig", "preprocess_halo", "prepare_inputs", "release_workspace",
+           "remove_output_spikes", "robust_variance", "screen_offset"]
 
 #: Pixels of context preprocessing reads around a pixel: the variance-spike
 #: test (its 26-pixel window on the robust variance, itself a 10-pixel box)
@@ -42,6 +43,14 @@ PREPROCESS_HALO: int = max(
     MAD_REACH,
     MAD_PER_CHANNEL_REACH,
 )
+
+
+def preprocess_halo(config: FeatureConfig | None = None) -> int:
+    """PREPROCESS_HALO for ``config``: the colour features (FeatureConfig.color_features) read a 21x21 window
+    of the prepared colour and variance, whose own context is at most PREPROCESS_HALO."""
+    if config is not None and config.color_features:
+        return PREPROCESS_HALO + COLOR_FEATURE_REACH
+    return PREPROCESS_HALO
 
 _GROUP_SIZES = tuple(len(ch.PRIMARY_FEATURES[g]) for g in ch.SECONDARY_GROUPS)
 _GSTART = np.concatenate([[0], np.cumsum(_GROUP_SIZES)]).astype(np.int64)
@@ -83,7 +92,8 @@ def prepare_inputs(buffers: PixelBuffers, config: FeatureConfig | None = None) -
     2. colour spike removal (55x55 window, 10 sigma) on colour mean and its variance, then the same test
        on the colour variance alone (a surviving firefly's variance is replaced by its 3x3 median);
     3. NL-means prefilter of the five feature groups (means and variances);
-    4. the 36 secondary features (MAD from raw means, the rest from prefiltered ones);
+    4. the 36 secondary features (MAD from raw means, the rest from prefiltered ones), and with
+       ``config.color_features`` the 6 colour-noise features after them (lbf.features.color);
     plus the screen offsets (screen_offset) when the buffers have the screen feature.
     ``config``: FeatureConfig (None: the defaults, ours); its "paper" preset (lbf.presets) switches steps 2-4
     to the LBF authors' choices (docs/features.md, "Presets").
@@ -134,5 +144,8 @@ def _prepare(buffers: PixelBuffers, ws: Workspace, cfg: FeatureConfig) -> Filter
     # the sampling-rate feature is per pixel (1/n of each pixel's own count; constant when uniform)
     secondary = secondary_planar(raw, feats, feat_var, buffers.pixel_spp, _GSTART,
                                  out=ws.planar("S", 36, h, w), scratch=d_slot, mad=cfg.mad)
+    secondary = to_hwc(secondary)
+    if cfg.color_features:
+        secondary = np.concatenate([secondary, color_features(color, color_var)], axis=2)
     return FilterInputs(color=color, color_var=color_var, features=to_hwc(feats), feature_var=to_hwc(feat_var),
-                        secondary=to_hwc(secondary), spp=buffers.spp, screen_offset=screen_offset(buffers))
+                        secondary=secondary, spp=buffers.spp, screen_offset=screen_offset(buffers))

@@ -33,6 +33,11 @@ class FeatureConfig:
     prefilter_count_outside: bool = field(default=False, metadata={
         "help": "NL-means feature prefilter: divide the 7x7 patch and 5x5 weight means by the full window size, "
                 "out-of-image positions counted as 0 (LBF authors' code); default: by the in-image count"})
+    color_features: bool = field(default=False, metadata={
+        "help": "append 6 colour-noise features to the 36 (relative noise of the pixel and of its 7x7 block, "
+                "the block's relative contrast, local variation over expected noise at 7x7 and 21x21, the "
+                "gradient over the noise; not in the LBF paper, whose network never sees the colour; "
+                "docs/features.md)"})
 
     def __post_init__(self) -> None:
         if self.color_spike_test not in COLOR_SPIKE_TESTS:
@@ -44,3 +49,12 @@ class FeatureConfig:
             raise ValueError(f"mad must be one of {', '.join(MAD_MODES)}, got {self.mad!r}")
         if not isinstance(self.prefilter_count_outside, bool):
             raise ValueError(f"prefilter_count_outside must be a bool, got {self.prefilter_count_outside!r}")
+        if not isinstance(self.color_features, bool):
+            raise ValueError(f"color_features must be a bool, got {self.color_features!r}")
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        """The secondary features prepare_inputs computes with this config (the network's inputs), in order."""
+        from lbf.channels import secondary_feature_names
+
+        return secondary_feature_names(self.color_features)

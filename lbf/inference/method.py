@@ -40,13 +40,13 @@ def default_model_path() -> Path:
     return DEFAULT_MODEL
 
 
-def pipeline_halo(config: Any) -> int:
+def pipeline_halo(config: Any, feature_config: Any = None) -> int:
     """Pixels of context one output pixel depends on: preprocessing + filter window (+ NLM patch) + spike removal.
 
     For "nlm" also a band of lbf.filter.fast.BAND_H rows: its kernel's patch distances are running column sums
     started at the top row of a band, so the first band of a tile must lie in rows whose inputs equal the
     untiled ones for the bits to match (with r = 27 the rounded halo is 128 either way)."""
-    from lbf.features import PREPROCESS_HALO
+    from lbf.features import preprocess_halo
 
     if config.variant == "nlm":
         from lbf.filter.fast import BAND_H
@@ -56,7 +56,7 @@ def pipeline_halo(config: Any) -> int:
         extra = 0
     if config.color_distance == "compressed_local":
         extra += 1  # the compared variance looks at the 8 neighbours (lbf.filter.config.local_level)
-    return int(PREPROCESS_HALO) + int(config.radius) + int(extra) + SPIKE_HALO
+    return int(preprocess_halo(feature_config)) + int(config.radius) + int(extra) + SPIKE_HALO
 
 
 #: Up to this many pixels the kernels run on one thread: a small image's work is shorter than the cost of
@@ -98,7 +98,7 @@ class _FilterDenoiser:
 
     @property
     def halo(self) -> int:
-        return pipeline_halo(self.config)
+        return pipeline_halo(self.config, self.feature_config)
 
     def denoise_untiled(self, buffers: PixelBuffers) -> np.ndarray:
         """The whole pipeline on ``buffers`` at once: (H, W, 3) float32."""

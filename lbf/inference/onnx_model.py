@@ -1,11 +1,12 @@
-"""The exported LBF network under onnxruntime: secondary features (H, W, 36) -> filter parameters (H, W, K).
+"""The exported LBF network under onnxruntime: secondary features (H, W, F) -> filter parameters (H, W, K).
 
 Never imports torch. The .onnx file written by ``lbf export`` carries its own
 description in ``metadata_props`` (keys below); a model whose feature list,
 theta names or count disagree with this code is refused with ModelError.
 
-Graph contract: input ``features`` float32 (1, 36, H, W), raw (not standardised)
-secondary features in channels.SECONDARY_FEATURE_NAMES order; output ``theta``
+Graph contract: input ``features`` float32 (1, F, H, W), raw (not standardised)
+secondary features in the order the model's feature config names (FeatureConfig.feature_names: the 36 of
+channels.SECONDARY_FEATURE_NAMES, F = 42 with the colour features); output ``theta``
 float32 (1, K, H, W), K = FilterConfig.num_theta, channels.THETA_NAMES order
 (+ channels.THETA_NLM_COLOR for the nlm variant). H and W are dynamic.
 """
@@ -21,7 +22,6 @@ from typing import Any
 
 import numpy as np
 
-from lbf import channels as ch
 
 #: Format tag of the graph + metadata layout below; bump on an incompatible change.
 FORMAT = "lbf-theta-mlp/1"
@@ -102,9 +102,6 @@ def parse_metadata(meta: dict[str, str], where: str) -> ModelInfo:
         opset = int(meta[KEY_OPSET])
     except (ValueError, TypeError) as exc:
         raise ModelError(f"{where}: malformed lbf metadata ({exc})") from None
-    if features != ch.SECONDARY_FEATURE_NAMES:
-        raise ModelError(f"{where}: model was trained on a different secondary-feature list "
-                         f"({first_difference(features, ch.SECONDARY_FEATURE_NAMES)})")
     try:
         config = config_from_dict(FilterConfig, fdict)
     except (ValueError, TypeError) as exc:
@@ -117,6 +114,9 @@ def parse_metadata(meta: dict[str, str], where: str) -> ModelInfo:
         fc = config_from_dict(FeatureConfig, json.loads(meta.get(KEY_FEATURE_CONFIG, "{}")))
     except (ValueError, TypeError) as exc:
         raise ModelError(f"{where}: feature config in the model does not match this code ({exc})") from None
+    if features != fc.feature_names:
+        raise ModelError(f"{where}: model was trained on a different secondary-feature list "
+                         f"({first_difference(features, fc.feature_names)})")
     return ModelInfo(where, features, theta, config, meta[KEY_TRAIN_DIGEST], meta[KEY_VERSION], opset, dict(meta),
                      fc)
 
@@ -152,8 +152,9 @@ class ThetaModel:
                              f"{[o.name for o in outputs]}, expected ['{INPUT_NAME}'] and ['{OUTPUT_NAME}']")
         n_in = inputs[0].shape[1] if len(inputs[0].shape) == 4 else None
         n_out = outputs[0].shape[1] if len(outputs[0].shape) == 4 else None
-        if n_in != len(ch.SECONDARY_FEATURE_NAMES):
-            raise ModelError(f"{path}: graph input has shape {inputs[0].shape}, expected (1, 36, H, W)")
+        if n_in != len(self.info.feature_names):
+            raise ModelError(f"{path}: graph input has shape {inputs[0].shape}, expected "
+                             f"(1, {len(self.info.feature_names)}, H, W)")
         if isinstance(n_out, int) and n_out != len(self.info.theta_names):
             raise ModelError(f"{path}: graph outputs {n_out} parameters, metadata names {len(self.info.theta_names)}")
         self.path = path
@@ -173,14 +174,15 @@ class ThetaModel:
         return len(self.info.theta_names)
 
     def predict(self, secondary: np.ndarray, max_pixels: int = 1 << 20) -> np.ndarray:
-        """(H, W, 36) float32 raw secondary features -> (H, W, K) float32 theta (>= 0).
+        """(H, W, F) float32 raw secondary features (F = len(info.feature_names)) -> (H, W, K) float32 theta (>= 0).
 
         Runs in row bands of about ``max_pixels`` pixels (the MLP is per pixel, so
         banding is exact) to bound onnxruntime's working memory; rows are padded
         to a multiple of COLUMN_ALIGN (see there).
         """
-        if secondary.ndim != 3 or secondary.shape[2] != len(ch.SECONDARY_FEATURE_NAMES):
-            raise ValueError(f"secondary features have shape {secondary.shape}, expected (H, W, 36)")
+        nf = len(self.info.feature_names)
+        if secondary.ndim != 3 or secondary.shape[2] != nf:
+            raise ValueError(f"secondary features have shape {secondary.shape}, expected (H, W, {nf})")
         h, w = secondary.shape[:2]
         wp = -(-w // COLUMN_ALIGN) * COLUMN_ALIGN
         out = np.empty((h, w, self.num_theta), np.float32)
