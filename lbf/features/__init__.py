@@ -5,7 +5,8 @@ numpy + numba only (``lbf denoise`` runs it without torch). Public API:
 - ``prepare_inputs(buffers, config=FeatureConfig()) -> FilterInputs`` (lbf.features.config: the switches
   between ours and the LBF authors' choices)
 - ``PREPROCESS_HALO``: context (pixels) a tile needs so that its interior
-  matches the full-image result exactly
+  matches the full-image result exactly; ``preprocess_halo(config)`` the same for a FeatureConfig
+  (the colour features reach further)
 - ``spikes.remove_output_spikes(image)``: post-filter spike removal
 
 Steps and every interpretation are documented in docs/features.md.

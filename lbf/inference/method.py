@@ -43,6 +43,9 @@ def default_model_path() -> Path:
 def pipeline_halo(config: Any, feature_config: Any = None) -> int:
     """Pixels of context one output pixel depends on: preprocessing + filter window (+ NLM patch) + spike removal.
 
+    ``feature_config``: the model's lbf.features.config.FeatureConfig (None: the defaults); the colour features
+    widen the preprocessing's reach (lbf.features.preprocess_halo).
+
     For "nlm" also a band of lbf.filter.fast.BAND_H rows: its kernel's patch distances are running column sums
     started at the top row of a band, so the first band of a tile must lie in rows whose inputs equal the
     untiled ones for the bits to match (with r = 27 the rounded halo is 128 either way)."""
