@@ -211,7 +211,8 @@ def split_scenes(scene_ids: list[str], val_count: int, seed: int) -> tuple[list[
 
 def fit_standardisation(images: list[TrainingImage], max_pixels: int = 400_000,
                         seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Per-feature mean and std (36,) float32 of the secondary features over the training images.
+    """Per-feature mean and std (F,) float32 of the secondary features over the training images (F = 36, or 42
+    with the colour features).
 
     spp levels contribute equally because every image contributes the same number of pixels.
     """
