@@ -173,12 +173,14 @@ class ThetaModel:
     def num_theta(self) -> int:
         return len(self.info.theta_names)
 
-    def predict(self, secondary: np.ndarray, max_pixels: int = 1 << 20) -> np.ndarray:
+    def predict(self, secondary: np.ndarray, max_pixels: int = 1 << 14) -> np.ndarray:
         """(H, W, F) float32 raw secondary features (F = len(info.feature_names)) -> (H, W, K) float32 theta (>= 0).
 
         Runs in row bands of about ``max_pixels`` pixels (the MLP is per pixel, so
         banding is exact) to bound onnxruntime's working memory; rows are padded
-        to a multiple of COLUMN_ALIGN (see there).
+        to a multiple of COLUMN_ALIGN (see there). Small bands are faster too: at 720p
+        one 1M-pixel band made onnxruntime's arena grow by ~420 MB of fresh pages on the
+        first call (0.58 s), 16k-pixel bands reuse ~20 MB (0.11 s; docs/benchmarks.md).
         """
         nf = len(self.info.feature_names)
         if secondary.ndim != 3 or secondary.shape[2] != nf:
