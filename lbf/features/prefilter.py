@@ -34,8 +34,12 @@ NLM_PATCH_RADIUS = 3    # 7x7 patches
 NLM_WEIGHT_RADIUS = 2   # weights box-averaged over 5x5
 #: Pixels of context one prefiltered value depends on.
 PREFILTER_REACH = NLM_SEARCH_RADIUS + NLM_PATCH_RADIUS + NLM_WEIGHT_RADIUS
-_STRIP = 32   # output rows per parallel work item
-_BLOCK = 320  # output columns per parallel work item (keeps a tile's rows in cache)
+#: Output rows and columns of a parallel work item. Wide, tall tiles: a tile recomputes the distances and
+#: patch weights of its R + B + P margin, which at 32 x 320 was ~1.5x the pixels it outputs; 64 x 1280 made
+#: the prefilter 1.3-1.5x faster at 720p (docs/benchmarks.md, "prefilter tiles"), same bits (the result does
+#: not depend on the tiling). Scratch per thread: ~11 MB.
+_STRIP = 64
+_BLOCK = 1280
 
 
 _F0 = np.float32(0.0)
