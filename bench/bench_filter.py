@@ -194,8 +194,11 @@ def child_train(args) -> dict:
 
     # image_weight "none": the default "baseline" weights are NaN on the synthetic images (no real reference
     # noise); they only scale each image's loss, so the timing does not depend on them
+    # --ab: the linear colour distance on both sides (the frozen reference has no other; the default "auto"
+    # is "compressed" for the bilateral variants, which would make the two sides compute different filters)
     cfg = TrainConfig(batch_pixels=args.batch_pixels, images_per_batch=args.images_per_batch, radius=args.radius,
-                      variant=args.variant, progress=False, image_weight="none")
+                      variant=args.variant, progress=False, image_weight="none",
+                      color_distance="linear" if args.ab else "auto")
     fcfg = loop.filter_config_of(cfg)
     images = _train_images(args)
     bank = loop._ImageBank(images, fcfg, cfg)
