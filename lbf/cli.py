@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import os
 import sys
 
 #: subcommand -> ("module:function", one-line description)
@@ -112,7 +113,16 @@ def version_report() -> str:
     return "\n".join(lines)
 
 
+#: numpy's advice to back large arrays with transparent huge pages, off in lbf's commands unless the user set
+#: it: on virtual machines whose memory the host takes back and hands out again on first touch (this
+#: project's CI and benchmark machines), faulting in 2 MiB pages made a 720p `lbf denoise` 1.18x slower
+#: (system time 1.0 -> 1.8 s; docs/benchmarks.md, "huge pages"). numpy reads it once, at import: this only
+#: acts when numpy is not imported yet (a fresh `lbf` process; in-process callers keep their setting).
+HUGEPAGE_ENV = "NUMPY_MADVISE_HUGEPAGE"
+
+
 def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault(HUGEPAGE_ENV, "0")
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())

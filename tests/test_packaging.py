@@ -133,6 +133,19 @@ def test_numba_cache_dir_left_alone_when_unwritable(tmp_path, monkeypatch):
     assert "NUMBA_CACHE_DIR" not in os.environ
 
 
+# numpy imported after the command started, as in a fresh `lbf` process
+_HUGEPAGE_PROBE = ("import lbf.cli; lbf.cli.main(['--version']); import numpy; "
+                   "print(numpy._core.multiarray._get_madvise_hugepage())")
+
+
+@pytest.mark.skipif(not hasattr(importlib.import_module("numpy._core.multiarray"), "_get_madvise_hugepage"),
+                    reason="this numpy cannot report its huge-page setting")
+def test_commands_turn_numpy_huge_pages_off_unless_the_user_chose():
+    env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
+    assert _py(_HUGEPAGE_PROBE, env).stdout.split()[-1] == "False"
+    assert _py(_HUGEPAGE_PROBE, {**env, "NUMPY_MADVISE_HUGEPAGE": "1"}).stdout.split()[-1] == "True"
+
+
 def test_first_compile_notice_is_printed_once_and_only_for_lbf_kernels(monkeypatch):
     from numba import njit as plain_njit
     from numba.core import event
