@@ -705,23 +705,20 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         # every exponent is then >= 0, which the fast exp and the cutoff rely on (LBFNet outputs are > 0)
         raise ValueError("theta has negative values; the filter parameters must be >= 0")
     theta = theta.astype(np.float32, copy=False)
-    col, cvar, feat, coef, theta0 = planar_inputs(inputs, theta, config)
     if config.variant == "nlm":
+        col, cvar, feat, coef, theta0 = planar_inputs(inputs, theta, config)
         return _run_nlm(col, cvar, feat, coef, theta0, np.ascontiguousarray(theta[..., 6]), config.radius,
                         config.nlm_patch_radius)
     lam = color_coefficients(theta, config)
     if config.spatial == "mean_position":
         if inputs.screen_offset is None:
             raise ValueError("spatial 'mean_position' needs FilterInputs.screen_offset (the buffers' screen feature)")
+        col, cvar, feat, coef, theta0 = planar_inputs(inputs, theta, config)
         out = np.empty((h, w, 3), np.float32)
         run(_filter_direct, h, col, cvar, feat, coef, theta0, lam, _planar(inputs.screen_offset), config.radius,
             np.float32(config.exponent_cutoff), out)
         return out
-    dcol, dvar = distance_color(col, cvar, config.color_distance)
-    pk = _pack(col, dvar, feat, coef, theta0, lam, None if config.color_distance == "linear" else dcol,
-               config.exponent_cutoff)
-    del col, cvar, feat, coef, theta0, dcol, dvar  # the packed copy is all the kernel reads
-    return _run_bilateral(pk, config.radius, cutoff=config.exponent_cutoff)
+    return _run_bilateral(_pack_inputs(inputs, theta, lam, config), config.radius, cutoff=config.exponent_cutoff)
 
 
 def bilateral(col: np.ndarray, cvar: np.ndarray, feat: np.ndarray, coef: np.ndarray, theta0: np.ndarray,
@@ -770,6 +767,35 @@ def _pack(col, cvar, feat, coef, theta0, lam, dcol=None, cutoff: float = EXPONEN
     np.multiply(lam, np.float32(_LOG2E64), out=pk[_L], casting="unsafe")
     pk[_M] = _cutoff2(cutoff)
     pk[_D:_D + 3] = col if dcol is None else dcol
+    return pk
+
+
+def _pack_inputs(inputs: FilterInputs, theta: np.ndarray, lam: np.ndarray, config: FilterConfig) -> np.ndarray:
+    """_pack(*planar_inputs(...)) written straight from the HWC inputs: the same float32 operations in the
+    same order (bit-identical), without the ~30 planar intermediate channels (fresh pages: ~115 MB at 720p)."""
+    h, w = inputs.height, inputs.width
+    nf = FEATURE_CHANNELS
+    if inputs.features.shape[2] != nf:
+        raise ValueError(f"features have {inputs.features.shape[2]} channels, expected {nf}")
+    pk = np.empty((_NCH, h, w), np.float32)
+    pk[_F:_F + nf] = np.moveaxis(inputs.features, 2, 0)
+    coef = pk[_K:_K + nf]
+    np.maximum(np.moveaxis(inputs.feature_var, 2, 0), np.float32(config.feature_var_floor), out=coef,
+               casting="unsafe")
+    np.divide(np.float32(1.0), coef, out=coef)
+    for g, sl in enumerate(group_slices().values()):
+        coef[sl] *= theta[None, :, :, 1 + g]
+    coef *= np.float32(_LOG2E64)
+    col, cvar = pk[_C:_C + 3], pk[_V:_V + 3]
+    col[...] = np.moveaxis(inputs.color, 2, 0)
+    cvar[...] = np.moveaxis(inputs.color_var, 2, 0)
+    dcol, dvar = distance_color(col, cvar, config.color_distance)
+    pk[_D:_D + 3] = dcol
+    if dvar is not cvar:
+        cvar[...] = dvar
+    np.multiply(theta[..., 0], np.float32(_LOG2E64), out=pk[_T], casting="unsafe")
+    np.multiply(lam, np.float32(_LOG2E64), out=pk[_L], casting="unsafe")
+    pk[_M] = _cutoff2(config.exponent_cutoff)
     return pk
 
 
