@@ -517,6 +517,21 @@ def test_fast_bilateral_independent_of_tiles_threads_and_aligned_crops(rng):
                                   _bilateral_with_lambda(inp, theta, cfg, np.full((h, w), 0.3, np.float32)))
 
 
+@pytest.mark.parametrize("variant", ["bilateral", "bilateral_color"])
+@pytest.mark.parametrize("distance", ["linear", "compressed", "compressed_local"])
+def test_apply_filter_packs_like_the_planar_path(rng, variant, distance):
+    """apply_filter packs the kernel's channels straight from the HWC inputs: the same bits as the planar
+    inputs through fast.bilateral, for every colour distance and a per-pixel colour weight."""
+    h, w = 21, 70
+    inp = random_inputs(rng, h, w)
+    cfg = FilterConfig(radius=5, variant=variant, color_distance=distance)
+    theta = (0.05 + 0.5 * rng.random((h, w, cfg.num_theta))).astype(np.float32)
+    col, cvar, feat, coef, theta0 = fast.planar_inputs(inp, theta, cfg)
+    want = fast.bilateral(col, cvar, feat, coef, theta0, fast.color_coefficients(theta, cfg), cfg.radius,
+                          color_distance=distance)
+    np.testing.assert_array_equal(fast.apply_filter(inp, theta, cfg), want)
+
+
 def _nlm_planar(inp, theta, cfg, **kw):
     col, cvar, feat, coef, theta0 = fast.planar_inputs(inp, theta, cfg)
     return fast.nlm(col, cvar, feat, coef, theta0, theta[..., 6], cfg.radius, cfg.nlm_patch_radius, **kw)
