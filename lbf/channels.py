@@ -82,9 +82,13 @@ COLOR_FEATURE_NAMES: Final[tuple[str, ...]] = (
 )
 
 
-def secondary_feature_names(color_features: bool = False) -> tuple[str, ...]:
-    """The network's input names, in order: the 36 paper features, then COLOR_FEATURE_NAMES if asked."""
-    return SECONDARY_FEATURE_NAMES + (COLOR_FEATURE_NAMES if color_features else ())
+def secondary_feature_names(color_features: bool = False, context_radius: int = 0) -> tuple[str, ...]:
+    """The network's input names, in order: the 36 paper features, then COLOR_FEATURE_NAMES if asked, then
+    with ``context_radius`` r > 0 the (2r+1)² box mean of each of those, named ``<name>.box<2r+1>``."""
+    base = SECONDARY_FEATURE_NAMES + (COLOR_FEATURE_NAMES if color_features else ())
+    if context_radius:
+        base += tuple(f"{n}.box{2 * context_radius + 1}" for n in base)
+    return base
 
 #: Names of the network outputs (filter parameters), in order.
 THETA_NAMES: Final[tuple[str, ...]] = ("spatial",) + SECONDARY_GROUPS

@@ -87,6 +87,9 @@ class TrainConfig:
     color_features: bool = field(default=False, metadata=_h(
         "give the network 6 colour-noise features besides the paper's 36 (42 inputs; docs/features.md, "
         "\"Colour features\")"))
+    context_radius: int = field(default=0, metadata=_h(
+        "R > 0: give the network the (2R+1)x(2R+1) box mean of each input too (twice the inputs; "
+        "docs/features.md, \"Context features\"); 0: off"))
     spatial: str = field(default="pixel", metadata=_h(
         "filter's spatial term: pixel (pixel centres) or mean_position (mean sample positions; LBF authors)",
         choices=("pixel", "mean_position")))
@@ -108,7 +111,7 @@ class TrainConfig:
 
         return FeatureConfig(color_spike_test=self.color_spike_test, spike_ddof=self.spike_ddof, mad=self.mad,
                              prefilter_count_outside=self.prefilter_count_outside,
-                             color_features=self.color_features)
+                             color_features=self.color_features, context_radius=self.context_radius)
 
     def validate(self, scene_count: int | None = None) -> None:
         """Raise UsageError naming the first flag whose value cannot be trained with.
@@ -129,6 +132,7 @@ class TrainConfig:
             (0 < self.lr_min_factor <= 1, f"--lr-min-factor {self.lr_min_factor}: must be in (0, 1]"),
             (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"--hidden {list(self.hidden)}: sizes >= 1"),
             (self.radius >= 1, f"--radius {self.radius}: must be at least 1"),
+            (0 <= self.context_radius <= 16, f"--context-radius {self.context_radius}: must be in 0..16"),
             (self.color_distance in ("auto", "linear") or self.variant != "nlm",
              f"--color-distance {self.color_distance}: the nlm variant's patch distance is linear only; "
              f"use linear or auto with --variant nlm"),

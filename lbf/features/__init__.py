@@ -19,6 +19,7 @@ from lbf import channels as ch
 from lbf.buffers import PixelBuffers
 from lbf.features._kernels import stack_planar, to_hwc
 from lbf.features.color import COLOR_FEATURE_REACH, color_features
+from lbf.features.context import with_context
 from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
 from lbf.features.config import FeatureConfig
 from lbf.features.secondary import MAD_PER_CHANNEL_REACH, MAD_REACH, SECONDARY_REACH, secondary_planar
@@ -48,10 +49,11 @@ PREPROCESS_HALO: int = max(
 
 def preprocess_halo(config: FeatureConfig | None = None) -> int:
     """PREPROCESS_HALO for ``config``: the colour features (FeatureConfig.color_features) read a 21x21 window
-    of the prepared colour and variance, whose own context is at most PREPROCESS_HALO."""
-    if config is not None and config.color_features:
-        return PREPROCESS_HALO + COLOR_FEATURE_REACH
-    return PREPROCESS_HALO
+    of the prepared colour and variance, whose own context is at most PREPROCESS_HALO; the context features
+    (FeatureConfig.context_radius) read r more pixels of all of those."""
+    if config is None:
+        return PREPROCESS_HALO
+    return PREPROCESS_HALO + (COLOR_FEATURE_REACH if config.color_features else 0) + config.context_radius
 
 _GROUP_SIZES = tuple(len(ch.PRIMARY_FEATURES[g]) for g in ch.SECONDARY_GROUPS)
 _GSTART = np.concatenate([[0], np.cumsum(_GROUP_SIZES)]).astype(np.int64)
@@ -94,7 +96,8 @@ def prepare_inputs(buffers: PixelBuffers, config: FeatureConfig | None = None) -
        on the colour variance alone (a surviving firefly's variance is replaced by its 3x3 median);
     3. NL-means prefilter of the five feature groups (means and variances);
     4. the 36 secondary features (MAD from raw means, the rest from prefiltered ones), and with
-       ``config.color_features`` the 6 colour-noise features after them (lbf.features.color);
+       ``config.color_features`` the 6 colour-noise features after them (lbf.features.color), and with
+       ``config.context_radius`` r > 0 the box means of all of them (lbf.features.context);
     plus the screen offsets (screen_offset) when the buffers have the screen feature.
     ``config``: FeatureConfig (None: the defaults, ours); its "paper" preset (lbf.presets) switches steps 2-4
     to the LBF authors' choices (docs/features.md, "Presets").
@@ -148,5 +151,6 @@ def _prepare(buffers: PixelBuffers, ws: Workspace, cfg: FeatureConfig) -> Filter
     secondary = to_hwc(secondary)
     if cfg.color_features:
         secondary = np.concatenate([secondary, color_features(color, color_var)], axis=2)
+    secondary = with_context(secondary, cfg.context_radius)
     return FilterInputs(color=color, color_var=color_var, features=to_hwc(feats), feature_var=to_hwc(feat_var),
                         secondary=secondary, spp=buffers.spp, screen_offset=screen_offset(buffers))

@@ -14,6 +14,8 @@ COLOR_SPIKE_TESTS: Final[tuple[str, ...]] = ("mean_and_variance", "variance")
 #: (the LBF authors' code: the 8x8 block mirrored at the image border, the mean over the fixed 2x2 block of
 #: even-aligned pixels and the 3x3 max per channel, then the group's channel mean).
 MAD_MODES: Final[tuple[str, ...]] = ("group", "per_channel")
+#: Largest box radius of the context features (FeatureConfig.context_radius): the tiles' halo grows by it.
+MAX_CONTEXT_RADIUS: Final = 16
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,10 @@ class FeatureConfig:
                 "the block's relative contrast, local variation over expected noise at 7x7 and 21x21, the "
                 "gradient over the noise; not in the LBF paper, whose network never sees the colour; "
                 "docs/features.md)"})
+    context_radius: int = field(default=0, metadata={
+        "help": "with R > 0, append the (2R+1)x(2R+1) box mean of every network input (the 36, and the colour "
+                "features if on), doubling the inputs: the network sees its neighbourhood, not only its pixel "
+                "(not in the LBF paper; docs/features.md, \"Context features\"); 0: off"})
 
     def __post_init__(self) -> None:
         if self.color_spike_test not in COLOR_SPIKE_TESTS:
@@ -51,10 +57,13 @@ class FeatureConfig:
             raise ValueError(f"prefilter_count_outside must be a bool, got {self.prefilter_count_outside!r}")
         if not isinstance(self.color_features, bool):
             raise ValueError(f"color_features must be a bool, got {self.color_features!r}")
+        if isinstance(self.context_radius, bool) or not isinstance(self.context_radius, int) or \
+                not 0 <= self.context_radius <= MAX_CONTEXT_RADIUS:
+            raise ValueError(f"context_radius must be an int in 0..{MAX_CONTEXT_RADIUS}, got {self.context_radius!r}")
 
     @property
     def feature_names(self) -> tuple[str, ...]:
         """The secondary features prepare_inputs computes with this config (the network's inputs), in order."""
         from lbf.channels import secondary_feature_names
 
-        return secondary_feature_names(self.color_features)
+        return secondary_feature_names(self.color_features, self.context_radius)
