@@ -1,8 +1,8 @@
 """Colour-noise features (FeatureConfig.color_features, lbf.features.color): hand-computed values, the
-42-feature pipeline through prepare_inputs, tiles, training, export and lbf denoise."""
+42-feature pipeline through prepare_inputs and the checkpoint check (tiles, export, lbf denoise and training:
+tests/test_context_features.py, for both kinds of extra inputs)."""
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -12,6 +12,8 @@ from lbf import channels as ch
 from lbf.features import FeatureConfig, preprocess_halo, prepare_inputs, PREPROCESS_HALO
 from lbf.features.color import COLOR_FEATURE_REACH, color_features
 from lbf.synthetic import synthetic_buffers
+
+from _feature_models import extra_input_checkpoint
 
 COLOR = FeatureConfig(color_features=True)
 
@@ -91,59 +93,8 @@ def test_prepare_inputs_appends_after_the_36():
         np.testing.assert_array_equal(getattr(ext, name), getattr(base, name))
 
 
-def test_tiles_match_untiled():
-    """A crop with preprocess_halo of context reproduces the whole image's colour features bit for bit."""
-    halo = preprocess_halo(COLOR)
-    b = synthetic_buffers(64 + 2 * halo + 8, 90, 8, seed=6)[0]
-    full = prepare_inputs(b, COLOR)
-    y0 = 64
-    part = prepare_inputs(b.crop(y0, b.height, 0, b.width), COLOR)
-    np.testing.assert_array_equal(part.secondary[halo:], full.secondary[y0:][halo:])
-
-
 def _color_checkpoint(radius: int = 5):
-    torch = pytest.importorskip("torch")
-    from lbf.config import config_to_dict
-    from lbf.model import LBFNet
-    from lbf.train.config import TrainConfig
-    from lbf.train.loop import filter_config_of
-
-    tcfg = TrainConfig(radius=radius, color_features=True)
-    fcfg = filter_config_of(tcfg)
-    torch.manual_seed(0)
-    net = LBFNet(n_inputs=42, hidden=(4,), n_outputs=fcfg.num_theta)
-    with torch.no_grad():  # let the colour inputs move theta, so a dropped or shuffled feature shows
-        net.hidden_layers[0].weight[:, 36:] += 0.5
-    return {**net.to_checkpoint(), "filter_config": dataclasses.asdict(fcfg),
-            "feature_config": dataclasses.asdict(tcfg.feature_config()),
-            "feature_names": list(COLOR.feature_names), "theta_names": list(fcfg.theta_names),
-            "train_config": config_to_dict(tcfg)}, fcfg
-
-
-def test_model_with_colour_features_exports_and_denoises_tiled(tmp_path):
-    """42 inputs through export and LBFDenoiser: the model carries the config, tiles equal the whole image."""
-    pytest.importorskip("onnx")
-    import json
-
-    from lbf.export.onnx_export import export_checkpoint
-    from lbf.features.spikes import remove_output_spikes
-    from lbf.filter.fast import apply_filter
-    from lbf.inference.method import LBFDenoiser, pipeline_halo
-
-    ckpt, fcfg = _color_checkpoint()
-    meta = export_checkpoint(ckpt, tmp_path / "m.onnx")
-    from lbf.inference.onnx_model import KEY_FEATURES
-
-    assert json.loads(meta[KEY_FEATURES]) == list(COLOR.feature_names)
-    den = LBFDenoiser(model=tmp_path / "m.onnx", tile=0)
-    assert den.feature_config == COLOR and den.halo == pipeline_halo(fcfg, COLOR) == pipeline_halo(fcfg) + 10
-    b = synthetic_buffers(150, 140, 8, seed=3)[0]
-    whole = den.denoise(b)
-    inp = prepare_inputs(b, COLOR)
-    want = remove_output_spikes(apply_filter(inp, den.model.predict(inp.secondary), fcfg))
-    np.testing.assert_array_equal(whole, want)
-    tiled = LBFDenoiser(model=tmp_path / "m.onnx", tile=64).denoise(b)
-    np.testing.assert_array_equal(tiled, whole)
+    return extra_input_checkpoint(radius, color_features=True)
 
 
 def test_feature_list_must_match_the_config(tmp_path):
@@ -158,23 +109,3 @@ def test_feature_list_must_match_the_config(tmp_path):
     with pytest.raises(CheckpointError, match="different secondary-feature list"):
         export_checkpoint(bad, tmp_path / "bad.onnx")
     assert not (tmp_path / "bad.onnx").exists()
-
-
-def test_train_flag_trains_42_inputs(tmp_path):
-    pytest.importorskip("torch")
-    from lbf.synthetic import write_synthetic_dataset
-    from lbf.train.checkpoint import load_checkpoint
-    from lbf.train.config import TrainConfig
-    from lbf.train.loop import train
-
-    data = tmp_path / "data"
-    write_synthetic_dataset(data, scenes=2, size=20, spp_levels=(4,))
-    cfg = TrainConfig(data=str(data), out=str(tmp_path / "run"), spp=(4,), val_scenes=1, epochs=1,
-                      steps_per_epoch=2, batch_pixels=64, images_per_batch=1, radius=3, seed=1, progress=False,
-                      color_features=True)
-    train(cfg, log=lambda s: None)
-    ck = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    assert ck["init_kwargs"]["n_inputs"] == 42
-    assert tuple(ck["feature_names"]) == COLOR.feature_names
-    assert ck["feature_config"]["color_features"] is True
-    assert np.isfinite(ck["metrics"]["val_relmse"])

@@ -2,8 +2,6 @@
 72-input pipeline through prepare_inputs, tiles, export, lbf denoise and training."""
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -12,6 +10,8 @@ from lbf.features import PREPROCESS_HALO, FeatureConfig, prepare_inputs, preproc
 from lbf.features.color import COLOR_FEATURE_REACH
 from lbf.features.context import box_mean, with_context
 from lbf.synthetic import synthetic_buffers
+
+from _feature_models import extra_input_checkpoint
 
 CONTEXT = FeatureConfig(context_radius=2)
 
@@ -63,54 +63,50 @@ def test_prepare_inputs_appends_the_box_means():
     assert np.abs(ext.secondary[..., 36:] - base.secondary).max() > 0  # the box does average
 
 
-def test_tiles_match_untiled():
-    halo = preprocess_halo(CONTEXT)
+@pytest.mark.parametrize("config", [CONTEXT, FeatureConfig(color_features=True),
+                                    FeatureConfig(color_features=True, context_radius=2)])
+def test_tiles_match_untiled(config):
+    """A crop with preprocess_halo of context reproduces the whole image's extra features bit for bit."""
+    halo = preprocess_halo(config)
     b = synthetic_buffers(64 + 2 * halo + 8, 90, 8, seed=6)[0]
-    full = prepare_inputs(b, CONTEXT)
+    full = prepare_inputs(b, config)
     y0 = 64
-    part = prepare_inputs(b.crop(y0, b.height, 0, b.width), CONTEXT)
+    part = prepare_inputs(b.crop(y0, b.height, 0, b.width), config)
     np.testing.assert_array_equal(part.secondary[halo:], full.secondary[y0:][halo:])
 
 
-def _context_checkpoint(radius: int = 5):
-    torch = pytest.importorskip("torch")
-    from lbf.config import config_to_dict
-    from lbf.model import LBFNet
-    from lbf.train.config import TrainConfig
-    from lbf.train.loop import filter_config_of
-
-    tcfg = TrainConfig(radius=radius, context_radius=2)
-    fcfg = filter_config_of(tcfg)
-    torch.manual_seed(0)
-    net = LBFNet(n_inputs=72, hidden=(4,), n_outputs=fcfg.num_theta)
-    with torch.no_grad():  # let the context inputs move theta, so a dropped or shuffled feature shows
-        net.hidden_layers[0].weight[:, 36:] += 0.5
-    return {**net.to_checkpoint(), "filter_config": dataclasses.asdict(fcfg),
-            "feature_config": dataclasses.asdict(tcfg.feature_config()),
-            "feature_names": list(CONTEXT.feature_names), "theta_names": list(fcfg.theta_names),
-            "train_config": config_to_dict(tcfg)}, fcfg
-
-
-def test_model_with_context_features_exports_and_denoises_tiled(tmp_path):
+@pytest.mark.parametrize("flags, extra_halo", [({"context_radius": 2}, 2), ({"color_features": True}, 10)])
+def test_model_with_extra_inputs_exports_and_denoises_tiled(tmp_path, flags, extra_halo):
+    """72 or 42 inputs through export and LBFDenoiser: the model carries the config and the feature names,
+    tiles equal the whole image."""
     pytest.importorskip("onnx")
+    import json
+
     from lbf.export.onnx_export import export_checkpoint
     from lbf.features.spikes import remove_output_spikes
     from lbf.filter.fast import apply_filter
     from lbf.inference.method import LBFDenoiser, pipeline_halo
+    from lbf.inference.onnx_model import KEY_FEATURES
 
-    ckpt, fcfg = _context_checkpoint()
-    export_checkpoint(ckpt, tmp_path / "m.onnx")
+    config = FeatureConfig(**flags)
+    ckpt, fcfg = extra_input_checkpoint(5, **flags)
+    meta = export_checkpoint(ckpt, tmp_path / "m.onnx")
+    assert json.loads(meta[KEY_FEATURES]) == list(config.feature_names)
     den = LBFDenoiser(model=tmp_path / "m.onnx", tile=0)
-    assert den.feature_config == CONTEXT and den.halo == pipeline_halo(fcfg, CONTEXT) == pipeline_halo(fcfg) + 2
+    assert den.feature_config == config
+    assert den.halo == pipeline_halo(fcfg, config) == pipeline_halo(fcfg) + extra_halo
     b = synthetic_buffers(150, 140, 8, seed=3)[0]
     whole = den.denoise(b)
-    inp = prepare_inputs(b, CONTEXT)
+    inp = prepare_inputs(b, config)
     want = remove_output_spikes(apply_filter(inp, den.model.predict(inp.secondary), fcfg))
     np.testing.assert_array_equal(whole, want)
     np.testing.assert_array_equal(LBFDenoiser(model=tmp_path / "m.onnx", tile=64).denoise(b), whole)
 
 
-def test_train_flag_trains_72_inputs(tmp_path):
+@pytest.mark.parametrize("flags, n_inputs", [({"context_radius": 1}, 72), ({"color_features": True}, 42),
+                                             ({"color_features": True, "context_radius": 1}, 84)])
+def test_train_flags_train_the_extra_inputs(tmp_path, flags, n_inputs):
+    """lbf train with colour and/or context features: the network's width and the checkpoint's record."""
     pytest.importorskip("torch")
     from lbf.synthetic import write_synthetic_dataset
     from lbf.train.checkpoint import load_checkpoint
@@ -121,10 +117,11 @@ def test_train_flag_trains_72_inputs(tmp_path):
     write_synthetic_dataset(data, scenes=2, size=20, spp_levels=(4,))
     cfg = TrainConfig(data=str(data), out=str(tmp_path / "run"), spp=(4,), val_scenes=1, epochs=1,
                       steps_per_epoch=2, batch_pixels=64, images_per_batch=1, radius=3, seed=1, progress=False,
-                      context_radius=1)
+                      **flags)
     train(cfg, log=lambda s: None)
     ck = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    assert ck["init_kwargs"]["n_inputs"] == 72
-    assert tuple(ck["feature_names"]) == FeatureConfig(context_radius=1).feature_names
-    assert ck["feature_config"]["context_radius"] == 1
+    assert ck["init_kwargs"]["n_inputs"] == n_inputs
+    assert tuple(ck["feature_names"]) == FeatureConfig(**flags).feature_names
+    for k, v in flags.items():
+        assert ck["feature_config"][k] == v
     assert np.isfinite(ck["metrics"]["val_relmse"])
