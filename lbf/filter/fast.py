@@ -676,10 +676,19 @@ def planar_inputs(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig)
     col, cvar, feat = _planar(inputs.color), _planar(inputs.color_var), _planar(inputs.features)
     if feat.shape[0] != FEATURE_CHANNELS:
         raise ValueError(f"features have {feat.shape[0]} channels, expected {FEATURE_CHANNELS}")
-    coef = 1.0 / np.maximum(_planar(inputs.feature_var), np.float32(config.feature_var_floor))
+    coef = _feature_coefficients(inputs, theta, config, np.empty_like(feat))
+    return col, cvar, feat, coef, np.ascontiguousarray(theta[..., 0])
+
+
+def _feature_coefficients(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
+                          out: np.ndarray) -> np.ndarray:
+    """out (13, H, W) float32 <- θ_group / max(floor, σ²_iq) per centre pixel and feature channel."""
+    np.maximum(np.moveaxis(inputs.feature_var, 2, 0), np.float32(config.feature_var_floor), out=out,
+               casting="unsafe")
+    np.divide(np.float32(1.0), out, out=out)
     for g, sl in enumerate(group_slices().values()):
-        coef[sl] *= theta[None, :, :, 1 + g]
-    return col, cvar, feat, coef.astype(np.float32, copy=False), np.ascontiguousarray(theta[..., 0])
+        out[sl] *= theta[None, :, :, 1 + g]
+    return out
 
 
 def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
@@ -779,13 +788,8 @@ def _pack_inputs(inputs: FilterInputs, theta: np.ndarray, lam: np.ndarray, confi
         raise ValueError(f"features have {inputs.features.shape[2]} channels, expected {nf}")
     pk = np.empty((_NCH, h, w), np.float32)
     pk[_F:_F + nf] = np.moveaxis(inputs.features, 2, 0)
-    coef = pk[_K:_K + nf]
-    np.maximum(np.moveaxis(inputs.feature_var, 2, 0), np.float32(config.feature_var_floor), out=coef,
-               casting="unsafe")
-    np.divide(np.float32(1.0), coef, out=coef)
-    for g, sl in enumerate(group_slices().values()):
-        coef[sl] *= theta[None, :, :, 1 + g]
-    coef *= np.float32(_LOG2E64)
+    _feature_coefficients(inputs, theta, config, pk[_K:_K + nf])
+    pk[_K:_K + nf] *= np.float32(_LOG2E64)
     col, cvar = pk[_C:_C + 3], pk[_V:_V + 3]
     col[...] = np.moveaxis(inputs.color, 2, 0)
     cvar[...] = np.moveaxis(inputs.color_var, 2, 0)
