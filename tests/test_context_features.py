@@ -54,6 +54,24 @@ def test_box_mean_matches_a_direct_window_sum(rng):
     assert box_mean(x, r).dtype == np.float32
 
 
+@pytest.mark.parametrize("shape, r", [((13, 17, 3), 3), ((5, 4, 2), 8), ((1, 1, 1), 1)])
+def test_box_mean_adds_in_the_documented_order(rng, shape, r):
+    """Bit for bit the float32 sums of the docstring: the 2r+1 edge-replicated rows in order -r..r, then the
+    columns of that in order, times 1/(2r+1)² (images smaller than the box included)."""
+    x = (rng.random(shape, dtype=np.float32) * 10.0 ** rng.uniform(-6, 3, shape)).astype(np.float32)
+    h, w = shape[:2]
+    p = np.pad(x, ((r, r), (0, 0), (0, 0)), mode="edge")
+    rows = p[0:h].copy()
+    for dy in range(1, 2 * r + 1):
+        rows += p[dy:dy + h]
+    p = np.pad(rows, ((0, 0), (r, r), (0, 0)), mode="edge")
+    want = p[:, 0:w].copy()
+    for dx in range(1, 2 * r + 1):
+        want += p[:, dx:dx + w]
+    want *= np.float32(1.0 / (2 * r + 1) ** 2)
+    np.testing.assert_array_equal(box_mean(x, r), want)
+
+
 def test_prepare_inputs_appends_the_box_means():
     b = synthetic_buffers(40, 36, 8, seed=2)[0]
     base, ext = prepare_inputs(b), prepare_inputs(b, CONTEXT)
