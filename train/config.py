@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lbf.errors import UsageError
+from lbf.features.config import MAX_CONTEXT_RADIUS
 from lbf.filter.config import COLOR_DISTANCES
 
 # Fields that may differ when resuming a run folder (everything else must match the saved config).
@@ -132,7 +133,8 @@ class TrainConfig:
             (0 < self.lr_min_factor <= 1, f"--lr-min-factor {self.lr_min_factor}: must be in (0, 1]"),
             (len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden), f"--hidden {list(self.hidden)}: sizes >= 1"),
             (self.radius >= 1, f"--radius {self.radius}: must be at least 1"),
-            (0 <= self.context_radius <= 16, f"--context-radius {self.context_radius}: must be in 0..16"),
+            (0 <= self.context_radius <= MAX_CONTEXT_RADIUS,
+             f"--context-radius {self.context_radius}: must be in 0..{MAX_CONTEXT_RADIUS}"),
             (self.color_distance in ("auto", "linear") or self.variant != "nlm",
              f"--color-distance {self.color_distance}: the nlm variant's patch distance is linear only; "
              f"use linear or auto with --variant nlm"),
