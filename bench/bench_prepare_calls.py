@@ -7,7 +7,7 @@ process, all threads), and the process's peak RSS at the end.
 
 Workloads (--work):
 - ``whole``: prepare_inputs on the whole synthetic image, --calls times;
-- ``tiles``: the padded tiles `lbf denoise` would hand prepare_inputs (tile 512, the LBF pipeline's halo, as
+- ``tiles``: the padded tiles `lbf denoise` would hand prepare_inputs (DEFAULT_TILE, the LBF pipeline's halo, as
   lbf.inference.tiling makes them, views of the input), all tiles once per "call".
 
 ``--baseline DIR`` (DIR holding an older ``lbf`` package, e.g. ``git archive HEAD lbf | tar -x -C DIR``) runs
@@ -48,14 +48,14 @@ def _child(width: int, height: int, calls: int, work: str) -> dict:
 
     import lbf
     from lbf.features import PREPROCESS_HALO, prepare_inputs
-    from lbf.inference.tiling import crop_view, tile_grid
+    from lbf.inference.tiling import DEFAULT_TILE, crop_view, tile_grid
     from lbf.synthetic import synthetic_buffers
 
     buffers, _ = synthetic_buffers(height, width, 8, seed=0)
     prepare_inputs(synthetic_buffers(64, 64, 8, seed=1)[0])  # numba cache load, not timed
     if work == "tiles":
         # the LBF pipeline's halo: preprocessing + filter radius 27 + output spikes 1, rounded up to 64 by tile_grid
-        grid = tile_grid(height, width, 512, PREPROCESS_HALO + 27 + 1, align=64)
+        grid = tile_grid(height, width, DEFAULT_TILE, PREPROCESS_HALO + 27 + 1, align=64)
         inputs = [crop_view(buffers, t.py0, t.py1, t.px0, t.px1) for t in grid]
     else:
         inputs = [buffers]

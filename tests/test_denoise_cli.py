@@ -236,11 +236,11 @@ def test_option_errors(tmp_path, capsys):
 
 
 def test_auto_tile_is_untiled_up_to_one_megapixel():
-    assert cli.AUTO_UNTILED_MAX_PIXELS == 1 << 20 and cli.AUTO_TILE == 512
+    assert cli.AUTO_UNTILED_MAX_PIXELS == 1 << 20 and cli.AUTO_TILE == 768
     assert cli.auto_tile(720, 1280) == 0          # 921 600 px
     assert cli.auto_tile(1024, 1024) == 0         # exactly 1 << 20
-    assert cli.auto_tile(1024, 1025) == 512
-    assert cli.auto_tile(1080, 1920) == 512
+    assert cli.auto_tile(1024, 1025) == 768
+    assert cli.auto_tile(1080, 1920) == 768
     assert cli._tile_arg("auto") is None and cli._tile_arg("64") == 64
 
 

@@ -146,6 +146,71 @@ def test_commands_turn_numpy_huge_pages_off_unless_the_user_chose():
     assert _py(_HUGEPAGE_PROBE, {**env, "NUMPY_MADVISE_HUGEPAGE": "1"}).stdout.split()[-1] == "True"
 
 
+# A 64 MiB array: by default glibc serves it with its own mmap (hblkhd) and unmaps it when freed; kept, it
+# comes from the heap (arena) and its pages stay in the process after the free.
+_MALLOC_PROBE = """
+import ctypes, sys
+import numpy as np
+import lbf.cli
+class Info(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = Info
+applied = lbf.cli.keep_freed_memory() if sys.argv[1] == "keep" else None
+a = np.ones(64 << 18, np.float32)
+held = libc.mallinfo2()
+del a
+freed = libc.mallinfo2()
+print(applied, held.hblkhd >> 20, held.arena >> 20, freed.arena >> 20)
+"""
+
+
+def _malloc_probe(mode: str, env: dict[str, str]) -> tuple[str, int, int, int]:
+    out = subprocess.run([sys.executable, "-c", _MALLOC_PROBE, mode], env=env, capture_output=True, text=True,
+                         check=True).stdout.split()
+    return out[0], int(out[1]), int(out[2]), int(out[3])
+
+
+def _has_glibc_mallinfo2() -> bool:
+    import ctypes
+
+    libc = ctypes.CDLL(None)
+    return hasattr(libc, "gnu_get_libc_version") and hasattr(libc, "mallinfo2")
+
+
+@pytest.mark.skipif(not _has_glibc_mallinfo2(), reason="needs glibc >= 2.33 (mallinfo2)")
+def test_keep_freed_memory_serves_large_arrays_from_the_heap_and_keeps_them():
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    applied, mapped, heap, heap_after_free = _malloc_probe("default", env)
+    assert applied == "None" and mapped >= 64 and heap_after_free < 64  # glibc's default: mmap, then unmap
+    applied, mapped, heap, heap_after_free = _malloc_probe("keep", env)
+    assert applied == "True" and mapped < 64 and heap >= 64 and heap_after_free >= 64
+    # the user's own malloc tunables win: nothing is changed
+    applied, mapped, _, _ = _malloc_probe("keep", {**env, "GLIBC_TUNABLES": "glibc.malloc.trim_threshold=0"})
+    assert applied == "False" and mapped >= 64
+
+
+def test_only_the_denoise_command_keeps_freed_memory_and_only_in_its_own_process(monkeypatch):
+    from lbf import cli
+
+    calls: list[str] = []
+    monkeypatch.setattr(cli, "keep_freed_memory", lambda: calls.append("kept") or True)
+
+    def run(argv: list[str] | None) -> None:
+        with pytest.raises(SystemExit) as done:  # argparse's --help exits 0
+            cli.main(argv)
+        assert done.value.code == 0
+
+    run(["denoise", "--help"])  # an in-process caller: its allocator is left alone
+    monkeypatch.setattr(sys, "argv", ["lbf", "warmup", "--help"])
+    run(None)
+    assert calls == []
+    monkeypatch.setattr(sys, "argv", ["lbf", "denoise", "--help"])
+    run(None)
+    assert calls == ["kept"]
+
+
 def test_first_compile_notice_is_printed_once_and_only_for_lbf_kernels(monkeypatch):
     from numba import njit as plain_njit
     from numba.core import event

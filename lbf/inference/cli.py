@@ -15,6 +15,7 @@ from lbf import exr
 from lbf.buffers import BufferError, mean_spp
 from lbf.errors import LbfError, UsageError
 from lbf.fsutil import check_outputs
+from lbf.inference.tiling import DEFAULT_TILE
 from lbf.methods import METHODS, NO_KERNEL_METHODS, method_class, method_reads
 
 PROG = "lbf denoise"
@@ -66,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tile", type=_tile_arg, default=None, metavar="N",
                    help="tile size in pixels for lbf/cbf (a halo is added around each), 0 = untiled, or auto "
                         f"(default): untiled up to {AUTO_UNTILED_MAX_PIXELS / 1e6:.1f} MP, which is faster (at 720p "
-                        f"512-px tiles' halos add ~40 %% to the work), else {AUTO_TILE}, which bounds the memory")
+                        f"{AUTO_TILE}-px tiles' halos add ~10 %% to the work, 512-px ones ~40 %%), else {AUTO_TILE}, "
+                        "which bounds the memory")
     p.add_argument("--threads", type=int, default=None, metavar="N",
                    help="threads for the numba kernels and the onnxruntime network (default: all cores; "
                         "oidn always uses all cores)")
@@ -87,9 +89,9 @@ def _check_paths(inp: Path, out: Path, force: bool, extra_inputs: tuple[Path, ..
 
 #: --tile auto: images up to this many pixels are denoised untiled (1280x720 at 8 spp: peak RSS 1.6 GB and
 #: 1.39x faster than 512-px tiles, whose halos add ~40 % of pixels; docs/benchmarks.md), larger ones in
-#: AUTO_TILE-px tiles, which bound the memory.
+#: AUTO_TILE-px tiles (lbf.inference.tiling.DEFAULT_TILE), which bound the memory.
 AUTO_UNTILED_MAX_PIXELS = 1 << 20
-AUTO_TILE = 512
+AUTO_TILE = DEFAULT_TILE
 
 
 def _tile_arg(text: str) -> int | None:

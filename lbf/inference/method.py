@@ -21,7 +21,7 @@ import numpy as np
 from lbf import channels as ch
 from lbf.buffers import PixelBuffers
 from lbf.inference.onnx_model import COLUMN_ALIGN, ModelError, ThetaModel
-from lbf.inference.tiling import run_tiled, run_tiled_bands
+from lbf.inference.tiling import DEFAULT_TILE, run_tiled, run_tiled_bands
 
 #: Where the trained default model is installed (package data).
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default.onnx"
@@ -195,7 +195,7 @@ class LBFDenoiser(_FilterDenoiser):
 
     name = "lbf"
 
-    def __init__(self, *, model: str | os.PathLike | None = None, tile: int = 512, progress: bool = False,
+    def __init__(self, *, model: str | os.PathLike | None = None, tile: int = DEFAULT_TILE, progress: bool = False,
                  threads: int | None = None, estimate_scale: int | None = None) -> None:
         if int(tile) < 0:
             raise ValueError(f"tile {tile} is negative")
@@ -234,7 +234,7 @@ class CBFParams:
     texture2: float = 1.6
     visibility: float = 2.6
     radius: int = 27
-    tile: int = 512
+    tile: int = DEFAULT_TILE
     #: the colour term's distance, lbf.filter.config.COLOR_DISTANCES ("linear": the LBF paper's)
     color_distance: str = "linear"
 

@@ -17,6 +17,12 @@ import numpy as np
 from lbf import channels as ch
 from lbf.buffers import FeatureStats, PixelBuffers, mean_spp
 
+#: Default tile core size of the tiled LBF / CBF pipeline (pixels, a multiple of 64, the pipeline's alignment).
+#: With the pipeline's 64-px halo a padded tile is 896 x 896 (0.8 MP, under 1 GB of working memory): at
+#: 3840x2160 the halos add 27 % to the pixels processed, against 53 % with 512-px tiles (docs/benchmarks.md,
+#: "Tile size and malloc").
+DEFAULT_TILE = 768
+
 
 @dataclass(frozen=True)
 class Tile:
