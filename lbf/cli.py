@@ -122,36 +122,8 @@ HUGEPAGE_ENV = "NUMPY_MADVISE_HUGEPAGE"
 
 
 #: subcommands that free and allocate the same large arrays again and again (lbf denoise: one set per tile,
-#: and per stage within one): they run with glibc's malloc keeping freed memory (keep_freed_memory).
+#: and per stage within one): they run with glibc's malloc keeping freed memory (lbf._memory).
 KEEPS_FREED_MEMORY = ("denoise",)
-#: glibc's malloc option numbers (malloc.h)
-_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
-
-
-def keep_freed_memory() -> bool:
-    """Ask glibc's malloc to keep freed memory in this process for the next allocation: no mmap for large
-    blocks, no trimming of the heap. Returns True when set.
-
-    Why: by default glibc serves every block above 32 MiB with its own mmap and unmaps it on free, so each
-    tile's arrays are faulted in afresh by the kernel (on this project's virtual machines ~0.7 s of system time
-    per GiB of 4 KiB pages). Kept, the next tile reuses the pages: a 4K
-    `lbf denoise` faulted 2.5 M pages instead of 0.3 M (docs/benchmarks.md, "malloc"). The price is that the
-    process holds its peak until it exits, which a command does anyway, so ``main`` sets it only for a process
-    started as the command (argv None), never for in-process callers. A no-op off glibc and when the user set
-    glibc's malloc tunables (GLIBC_TUNABLES=glibc.malloc....): theirs win.
-    """
-    if "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", ""):
-        return False
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL(None)
-        libc.gnu_get_libc_version  # glibc only: musl's mallopt ignores these options
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -170,7 +142,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module, func = SUBCOMMANDS[name][0].split(":")
     if own_process and name in KEEPS_FREED_MEMORY:
-        keep_freed_memory()
+        from lbf import _memory
+
+        _memory.keep_freed_memory()
     from lbf.errors import run_cli
 
     def entry(rest_argv):

@@ -347,3 +347,20 @@ def test_row_kernels_ask_llvm_for_512_bit_vectors():
         np.testing.assert_array_equal(out, 2.5)
         ir = "".join(fn.inspect_llvm().values())
         assert ('"prefer-vector-width"="512"' in ir) == want, py.__name__
+
+
+def test_workspace_is_kept_between_calls_unless_malloc_keeps_freed_memory(monkeypatch):
+    """The scratch of prepare_inputs stays for the next call (no fresh pages), except when the process's malloc
+    keeps freed memory itself (lbf._memory): then it is handed back at once, and the results are the same."""
+    from lbf import _memory
+    from lbf.features import _workspace
+
+    buffers, _ = synthetic_buffers(32, 48, 4, seed=3)
+    _workspace.release_workspace()
+    kept = prepare_inputs(buffers)
+    assert _workspace._shared.nbytes > 0
+    monkeypatch.setattr(_memory, "_kept", True)
+    handed_back = prepare_inputs(buffers)
+    assert _workspace._shared.nbytes == 0
+    np.testing.assert_array_equal(handed_back.secondary, kept.secondary)
+    np.testing.assert_array_equal(handed_back.features, kept.features)

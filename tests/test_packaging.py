@@ -151,13 +151,13 @@ def test_commands_turn_numpy_huge_pages_off_unless_the_user_chose():
 _MALLOC_PROBE = """
 import ctypes, sys
 import numpy as np
-import lbf.cli
+import lbf._memory
 class Info(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in
                 ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
 libc = ctypes.CDLL(None)
 libc.mallinfo2.restype = Info
-applied = lbf.cli.keep_freed_memory() if sys.argv[1] == "keep" else None
+applied = lbf._memory.keep_freed_memory() if sys.argv[1] == "keep" else None
 a = np.ones(64 << 18, np.float32)
 held = libc.mallinfo2()
 del a
@@ -192,10 +192,10 @@ def test_keep_freed_memory_serves_large_arrays_from_the_heap_and_keeps_them():
 
 
 def test_only_the_denoise_command_keeps_freed_memory_and_only_in_its_own_process(monkeypatch):
-    from lbf import cli
+    from lbf import _memory, cli
 
     calls: list[str] = []
-    monkeypatch.setattr(cli, "keep_freed_memory", lambda: calls.append("kept") or True)
+    monkeypatch.setattr(_memory, "keep_freed_memory", lambda: calls.append("kept") or True)
 
     def run(argv: list[str] | None) -> None:
         with pytest.raises(SystemExit) as done:  # argparse's --help exits 0

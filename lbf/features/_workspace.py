@@ -8,7 +8,10 @@ one flat float32 buffer per named slot and hands out C-contiguous (C, H, W) view
 later call of any size up to the slot's capacity reuses the pages.
 
 The process-wide workspace is kept between calls only while it holds at most ``KEEP_BYTES``
-(tiles of ``lbf denoise`` and 720p images fit; a 4K image preprocessed untiled returns its memory).
+(tiles of ``lbf denoise`` and 720p images fit; a 4K image preprocessed untiled returns its memory), and not
+at all when the process's malloc keeps freed memory itself (lbf._memory, the ``lbf denoise`` command): the
+next call then gets the same pages back from malloc, and in between the filter reuses them (at 720p its
+47k page faults fall to under 1k).
 """
 from __future__ import annotations
 
@@ -17,6 +20,8 @@ from contextlib import contextmanager
 from typing import Iterator
 
 import numpy as np
+
+from lbf import _memory
 
 #: The process-wide workspace is released after a call when it holds more than this.
 KEEP_BYTES = 512 * 2**20
@@ -58,14 +63,14 @@ _lock = threading.Lock()
 @contextmanager
 def borrowed() -> Iterator[Workspace]:
     """The process-wide workspace for one call (a private one when another thread holds it);
-    released afterwards when it holds more than KEEP_BYTES."""
+    released afterwards when it holds more than KEEP_BYTES, or whenever malloc keeps freed memory."""
     if not _lock.acquire(blocking=False):
         yield Workspace()
         return
     try:
         yield _shared
     finally:
-        if _shared.nbytes > KEEP_BYTES:
+        if _shared.nbytes > KEEP_BYTES or _memory.freed_memory_kept():
             _shared.release()
         _lock.release()
 
