@@ -779,27 +779,64 @@ def _pack(col, cvar, feat, coef, theta0, lam, dcol=None, cutoff: float = EXPONEN
     return pk
 
 
+#: The θ index of each of the 13 feature channels' group (θ_1.. after the spatial θ_0; channels.SECONDARY_GROUPS).
+_THETA_OF_CHANNEL = np.array([1 + g for g, sl in enumerate(group_slices().values()) for _ in range(sl.start, sl.stop)],
+                             np.int64)
+_LOG2E32 = np.float32(1.4426950408889634)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # no fastmath: the same roundings as the numpy path
+def _pack_rows(start, stop, feat, fvar, col, cvar, theta, lam, floor, cutoff2, pk):
+    """Rows [start, stop) of the bilateral kernel's packed channels pk (_NCH, H, W) from the HWC inputs
+    feat/fvar (H, W, 13), col/cvar (H, W, 3), theta (H, W, K), lam (H, W), all float32: features; their
+    coefficients θ_group / max(floor, σ²) · log2(e), each step rounded to float32 as planar_inputs and
+    _pack do (so the bits are theirs); colour and its variance; θ0·log2(e); λ·log2(e); the exponent limit.
+    The compared colour (_D) is left to the caller (distance_color)."""
+    w = pk.shape[2]
+    one = np.float32(1.0)
+    for y in range(start, stop):
+        # channel-outer: each output row is written contiguously
+        for q in range(FEATURE_CHANNELS):
+            t = _THETA_OF_CHANNEL[q]
+            fo, ko = pk[_F + q, y], pk[_K + q, y]
+            for x in range(w):
+                fo[x] = feat[y, x, q]
+                v = fvar[y, x, q]
+                v = floor if v < floor else v  # np.maximum, NaN kept
+                c = one / v
+                c = c * theta[y, x, t]
+                ko[x] = c * _LOG2E32
+        for c3 in range(3):
+            co, vo = pk[_C + c3, y], pk[_V + c3, y]
+            for x in range(w):
+                co[x] = col[y, x, c3]
+                vo[x] = cvar[y, x, c3]
+        to, lo, mo, lr = pk[_T, y], pk[_L, y], pk[_M, y], lam[y]
+        for x in range(w):
+            to[x] = theta[y, x, 0] * _LOG2E32
+            lo[x] = lr[x] * _LOG2E32
+            mo[x] = cutoff2
+
+
 def _pack_inputs(inputs: FilterInputs, theta: np.ndarray, lam: np.ndarray, config: FilterConfig) -> np.ndarray:
-    """_pack(*planar_inputs(...)) written straight from the HWC inputs: the same float32 operations in the
-    same order (bit-identical), without the ~30 planar intermediate channels (fresh pages: ~115 MB at 720p)."""
+    """_pack(*planar_inputs(...)) written straight from the HWC inputs by a threaded kernel (_pack_rows):
+    the same float32 operations in the same order (bit-identical), without the ~30 planar intermediate
+    channels (fresh pages: ~115 MB at 720p) and in one pass over the inputs."""
     h, w = inputs.height, inputs.width
     nf = FEATURE_CHANNELS
     if inputs.features.shape[2] != nf:
         raise ValueError(f"features have {inputs.features.shape[2]} channels, expected {nf}")
     pk = np.empty((_NCH, h, w), np.float32)
-    pk[_F:_F + nf] = np.moveaxis(inputs.features, 2, 0)
-    _feature_coefficients(inputs, theta, config, pk[_K:_K + nf])
-    pk[_K:_K + nf] *= np.float32(_LOG2E64)
+    f32 = np.float32
+    feat, fvar, color, color_var = (np.ascontiguousarray(a, dtype=f32) for a in (
+        inputs.features, inputs.feature_var, inputs.color, inputs.color_var))
+    run(_pack_rows, h, feat, fvar, color, color_var, np.ascontiguousarray(theta, dtype=f32),
+        np.ascontiguousarray(lam, dtype=f32), f32(config.feature_var_floor), _cutoff2(config.exponent_cutoff), pk)
     col, cvar = pk[_C:_C + 3], pk[_V:_V + 3]
-    col[...] = np.moveaxis(inputs.color, 2, 0)
-    cvar[...] = np.moveaxis(inputs.color_var, 2, 0)
     dcol, dvar = distance_color(col, cvar, config.color_distance)
     pk[_D:_D + 3] = dcol
     if dvar is not cvar:
         cvar[...] = dvar
-    np.multiply(theta[..., 0], np.float32(_LOG2E64), out=pk[_T], casting="unsafe")
-    np.multiply(lam, np.float32(_LOG2E64), out=pk[_L], casting="unsafe")
-    pk[_M] = _cutoff2(config.exponent_cutoff)
     return pk
 
 
