@@ -532,6 +532,26 @@ def test_apply_filter_packs_like_the_planar_path(rng, variant, distance):
     np.testing.assert_array_equal(fast.apply_filter(inp, theta, cfg), want)
 
 
+def test_feature_coefficients_are_the_numpy_formula(rng):
+    """θ_group / max(floor, σ²) per channel, bit for bit as numpy computes it (maximum, 1/x, × θ of the
+    channel's group), variances below the floor included; the packed channels are that × log2(e)."""
+    from lbf.filter_inputs import group_slices
+
+    h, w = 7, 19
+    inp = random_inputs(rng, h, w)
+    inp = replace(inp, feature_var=np.where(rng.random(inp.feature_var.shape) < 0.3, np.float32(1e-6),
+                                            inp.feature_var).astype(np.float32))
+    cfg = FilterConfig(radius=3)
+    theta = (0.05 + rng.random((h, w, cfg.num_theta))).astype(np.float32)
+    want = 1 / np.maximum(np.moveaxis(inp.feature_var, 2, 0), np.float32(cfg.feature_var_floor))
+    for g, sl in enumerate(group_slices().values()):
+        want[sl] *= theta[None, :, :, 1 + g]
+    got = fast._feature_coefficients(inp, theta, cfg, np.empty_like(want))
+    np.testing.assert_array_equal(got, want)
+    pk = fast._pack_inputs(inp, theta, fast.color_coefficients(theta, cfg), cfg)
+    np.testing.assert_array_equal(pk[fast._K:fast._K + want.shape[0]], want * np.float32(1.4426950408889634))
+
+
 def _nlm_planar(inp, theta, cfg, **kw):
     col, cvar, feat, coef, theta0 = fast.planar_inputs(inp, theta, cfg)
     return fast.nlm(col, cvar, feat, coef, theta0, theta[..., 6], cfg.radius, cfg.nlm_patch_radius, **kw)

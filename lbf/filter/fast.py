@@ -665,6 +665,31 @@ def _run_nlm(col, cvar, feat, coef, theta0, theta_nlm, radius: int, patch_r: int
     return out
 
 
+#: The θ index of each of the 13 feature channels' group (θ_1.. after the spatial θ_0; channels.SECONDARY_GROUPS).
+_THETA_OF_CHANNEL = np.array([1 + g for g, sl in enumerate(group_slices().values()) for _ in range(sl.start, sl.stop)],
+                             np.int64)
+
+
+@njit(inline="always", error_model="numpy")
+def _coefficient(var, theta_group, floor):
+    """θ_group / max(floor, σ²) in float32, in two roundings: 1 / max(floor, σ²) (NaN kept, as np.maximum),
+    then × θ_group. The one definition for the planar path and the packing kernel (their bits must agree)."""
+    v = floor if var < floor else var
+    return (np.float32(1.0) / v) * theta_group
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _coefficient_rows(start, stop, fvar, theta, floor, out):
+    """Rows [start, stop) of out (13, H, W) float32 <- _coefficient of fvar (H, W, 13) with each channel's θ."""
+    w = out.shape[2]
+    for y in range(start, stop):
+        for q in range(FEATURE_CHANNELS):
+            t = _THETA_OF_CHANNEL[q]
+            o = out[q, y]
+            for x in range(w):
+                o[x] = _coefficient(fvar[y, x, q], theta[y, x, t], floor)
+
+
 def _planar(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(a, -1, 0), dtype=np.float32)
 
@@ -683,11 +708,9 @@ def planar_inputs(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig)
 def _feature_coefficients(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
                           out: np.ndarray) -> np.ndarray:
     """out (13, H, W) float32 <- θ_group / max(floor, σ²_iq) per centre pixel and feature channel."""
-    np.maximum(np.moveaxis(inputs.feature_var, 2, 0), np.float32(config.feature_var_floor), out=out,
-               casting="unsafe")
-    np.divide(np.float32(1.0), out, out=out)
-    for g, sl in enumerate(group_slices().values()):
-        out[sl] *= theta[None, :, :, 1 + g]
+    f32 = np.float32
+    run(_coefficient_rows, out.shape[1], np.ascontiguousarray(inputs.feature_var, dtype=f32),
+        np.ascontiguousarray(theta, dtype=f32), f32(config.feature_var_floor), out)
     return out
 
 
@@ -779,12 +802,6 @@ def _pack(col, cvar, feat, coef, theta0, lam, dcol=None, cutoff: float = EXPONEN
     return pk
 
 
-#: The θ index of each of the 13 feature channels' group (θ_1.. after the spatial θ_0; channels.SECONDARY_GROUPS).
-_THETA_OF_CHANNEL = np.array([1 + g for g, sl in enumerate(group_slices().values()) for _ in range(sl.start, sl.stop)],
-                             np.int64)
-_LOG2E32 = np.float32(1.4426950408889634)
-
-
 @njit(cache=True, nogil=True, error_model="numpy")  # no fastmath: the same roundings as the numpy path
 def _pack_rows(start, stop, feat, fvar, col, cvar, theta, lam, floor, cutoff2, pk):
     """Rows [start, stop) of the bilateral kernel's packed channels pk (_NCH, H, W) from the HWC inputs
@@ -793,7 +810,6 @@ def _pack_rows(start, stop, feat, fvar, col, cvar, theta, lam, floor, cutoff2, p
     _pack do (so the bits are theirs); colour and its variance; θ0·log2(e); λ·log2(e); the exponent limit.
     The compared colour (_D) is left to the caller (distance_color)."""
     w = pk.shape[2]
-    one = np.float32(1.0)
     for y in range(start, stop):
         # channel-outer: each output row is written contiguously
         for q in range(FEATURE_CHANNELS):
@@ -801,11 +817,7 @@ def _pack_rows(start, stop, feat, fvar, col, cvar, theta, lam, floor, cutoff2, p
             fo, ko = pk[_F + q, y], pk[_K + q, y]
             for x in range(w):
                 fo[x] = feat[y, x, q]
-                v = fvar[y, x, q]
-                v = floor if v < floor else v  # np.maximum, NaN kept
-                c = one / v
-                c = c * theta[y, x, t]
-                ko[x] = c * _LOG2E32
+                ko[x] = _coefficient(fvar[y, x, q], theta[y, x, t], floor) * _LOG2E
         for c3 in range(3):
             co, vo = pk[_C + c3, y], pk[_V + c3, y]
             for x in range(w):
@@ -813,8 +825,8 @@ def _pack_rows(start, stop, feat, fvar, col, cvar, theta, lam, floor, cutoff2, p
                 vo[x] = cvar[y, x, c3]
         to, lo, mo, lr = pk[_T, y], pk[_L, y], pk[_M, y], lam[y]
         for x in range(w):
-            to[x] = theta[y, x, 0] * _LOG2E32
-            lo[x] = lr[x] * _LOG2E32
+            to[x] = theta[y, x, 0] * _LOG2E
+            lo[x] = lr[x] * _LOG2E
             mo[x] = cutoff2
 
 
