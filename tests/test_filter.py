@@ -546,7 +546,7 @@ def test_feature_coefficients_are_the_numpy_formula(rng):
     want = 1 / np.maximum(np.moveaxis(inp.feature_var, 2, 0), np.float32(cfg.feature_var_floor))
     for g, sl in enumerate(group_slices().values()):
         want[sl] *= theta[None, :, :, 1 + g]
-    got = fast._feature_coefficients(inp, theta, cfg, np.empty_like(want))
+    got = fast._feature_coefficients(inp, theta, cfg)
     np.testing.assert_array_equal(got, want)
     pk = fast._pack_inputs(inp, theta, fast.color_coefficients(theta, cfg), cfg)
     np.testing.assert_array_equal(pk[fast._K:fast._K + want.shape[0]], want * np.float32(1.4426950408889634))

@@ -701,16 +701,17 @@ def planar_inputs(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig)
     col, cvar, feat = _planar(inputs.color), _planar(inputs.color_var), _planar(inputs.features)
     if feat.shape[0] != FEATURE_CHANNELS:
         raise ValueError(f"features have {feat.shape[0]} channels, expected {FEATURE_CHANNELS}")
-    coef = _feature_coefficients(inputs, theta, config, np.empty_like(feat))
+    coef = _feature_coefficients(inputs, theta, config)
     return col, cvar, feat, coef, np.ascontiguousarray(theta[..., 0])
 
 
-def _feature_coefficients(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
-                          out: np.ndarray) -> np.ndarray:
-    """out (13, H, W) float32 <- θ_group / max(floor, σ²_iq) per centre pixel and feature channel."""
+def _feature_coefficients(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig) -> np.ndarray:
+    """(13, H, W) float32: θ_group / max(floor, σ²_iq) per centre pixel and feature channel."""
     f32 = np.float32
-    run(_coefficient_rows, out.shape[1], np.ascontiguousarray(inputs.feature_var, dtype=f32),
-        np.ascontiguousarray(theta, dtype=f32), f32(config.feature_var_floor), out)
+    fvar = np.ascontiguousarray(inputs.feature_var, dtype=f32)
+    out = np.empty((fvar.shape[2], fvar.shape[0], fvar.shape[1]), f32)
+    run(_coefficient_rows, fvar.shape[0], fvar, np.ascontiguousarray(theta, dtype=f32),
+        f32(config.feature_var_floor), out)
     return out
 
 
