@@ -12,7 +12,8 @@ Kernel modules take ``njit`` from here (``from lbf._numba import njit``): numba'
 with ``cache=True`` as the default, so a new kernel cannot forget it.
 
 :func:`notify_first_compile` lets an entry point say once, on stderr, that a cold first call is
-compiling and roughly for how long.
+compiling and roughly for how long. :func:`preload_blas_module` spares the command's process the
+``scipy.linalg`` import numba's first kernel load would do.
 """
 from __future__ import annotations
 
@@ -64,6 +65,50 @@ def njit(*args, **kwargs):
 
     kwargs.setdefault("cache", True)
     return numba.njit(*args, **kwargs)
+
+
+def preload_blas_module() -> bool:
+    """Put scipy's ``cython_blas`` extension module into ``sys.modules`` without importing ``scipy.linalg``.
+
+    numba's first compile or cache load in a process imports ``numba.np.arraymath``, which checks that BLAS
+    exists with ``import scipy.linalg.cython_blas``. That statement runs ``scipy.linalg``'s package import
+    first (about 0.2 s on the benchmark machines, most of it scipy's array-API layer importing numpy.f2py,
+    numpy.ma and numpy.testing), although no lbf kernel calls BLAS. Loaded on its own, the extension
+    module takes a few milliseconds, the check finds it, and numba's BLAS support stays as it was
+    (``np.dot`` in a kernel still resolves its functions from this module).
+
+    Only for the ``lbf`` command's own process (lbf.cli): afterwards ``import scipy.linalg`` works as usual,
+    but the attribute ``scipy.linalg.cython_blas`` is only set if scipy.linalg imports it itself, so an
+    in-process caller's state is left alone. Returns True when the module was loaded here; False when it
+    was already there, numba's check already ran, scipy is missing, or anything fails (then numba
+    imports scipy.linalg as it would have).
+    """
+    name = "scipy.linalg.cython_blas"
+    if name in sys.modules or "scipy.linalg" in sys.modules or "numba.np.arraymath" in sys.modules:
+        return False
+    try:
+        import importlib.machinery
+        import importlib.util
+
+        scipy_spec = importlib.util.find_spec("scipy")
+        if scipy_spec is None or not scipy_spec.submodule_search_locations:
+            return False
+        folder = Path(next(iter(scipy_spec.submodule_search_locations))) / "linalg"
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+            path = folder / ("cython_blas" + suffix)
+            if path.is_file():
+                break
+        else:
+            return False
+        spec = importlib.util.spec_from_file_location(name, path)
+        if spec is None or spec.loader is None:
+            return False
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    except Exception:  # any failure: numba does its own import later, as without this function
+        return False
+    sys.modules[name] = module
+    return True
 
 
 _notified = False

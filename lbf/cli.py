@@ -145,6 +145,10 @@ def main(argv: list[str] | None = None) -> int:
         from lbf import _memory
 
         _memory.keep_freed_memory()
+    if own_process and name in _COMPILES:
+        from lbf._numba import preload_blas_module
+
+        preload_blas_module()
     from lbf.errors import run_cli
 
     def entry(rest_argv):

@@ -211,6 +211,55 @@ def test_only_the_denoise_command_keeps_freed_memory_and_only_in_its_own_process
     assert calls == ["kept"]
 
 
+# numba's first kernel load checks for BLAS by importing scipy.linalg.cython_blas; preloaded, that check must
+# neither import scipy.linalg nor lose numba's BLAS (np.dot in a kernel), and scipy.linalg must import as usual.
+_BLAS_PROBE = """
+import sys
+from lbf._numba import preload_blas_module
+loaded = preload_blas_module()
+import numba
+import numpy as np
+def dot(a, b):
+    return np.dot(a, b)
+value = numba.njit(dot)(np.arange(4.0), np.arange(4.0))
+linalg_imported = "scipy.linalg" in sys.modules
+import scipy.linalg
+from scipy.linalg import cython_blas
+solved = scipy.linalg.solve(np.eye(2) * 2.0, np.ones(2))
+print(loaded, linalg_imported, value, cython_blas is sys.modules["scipy.linalg.cython_blas"], solved.tolist(),
+      preload_blas_module())
+"""
+
+
+def test_preloaded_blas_module_spares_the_scipy_linalg_import_and_keeps_numbas_blas():
+    pytest.importorskip("scipy")
+    out = _py(_BLAS_PROBE, dict(os.environ)).stdout.split("\n")[-2]
+    # loaded here; numba's first compile did not import scipy.linalg; 0 + 1 + 4 + 9 = 14; then the usual scipy;
+    # a second call does nothing (scipy.linalg is there now)
+    assert out == "True False 14.0 True [0.5, 0.5] False"
+
+
+def test_commands_that_run_kernels_preload_the_blas_module_only_in_their_own_process(monkeypatch):
+    from lbf import _numba, cli
+
+    calls: list[str] = []
+    monkeypatch.setattr(_numba, "preload_blas_module", lambda: calls.append("preloaded") or True)
+
+    def run(argv: list[str] | None) -> None:
+        with pytest.raises(SystemExit) as done:
+            cli.main(argv)
+        assert done.value.code == 0
+
+    run(["denoise", "--help"])  # in-process: the caller's imports are left alone
+    monkeypatch.setattr(sys, "argv", ["lbf", "warmup", "--help"])  # compiles, but is not a kernel-running command
+    run(None)
+    assert calls == []
+    for name in ("denoise", "evaluate", "train"):
+        monkeypatch.setattr(sys, "argv", ["lbf", name, "--help"])
+        run(None)
+    assert calls == ["preloaded"] * 3
+
+
 def test_first_compile_notice_is_printed_once_and_only_for_lbf_kernels(monkeypatch):
     from numba import njit as plain_njit
     from numba.core import event
