@@ -13,8 +13,8 @@ synthetic scene (lbf.synthetic + lbf.features.prepare_inputs), r = 27 unless --r
   new ones in the same child, and their ratio; unless
   --no-torch, the peer torch filter_pixels (no grad) over the same pixels in the same child;
 - ``train``: the training filter at the training loop's real batch shape (lbf.train defaults: --images-per-batch
-  images of --train-size, --batch-pixels / images random pixels each, one filter_pixels call per image, the
-  losses summed, one backward), numba backend, float32: forward + backward per step in ms and pixels per
+  images of --train-size, --batch-pixels / images random pixels each, one filter_pixels_batch call for them (the
+  previous kernels: one filter_pixels call per image, as the loop made them before), the losses summed, one backward), numba backend, float32: forward + backward per step in ms and pixels per
   second; then whole optimiser steps (lbf.train.loop.train_step: network, filter, loss, backward, clipping,
   Adam) with that filter. With --ab the previous kernels (bench/_train_reference.py) alternate with the new
   ones in the same child, with their ratios, the filter's share of a step and the largest differences of
@@ -202,11 +202,18 @@ def child_train(args) -> dict:
     fcfg = loop.filter_config_of(cfg)
     images = _train_images(args)
     bank = loop._ImageBank(images, fcfg, cfg)
-    filters = [("new", tf.filter_pixels)]
+    def one_by_one(fn):
+        """A filter_pixels_batch that calls a per-image filter_pixels once per image (the old loop's calls)."""
+        def batch(imgs, yss, xss, thetas, config, *, color_dists=None, backend="numba"):
+            dists = [None] * len(imgs) if color_dists is None else color_dists
+            return [fn(img, ys, xs, th, config, color_dist=d) for img, ys, xs, th, d in zip(imgs, yss, xss, thetas, dists)]
+        return batch
+
+    filters = [("new", tf.filter_pixels_batch)]  # the training loop's call: all of a step's images at once
     if args.ab:
         import _train_reference
 
-        filters.append(("old", _train_reference.filter_pixels))
+        filters.append(("old", one_by_one(_train_reference.filter_pixels)))
     per_image = cfg.batch_pixels // cfg.images_per_batch
     rng = np.random.default_rng(0)
     batch = []  # one step's pixels and θ: the same for every filter
@@ -220,12 +227,12 @@ def child_train(args) -> dict:
     def filter_step(fn):
         """The filter part of one step: forward per image, relMSE summed, one backward; (outputs, θ grads)."""
         total = torch.zeros(())
-        ths, outs = [], []
-        for idx, ys, xs, theta, dist, ref in batch:
-            th = theta.clone().requires_grad_()
-            out = fn(bank.tensors[idx], ys, xs, th, fcfg, color_dist=dist)
+        ths = [theta.clone().requires_grad_() for _, _, _, theta, _, _ in batch]
+        preds = fn([bank.tensors[b[0]] for b in batch], [b[1] for b in batch], [b[2] for b in batch], ths, fcfg,
+                   color_dists=[b[4] for b in batch])
+        outs = []
+        for (idx, ys, xs, theta, dist, ref), out in zip(batch, preds):
             total = total + loop.relmse_loss(out, ref, cfg.loss_epsilon) / len(batch)
-            ths.append(th)
             outs.append(out.detach())
         total.backward()
         return torch.cat(outs).numpy(), torch.cat([t.grad for t in ths]).numpy()
@@ -235,12 +242,12 @@ def child_train(args) -> dict:
         return loop.fresh_state(cfg, data)
 
     def whole_step(fn, state):
-        saved = tf.filter_pixels
-        tf.filter_pixels = fn  # train_step imports filter_pixels from the module at each call
+        saved = tf.filter_pixels_batch
+        tf.filter_pixels_batch = fn  # train_step imports filter_pixels_batch from the module at each call
         try:
             loop.train_step(state, bank, cfg, fcfg, per_image)
         finally:
-            tf.filter_pixels = saved
+            tf.filter_pixels_batch = saved
 
     t = time.perf_counter()
     results = {name: filter_step(fn) for name, fn in filters}  # JIT compile / cache load

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
+from typing import Callable, Sequence
 
 _pool: ThreadPoolExecutor | None = None
 _pool_size = 0
@@ -96,4 +96,40 @@ def run(kernel: Callable[..., None], n_items: int, *args, threads: int | None = 
             raise e
 
 
-__all__ = ["run", "chunks", "num_threads", "set_num_threads"]
+def run_many(tasks: Sequence[tuple[Callable[..., None], int, tuple]], threads: int | None = None) -> None:
+    """:func:`run` for several kernels at once: ``tasks`` are ``(kernel, n_items, args)``; every task's items
+    are cut into chunks (about ``2 · _CHUNKS_PER_THREAD`` per thread in all, in proportion to the tasks'
+    sizes) and all chunks are shared by the threads in one go, so small tasks (one training image's 512
+    pixels) neither wait for each other nor leave a thread idle at each task's end. Each item is computed
+    as by :func:`run`, whatever the chunking (bit for bit). Errors as in :func:`run`.
+    """
+    tasks = [(kernel, int(n), tuple(args)) for kernel, n, args in tasks if int(n) > 0]
+    if not tasks:
+        return
+    total = sum(n for _, n, _ in tasks)
+    t = num_threads() if threads is None else max(1, int(threads))
+    t = min(t, total)
+    if t == 1 or threading.current_thread().name.startswith(_PREFIX):
+        for kernel, n, args in tasks:
+            kernel(0, n, *args)
+        return
+    target = 2 * t * _CHUNKS_PER_THREAD
+    todo = iter([(kernel, start, stop, args) for kernel, n, args in tasks
+                 for start, stop in chunks(n, -(-target * n // total))])
+
+    def work() -> None:
+        for kernel, start, stop, args in todo:
+            kernel(start, stop, *args)
+
+    pool = _executor(t - 1)
+    futures = [pool.submit(work) for _ in range(t - 1)]
+    try:
+        work()
+    finally:
+        errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
+
+
+__all__ = ["run", "run_many", "chunks", "num_threads", "set_num_threads"]

@@ -227,6 +227,30 @@ def test_mad_sorting_network_matches_the_sorting_path(rng):
     assert net[0, 6, 6] == pytest.approx(np.median(cells) / 0.6745, rel=1e-5)
 
 
+def test_run_many_computes_every_item_of_every_task_once():
+    """Tasks of very different sizes (and an empty one) on 1 and 2 threads: each item is written by its own
+    task exactly once, as one kernel(0, n) call per task would write it."""
+    from lbf._parallel import run_many, set_num_threads
+    from lbf._numba import njit
+
+    @njit(nogil=True, cache=False)
+    def count(start, stop, tag, out):
+        for i in range(start, stop):
+            out[i] += tag
+
+    sizes = (1, 0, 513, 37, 4096)
+    try:
+        for threads in (1, 2):
+            set_num_threads(threads)
+            outs = [np.zeros(n, np.int64) for n in sizes]
+            run_many([(count, n, (k + 1, out)) for k, (n, out) in enumerate(zip(sizes, outs))])
+            for k, out in enumerate(outs):
+                np.testing.assert_array_equal(out, np.full(sizes[k], k + 1))
+    finally:
+        set_num_threads(None)
+    run_many([])  # nothing to do
+
+
 def test_mad_of_constant_is_zero():
     out = _secondary(np.zeros((10, 10)), raw=np.full((10, 10), 3.0))
     np.testing.assert_array_equal(out[..., 0:5], 0.0)

@@ -234,6 +234,42 @@ def test_backends_agree_forward_and_gradient(rng, variant):
     assert np.abs(g_t).max() > 0
 
 
+@pytest.mark.parametrize("variant", ["bilateral", "nlm", "bilateral_color"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_filter_pixels_batch_is_filter_pixels_per_image(rng, variant, threads):
+    """One batched call over three images (one of them twice, sizes differing) gives each image's own
+    filter_pixels outputs and θ gradients bit for bit, on 1 or 2 threads; the torch backend too."""
+    cfg = FilterConfig(radius=5, variant=variant, nlm_patch_radius=2, color_coefficient=0.3)
+    imgs = [tf.image_tensors(random_inputs(rng, h, w), torch.float32) for h, w in ((13, 17), (9, 70), (16, 16))]
+    imgs.append(imgs[0])
+    gen = torch.Generator().manual_seed(3)
+    yss = [torch.randint(0, im.height, (n,), generator=gen) for im, n in zip(imgs, (40, 7, 64, 25))]
+    xss = [torch.randint(0, im.width, (y.shape[0],), generator=gen) for im, y in zip(imgs, yss)]
+    thetas = [0.05 * torch.rand(y.shape[0], cfg.num_theta, generator=gen) for y in yss]
+    weights = [torch.rand(y.shape[0], 3, generator=gen) for y in yss]
+    try:
+        _parallel.set_num_threads(threads)
+        for backend in ("numba", "torch"):
+            alone, alone_grads = [], []
+            for im, ys, xs, th, wt in zip(imgs, yss, xss, thetas, weights):
+                t = th.clone().requires_grad_()
+                out = tf.filter_pixels(im, ys, xs, t, cfg, backend=backend)
+                (out * wt).sum().backward()
+                alone.append(out.detach())
+                alone_grads.append(t.grad)
+            ts = [th.clone().requires_grad_() for th in thetas]
+            outs = tf.filter_pixels_batch(imgs, yss, xss, ts, cfg, backend=backend)
+            sum((o * wt).sum() for o, wt in zip(outs, weights)).backward()
+            for a, o, ga, t in zip(alone, outs, alone_grads, ts):
+                assert torch.equal(a, o.detach()) and torch.equal(ga, t.grad)
+            assert max(float(g.abs().max()) for g in alone_grads) > 0
+    finally:
+        _parallel.set_num_threads(None)
+    with pytest.raises(ValueError, match="one ys, xs, theta"):
+        tf.filter_pixels_batch(imgs, yss[:2], xss, thetas, cfg)
+    assert tf.filter_pixels_batch([], [], [], [], cfg) == []
+
+
 # shapes that reach every branch of the numba kernels' packed image: the centre in the last (double-width)
 # block (W − 1 + r >= 64·blocks), two 64-lane chunks per window row (2r + 1 > 64), rows cut at the top/bottom
 PACKED_SHAPES = [(9, 70, 6), (7, 64, 3), (11, 150, 33)]

@@ -393,19 +393,24 @@ def train_step(state: TrainState, bank: "_ImageBank", cfg: TrainConfig, fcfg: Fi
     gradient norm. A NaN/Inf loss or gradient raises NonFiniteTraining (on every rank)
     before the parameters change.
     """
-    from lbf.filter.torch_filter import filter_pixels
+    from lbf.filter.torch_filter import filter_pixels_batch
 
     state.opt.zero_grad(set_to_none=True)
     model = state.net if state.model is None else state.model
     idxs = bank.draw(state.rng, cfg.images_per_batch)
-    total = torch.zeros(())
+    flats, yss, xss, thetas = [], [], [], []
     for idx in idxs:
         im = bank.images[idx]
         flat = torch.from_numpy(state.rng.integers(0, im.inputs.height * im.inputs.width, per_image))
         flat = distributed.shared_pixels(dctx, flat)  # this rank's disjoint slice of the draw
-        ys, xs = flat // im.inputs.width, flat % im.inputs.width
-        theta = model(bank.secondary[idx][flat])
-        pred = filter_pixels(bank.tensors[idx], ys, xs, theta, fcfg)
+        flats.append(flat)
+        yss.append(flat // im.inputs.width)
+        xss.append(flat % im.inputs.width)
+        thetas.append(model(bank.secondary[idx][flat]))
+    # one filter call for the whole batch: its images' pixels share the threads (lbf._parallel.run_many)
+    preds = filter_pixels_batch([bank.tensors[idx] for idx in idxs], yss, xss, thetas, fcfg)
+    total = torch.zeros(())
+    for idx, flat, pred in zip(idxs, flats, preds):
         if bank.weights is None:
             loss_i = relmse_loss(pred, bank.reference[idx][flat], cfg.loss_epsilon)
         else:

@@ -27,6 +27,7 @@ its backward is Σ_j w_ij·D_k·(c̄_j − ĉ_i) = M_k − S_k·(ĉ_i − c̄_i)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -308,10 +309,10 @@ def _check_backend(backend: str) -> None:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
 
 
-def _numba_forward(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: np.ndarray, config: FilterConfig,
-                   nlm: torch.Tensor | None, grad: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """out (N, 3), den (N,) and, with ``grad``, the moments (N, K, 4) [S_k, M_k0, M_k1, M_k2] (else (1, K, 4))."""
-    from lbf import _parallel
+def _numba_task(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: np.ndarray, config: FilterConfig,
+                nlm: torch.Tensor | None, grad: bool) -> tuple[tuple, np.ndarray, np.ndarray, np.ndarray]:
+    """One image's kernel call for lbf._parallel.run_many, and the arrays it fills: out (N, 3), den (N,) and,
+    with ``grad``, the moments (N, K, 4) [S_k, M_k0, M_k1, M_k2] (else (1, K, 4))."""
     from lbf.filter import _kernels
 
     pl = img.planar
@@ -335,51 +336,52 @@ def _numba_forward(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta:
     # A 4-d placeholder of the packed positions' type when unused: one compiled signature per variant and
     # dtype then serves both spatial terms (a 1-d one compiled every kernel body a second time).
     pp = img.packed_positions(r) if meanpos else np.zeros((1, 1, 1, 1), npdt)
-    _parallel.run(_kernels.KERNELS[config.variant], n, pk, ys.numpy(), xs.numpy(), theta, r,
-                  dt(config.color_coefficient), dt(config.feature_var_floor), dt(COLOR_VAR_EPS),
-                  dt(config.exponent_cutoff), pl["feature_var"], ndist, out, den, mom, grad, pp, meanpos)
-    return out, den, mom
+    task = (_kernels.KERNELS[config.variant], n,
+            (pk, ys.numpy(), xs.numpy(), theta, r, dt(config.color_coefficient), dt(config.feature_var_floor),
+             dt(COLOR_VAR_EPS), dt(config.exponent_cutoff), pl["feature_var"], ndist, out, den, mom, grad, pp,
+             meanpos))
+    return task, out, den, mom
 
 
 class _NumbaFilterFunction(torch.autograd.Function):
-    """Same maths as _FilterFunction; one forward kernel (lbf.filter._kernels) that also sums the backward's
+    """Same maths as _FilterFunction for a batch of images (one θ tensor each): one forward kernel call per
+    image (lbf.filter._kernels), all run together on lbf._parallel's threads, that also sums the backward's
     moments when θ needs a gradient, and a per-pixel backward from them."""
 
     @staticmethod
-    def forward(ctx, theta, img, ys, xs, config, nlm, grad):  # type: ignore[override]
-        th = np.ascontiguousarray(theta.detach().numpy())
-        out, den, mom = _numba_forward(img, ys, xs, th, config, nlm, grad)
-        out_t = torch.from_numpy(out)
+    def forward(ctx, imgs, yss, xss, config, nlms, grad, *thetas):  # type: ignore[override]
+        from lbf import _parallel
+
+        jobs = [_numba_task(img, ys, xs, np.ascontiguousarray(th.detach().numpy()), config, nlm, grad)
+                for img, ys, xs, th, nlm in zip(imgs, yss, xss, thetas, nlms)]
+        _parallel.run_many([job[0] for job in jobs])
+        outs = [torch.from_numpy(job[1]) for job in jobs]
         if grad:
-            ctx.save_for_backward(out_t, torch.from_numpy(den), torch.from_numpy(mom), ys, xs)
-            ctx.img = img
+            ctx.save_for_backward(*outs, *(torch.from_numpy(job[2]) for job in jobs),
+                                  *(torch.from_numpy(job[3]) for job in jobs), *yss, *xss)
+            ctx.imgs = imgs
         ctx.grad = grad
-        return out_t.clone()
+        return tuple(o.clone() for o in outs)
 
     @staticmethod
-    def backward(ctx, grad_out):  # type: ignore[override]
+    def backward(ctx, *grad_outs):  # type: ignore[override]
         if not ctx.grad:
             raise RuntimeError("filter_pixels was called without a gradient for theta")
-        out, den, mom, ys, xs = ctx.saved_tensors
-        g = grad_out.to(out.dtype)
-        delta = out - ctx.img.color[ys * ctx.img.width + xs]               # ĉ_i − c̄_i (N, 3)
-        h = mom[..., 1:] - mom[..., :1] * delta[:, None, :]                # Σ_j w D_k (c̄_j − ĉ_i) (N, K, 3)
-        grad = -(h * g[:, None, :]).sum(-1) / den[:, None]
-        return grad, None, None, None, None, None, None
+        m = len(ctx.imgs)
+        saved = ctx.saved_tensors
+        grads = []
+        for i, img in enumerate(ctx.imgs):
+            out, den, mom, ys, xs = (saved[i + j * m] for j in range(5))
+            g = grad_outs[i].to(out.dtype)
+            delta = out - img.color[ys * img.width + xs]                       # ĉ_i − c̄_i (N, 3)
+            h = mom[..., 1:] - mom[..., :1] * delta[:, None, :]                # Σ_j w D_k (c̄_j − ĉ_i) (N, K, 3)
+            grads.append(-(h * g[:, None, :]).sum(-1) / den[:, None])
+        return (None, None, None, None, None, None, *grads)
 
 
-def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: torch.Tensor,
-                  config: FilterConfig, *, color_dist: torch.Tensor | None = None,
-                  backend: str = "numba") -> torch.Tensor:
-    """Filtered colour (N, 3) at pixels (ys[n], xs[n]) with per-pixel parameters theta (N, K).
-
-    ``ys``, ``xs``: LongTensor(N) pixel coordinates inside the image; ``theta`` of img's dtype, K =
-    config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR). Differentiable in theta only.
-    ``color_dist``: optional precomputed nlm_color_distance(img, ys, xs, config) for the "nlm" variant.
-    ``backend``: "numba" (default; parallel CPU kernels, per-pixel memory only) or "torch" (pure torch
-    ops chunked over window offsets; the reference the numba kernels are tested against).
-    """
-    _check_backend(backend)
+def _checked(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: torch.Tensor, config: FilterConfig,
+             color_dist: torch.Tensor | None, backend: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """filter_pixels' argument checks: (ys, xs) as flat LongTensors, and the nlm variant's colour distances."""
     ys, xs = ys.long().reshape(-1).contiguous(), xs.long().reshape(-1).contiguous()
     n = ys.shape[0]
     if theta.shape != (n, config.num_theta):
@@ -395,9 +397,46 @@ def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: 
         if nlm.shape != (n, config.window ** 2):
             raise ValueError(f"color_dist has shape {tuple(nlm.shape)}, expected ({n}, {config.window ** 2})")
         nlm = nlm.to(img.dtype).contiguous()
+    return ys, xs, nlm
+
+
+def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: torch.Tensor,
+                  config: FilterConfig, *, color_dist: torch.Tensor | None = None,
+                  backend: str = "numba") -> torch.Tensor:
+    """Filtered colour (N, 3) at pixels (ys[n], xs[n]) with per-pixel parameters theta (N, K).
+
+    ``ys``, ``xs``: LongTensor(N) pixel coordinates inside the image; ``theta`` of img's dtype, K =
+    config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR). Differentiable in theta only.
+    ``color_dist``: optional precomputed nlm_color_distance(img, ys, xs, config) for the "nlm" variant.
+    ``backend``: "numba" (default; parallel CPU kernels, per-pixel memory only) or "torch" (pure torch
+    ops chunked over window offsets; the reference the numba kernels are tested against).
+    """
+    return filter_pixels_batch([img], [ys], [xs], [theta], config,
+                               color_dists=None if color_dist is None else [color_dist], backend=backend)[0]
+
+
+def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor], xss: Sequence[torch.Tensor],
+                        thetas: Sequence[torch.Tensor], config: FilterConfig, *,
+                        color_dists: Sequence[torch.Tensor | None] | None = None,
+                        backend: str = "numba") -> list[torch.Tensor]:
+    """:func:`filter_pixels` for several images at once: entry i is ``filter_pixels(imgs[i], yss[i], xss[i],
+    thetas[i], config, color_dist=color_dists[i])``, the same values bit for bit. The numba backend runs every
+    image's pixels in one go on lbf._parallel's threads (a training step's 8 images of 512 pixels each keep
+    both cores busy instead of stopping at each image's end); the torch backend filters them one by one.
+    """
+    _check_backend(backend)
+    m = len(imgs)
+    if not (len(yss) == len(xss) == len(thetas) == m) or (color_dists is not None and len(color_dists) != m):
+        raise ValueError("filter_pixels_batch needs one ys, xs, theta (and color_dist) per image")
+    dists = [None] * m if color_dists is None else list(color_dists)
+    checked = [_checked(img, ys, xs, th, config, d, backend) for img, ys, xs, th, d in zip(imgs, yss, xss, thetas, dists)]
     if backend == "torch":
-        return _FilterFunction.apply(theta, img, ys, xs, config, nlm)
-    return _NumbaFilterFunction.apply(theta, img, ys, xs, config, nlm, torch.is_grad_enabled() and theta.requires_grad)
+        return [_FilterFunction.apply(th, img, ys, xs, config, nlm) for img, th, (ys, xs, nlm) in zip(imgs, thetas, checked)]
+    if m == 0:
+        return []
+    grad = torch.is_grad_enabled() and any(th.requires_grad for th in thetas)
+    return list(_NumbaFilterFunction.apply(list(imgs), [c[0] for c in checked], [c[1] for c in checked], config,
+                                           [c[2] for c in checked], grad, *thetas))
 
 
 def filter_image(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
