@@ -8,7 +8,7 @@ import pytest
 from lbf import channels as ch
 from lbf.features import PREPROCESS_HALO, FeatureConfig, prepare_inputs, preprocess_halo
 from lbf.features.color import COLOR_FEATURE_REACH
-from lbf.features.context import box_mean, with_context
+from lbf.features.context import replicated_box_mean, with_context
 from lbf.synthetic import synthetic_buffers
 
 from _feature_models import extra_input_checkpoint
@@ -32,13 +32,13 @@ def test_names_config_and_halo():
 
 def test_box_mean_by_hand():
     x = np.arange(12, dtype=np.float32).reshape(3, 4, 1)  # rows 0 1 2 3 / 4 5 6 7 / 8 9 10 11
-    got = box_mean(x, 1)[..., 0]
+    got = replicated_box_mean(x, 1)[..., 0]
     # corner (0, 0): rows {0, 0, 1} (edge row repeated) x columns {0, 0, 1}
     corner = (0 + 0 + 1 + 0 + 0 + 1 + 4 + 4 + 5) / 9
     assert got[0, 0] == pytest.approx(corner, rel=1e-6)
     assert got[1, 1] == pytest.approx(np.mean([0, 1, 2, 4, 5, 6, 8, 9, 10]), rel=1e-6)  # interior: plain mean
     assert got[2, 3] == pytest.approx((6 + 7 + 7 + 10 + 11 + 11 + 10 + 11 + 11) / 9, rel=1e-6)
-    np.testing.assert_array_equal(box_mean(x, 0), x)
+    np.testing.assert_array_equal(replicated_box_mean(x, 0), x)
     assert with_context(x, 0) is x
 
 
@@ -50,8 +50,8 @@ def test_box_mean_matches_a_direct_window_sum(rng):
     for dy in range(2 * r + 1):
         for dx in range(2 * r + 1):
             want += p[dy:dy + 13, dx:dx + 17]
-    np.testing.assert_allclose(box_mean(x, r), want / (2 * r + 1) ** 2, rtol=1e-5)
-    assert box_mean(x, r).dtype == np.float32
+    np.testing.assert_allclose(replicated_box_mean(x, r), want / (2 * r + 1) ** 2, rtol=1e-5)
+    assert replicated_box_mean(x, r).dtype == np.float32
 
 
 @pytest.mark.parametrize("shape, r", [((13, 17, 3), 3), ((5, 4, 2), 8), ((1, 1, 1), 1)])
@@ -69,7 +69,7 @@ def test_box_mean_adds_in_the_documented_order(rng, shape, r):
     for dx in range(1, 2 * r + 1):
         want += p[:, dx:dx + w]
     want *= np.float32(1.0 / (2 * r + 1) ** 2)
-    np.testing.assert_array_equal(box_mean(x, r), want)
+    np.testing.assert_array_equal(replicated_box_mean(x, r), want)
 
 
 def test_prepare_inputs_appends_the_box_means():
@@ -77,7 +77,7 @@ def test_prepare_inputs_appends_the_box_means():
     base, ext = prepare_inputs(b), prepare_inputs(b, CONTEXT)
     assert ext.secondary.shape == (40, 36, 72) and np.isfinite(ext.secondary).all()
     np.testing.assert_array_equal(ext.secondary[..., :36], base.secondary)
-    np.testing.assert_array_equal(ext.secondary[..., 36:], box_mean(base.secondary, 2))
+    np.testing.assert_array_equal(ext.secondary[..., 36:], replicated_box_mean(base.secondary, 2))
     assert np.abs(ext.secondary[..., 36:] - base.secondary).max() > 0  # the box does average
 
 

@@ -45,14 +45,15 @@ def _box_rows(start: int, stop: int, x: np.ndarray, r: int, out: np.ndarray) -> 
             o[i] *= scale
 
 
-def box_mean(x: np.ndarray, radius: int) -> np.ndarray:
+def replicated_box_mean(x: np.ndarray, radius: int) -> np.ndarray:
     """(H, W, C) float32 -> (H, W, C) float32: the mean over the (2r+1)x(2r+1) window, edges replicated.
 
     Separable: the 2r+1 vertically shifted rows summed in order -r..r, then the horizontal shifts; multiplied
-    by 1/(2r+1)² in float32. radius 0 returns a copy."""
+    by 1/(2r+1)² in float32. radius 0 returns a copy. (Not lbf.features._kernels.box_mean, the preprocessing's
+    planar mean over the window cut at the image edge: the two sums differ at the borders by design.)"""
     x = np.ascontiguousarray(x, np.float32)
     if x.ndim != 3:
-        raise ValueError(f"box_mean needs (H, W, C), got shape {x.shape}")
+        raise ValueError(f"replicated_box_mean needs (H, W, C), got shape {x.shape}")
     r = int(radius)
     if r < 0:
         raise ValueError(f"box radius must be >= 0, got {radius}")
@@ -65,4 +66,4 @@ def with_context(secondary: np.ndarray, radius: int) -> np.ndarray:
     """(H, W, F) -> (H, W, 2F) float32: the inputs, then their box means (radius 0: the inputs unchanged)."""
     if not radius:
         return secondary
-    return np.concatenate([secondary, box_mean(secondary, radius)], axis=2)
+    return np.concatenate([secondary, replicated_box_mean(secondary, radius)], axis=2)
