@@ -119,7 +119,6 @@ def _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, kbase, nreal, 
     neighbour's screen offset (pseg: the packed positions from the chunk's first column; x of lane k at k, y at
     BLOCK + k) − the centre's (cen[35], cen[36]); dyf the vertical offset."""
     zero = cutoff - cutoff
-    one = zero + 1
     f0, f1, f2, f3, f4, f5, f6, f7, f8, f9, f10, f11, f12 = (cen[0], cen[1], cen[2], cen[3], cen[4], cen[5],
                                                              cen[6], cen[7], cen[8], cen[9], cen[10], cen[11],
                                                              cen[12])
@@ -182,7 +181,9 @@ def _window_chunk(seg, nd, acc, cen, th, lanef, lam, cutoff, dy2, kbase, nreal, 
             g6 = lam * cd
             e += (t6 * g6) if variant == V_COLOR else g6
         wk = exp_neg(e) if e < cutoff else zero
-        wk = wk * seg[P_M * BLOCK + k] * (one if k < nreal else zero)
+        # the mask in the kernel's dtype (a float32 times an int literal's 1 would make w, and every sum of it,
+        # float64: converted per accumulator and lane, twice the cost of a pair with the gradient)
+        wk = wk * (seg[P_M * BLOCK + k] if k < nreal else zero)
         acc[k] += wk
         acc[CHUNK + k] += wk * cj0
         acc[2 * CHUNK + k] += wk * cj1
