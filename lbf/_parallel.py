@@ -64,6 +64,31 @@ def chunks(n: int, parts: int) -> list[tuple[int, int]]:
     return [(n * i // parts, n * (i + 1) // parts) for i in range(parts)] if n > 0 else []
 
 
+def _share(calls: list[tuple[Callable[..., None], int, int, tuple]], threads: int) -> None:
+    """Make the calls ``kernel(start, stop, *args)`` on this thread and ``threads - 1`` pool threads, each
+    taking the next call when it is free; raise the first error after every started call ended."""
+    todo = iter(calls)  # next() on a list iterator is atomic under the GIL
+
+    def work() -> None:
+        for kernel, start, stop, args in todo:
+            kernel(start, stop, *args)
+
+    pool = _executor(threads - 1)
+    futures = [pool.submit(work) for _ in range(threads - 1)]
+    try:
+        work()
+    finally:
+        errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
+
+
+def _nested() -> bool:
+    """True in one of the pool's threads: kernels nested in a kernel's call start no new tasks."""
+    return threading.current_thread().name.startswith(_PREFIX)
+
+
 def run(kernel: Callable[..., None], n_items: int, *args, threads: int | None = None) -> None:
     """Call ``kernel(start, stop, *args)`` for chunks covering items ``[0, n_items)``.
 
@@ -76,24 +101,10 @@ def run(kernel: Callable[..., None], n_items: int, *args, threads: int | None = 
         return
     t = num_threads() if threads is None else max(1, int(threads))
     t = min(t, n)
-    if t == 1 or threading.current_thread().name.startswith(_PREFIX):  # nested in a pool thread: no new tasks
+    if t == 1 or _nested():
         kernel(0, n, *args)
         return
-    todo = iter(chunks(n, t * _CHUNKS_PER_THREAD))  # next() on a list iterator is atomic under the GIL
-
-    def work() -> None:
-        for start, stop in todo:
-            kernel(start, stop, *args)
-
-    pool = _executor(t - 1)
-    futures = [pool.submit(work) for _ in range(t - 1)]
-    try:
-        work()
-    finally:
-        errors = [f.exception() for f in futures]
-    for e in errors:
-        if e is not None:
-            raise e
+    _share([(kernel, start, stop, args) for start, stop in chunks(n, t * _CHUNKS_PER_THREAD)], t)
 
 
 def run_many(tasks: Sequence[tuple[Callable[..., None], int, tuple]], threads: int | None = None) -> None:
@@ -109,27 +120,13 @@ def run_many(tasks: Sequence[tuple[Callable[..., None], int, tuple]], threads: i
     total = sum(n for _, n, _ in tasks)
     t = num_threads() if threads is None else max(1, int(threads))
     t = min(t, total)
-    if t == 1 or threading.current_thread().name.startswith(_PREFIX):
+    if t == 1 or _nested():
         for kernel, n, args in tasks:
             kernel(0, n, *args)
         return
     target = 2 * t * _CHUNKS_PER_THREAD
-    todo = iter([(kernel, start, stop, args) for kernel, n, args in tasks
-                 for start, stop in chunks(n, -(-target * n // total))])
-
-    def work() -> None:
-        for kernel, start, stop, args in todo:
-            kernel(start, stop, *args)
-
-    pool = _executor(t - 1)
-    futures = [pool.submit(work) for _ in range(t - 1)]
-    try:
-        work()
-    finally:
-        errors = [f.exception() for f in futures]
-    for e in errors:
-        if e is not None:
-            raise e
+    _share([(kernel, start, stop, args) for kernel, n, args in tasks
+            for start, stop in chunks(n, -(-target * n // total))], t)
 
 
 __all__ = ["run", "run_many", "chunks", "num_threads", "set_num_threads"]
