@@ -14,7 +14,8 @@ synthetic scene (lbf.synthetic + lbf.features.prepare_inputs), r = 27 unless --r
   --no-torch, the peer torch filter_pixels (no grad) over the same pixels in the same child;
 - ``train``: the training filter at the training loop's real batch shape (lbf.train defaults: --images-per-batch
   images of --train-size, --batch-pixels / images random pixels each, one filter_pixels_batch call for them (the
-  previous kernels: one filter_pixels call per image, as the loop made them before), the losses summed, one backward), numba backend, float32: forward + backward per step in ms and pixels per
+  previous kernels: one filter_pixels call per image, as the loop made them before), the losses summed, one
+  backward), numba backend, float32: forward + backward per step in ms and pixels per
   second; then whole optimiser steps (lbf.train.loop.train_step: network, filter, loss, backward, clipping,
   Adam) with that filter. With --ab the previous kernels (bench/_train_reference.py) alternate with the new
   ones in the same child, with their ratios, the filter's share of a step and the largest differences of

@@ -429,9 +429,11 @@ def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor
     if not (len(yss) == len(xss) == len(thetas) == m) or (color_dists is not None and len(color_dists) != m):
         raise ValueError("filter_pixels_batch needs one ys, xs, theta (and color_dist) per image")
     dists = [None] * m if color_dists is None else list(color_dists)
-    checked = [_checked(img, ys, xs, th, config, d, backend) for img, ys, xs, th, d in zip(imgs, yss, xss, thetas, dists)]
+    checked = [_checked(img, ys, xs, th, config, d, backend)
+               for img, ys, xs, th, d in zip(imgs, yss, xss, thetas, dists)]
     if backend == "torch":
-        return [_FilterFunction.apply(th, img, ys, xs, config, nlm) for img, th, (ys, xs, nlm) in zip(imgs, thetas, checked)]
+        return [_FilterFunction.apply(th, img, ys, xs, config, nlm)
+                for img, th, (ys, xs, nlm) in zip(imgs, thetas, checked)]
     if m == 0:
         return []
     grad = torch.is_grad_enabled() and any(th.requires_grad for th in thetas)
