@@ -352,13 +352,13 @@ class _NumbaFilterFunction(torch.autograd.Function):
     def forward(ctx, imgs, yss, xss, config, nlms, grad, *thetas):  # type: ignore[override]
         from lbf import _parallel
 
-        jobs = [_numba_task(img, ys, xs, np.ascontiguousarray(th.detach().numpy()), config, nlm, grad)
-                for img, ys, xs, th, nlm in zip(imgs, yss, xss, thetas, nlms)]
-        _parallel.run_many([job[0] for job in jobs])
-        outs = [torch.from_numpy(job[1]) for job in jobs]
+        tasks, outs, dens, moms = zip(*(
+            _numba_task(img, ys, xs, np.ascontiguousarray(th.detach().numpy()), config, nlm, grad)
+            for img, ys, xs, th, nlm in zip(imgs, yss, xss, thetas, nlms)))
+        _parallel.run_many(tasks)
+        outs = [torch.from_numpy(o) for o in outs]
         if grad:
-            ctx.save_for_backward(*outs, *(torch.from_numpy(job[2]) for job in jobs),
-                                  *(torch.from_numpy(job[3]) for job in jobs), *yss, *xss)
+            ctx.save_for_backward(*outs, *map(torch.from_numpy, dens), *map(torch.from_numpy, moms), *yss, *xss)
             ctx.imgs = imgs
         ctx.grad = grad
         return tuple(o.clone() for o in outs)
