@@ -68,7 +68,7 @@ class ConvMLP(nn.Module):
         super().__init__()
         layers = _linears(net)
         mean, std = net.feature_mean.detach(), net.feature_std.detach()
-        scale = 1.0 / (std.double() + STD_EPS)
+        scale = torch.where(net.constant_features(), 0.0, 1.0 / (std.double() + STD_EPS))  # as LBFNet.standardise
         convs = []
         for i, lin in enumerate(layers):
             w = lin.weight.detach().double()

@@ -15,6 +15,12 @@ SIGMOID_CLAMP = (-10.0, 80.0)
 SOFTPLUS_CAP = 10.0
 #: Added to the feature standard deviation when standardising, z = (v − μ)/(σ + STD_EPS).
 STD_EPS = 1e-6
+#: A feature whose training standard deviation is at most this fraction of its mean's magnitude (or 0) was
+#: constant over the training images (e.g. the sampling rate 1/spp of a single-spp dataset; float32 holds
+#: ~7 digits, so a smaller spread is rounding): it is standardised to 0 instead of divided by STD_EPS.
+#: Its weights never saw a non-zero input, and (v − μ)/1e-6 of another value would saturate every hidden
+#: unit; folding 1/1e-6 into the exported first layer would also cost the export its float32 accuracy.
+CONSTANT_FEATURE_REL_STD = 1e-6
 
 #: The untrained net outputs filter.config.TYPICAL_THETA (at the training-mean input), so it already
 #: filters sensibly; values below this floor (world: 0) start at the floor, as softplus never reaches 0.
@@ -76,9 +82,15 @@ class LBFNet(nn.Module):
                 target = max(TYPICAL_THETA[names[k]], INITIAL_THETA_FLOOR) if k < len(names) else 0.1
                 self.output.bias[k] = _inverse_softplus(target)
 
+    def constant_features(self) -> torch.Tensor:
+        """(n_inputs,) bool: features that were constant over the training images (CONSTANT_FEATURE_REL_STD)."""
+        return self.feature_std <= CONSTANT_FEATURE_REL_STD * self.feature_mean.abs()
+
     def standardise(self, raw: torch.Tensor) -> torch.Tensor:
-        """z = (v − μ)/(σ + 1e-6), (N, n_inputs)."""
-        return (raw - self.feature_mean) / (self.feature_std + STD_EPS)
+        """z = (v − μ)/(σ + 1e-6), (N, n_inputs); 0 for the constant features (constant_features)."""
+        z = (raw - self.feature_mean) / (self.feature_std + STD_EPS)
+        const = self.constant_features()
+        return torch.where(const, torch.zeros((), dtype=z.dtype), z) if bool(const.any()) else z
 
     def forward(self, raw_secondary: torch.Tensor) -> torch.Tensor:
         x = self.standardise(raw_secondary.to(self.feature_mean.dtype))

@@ -63,6 +63,28 @@ def test_onnxruntime_matches_torch_at_dynamic_sizes(tmp_path, rng, variant):
         assert want.std() > 0.05  # the outputs really vary: the comparison is not of constants
 
 
+def test_feature_constant_in_training_exports_accurately(tmp_path, rng):
+    """A feature constant over the training images (std 0, here a large mean) is left out of the folded first
+    layer: onnxruntime matches torch to float32 accuracy, also where that feature takes other values. Folding
+    its 1/(0 + 1e-6) into the weights cost 3e-3 relative on a model trained at one spp."""
+    ckpt, net = make_checkpoint(4)
+    mean, std = net.feature_mean.numpy().copy(), net.feature_std.numpy().copy()
+    mean[30], std[30] = 0.25, 0.0
+    net.set_standardisation(mean, std)
+    with torch.no_grad():
+        net.hidden_layers[0].weight[:, 30] = 0.15
+    ckpt = {**ckpt, **net.to_checkpoint()}
+    path = tmp_path / "m.onnx"
+    export_checkpoint(ckpt, path)
+    raw = (mean + 2.0 * std * rng.standard_normal((9, 10, 36))).astype(np.float32)
+    raw[..., 30] = rng.choice([0.25, 0.125, 1 / 32], size=(9, 10))
+    got = om.ThetaModel(path, threads=1).predict(raw)
+    want = _torch_theta(net, raw)
+    assert (np.abs(got - want) / np.maximum(np.abs(want), 1e-6)).max() < 1e-5
+    raw[..., 30] = 0.25  # the feature's value does not matter
+    np.testing.assert_array_equal(om.ThetaModel(path, threads=1).predict(raw), got)
+
+
 def test_banded_prediction_equals_one_pass(tmp_path, rng):
     ckpt, _ = make_checkpoint(2)
     export_checkpoint(ckpt, tmp_path / "m.onnx")

@@ -42,6 +42,26 @@ def test_standardisation_by_hand():
     np.testing.assert_allclose(z.numpy(), 4.0 / (2.0 + 1e-6), rtol=1e-6)
 
 
+def test_features_constant_in_training_standardise_to_zero():
+    """A feature with training std 0 (e.g. the sampling rate of a single-spp dataset) is ignored, whatever its
+    value at inference; the others keep (v − μ)/(σ + 1e-6)."""
+    mean = np.full(36, 1.0, np.float32)
+    mean[30] = 0.25  # 1/spp of a 4-spp-only training set
+    std = np.full(36, 2.0, np.float32)
+    std[30] = 0.0
+    std[5] = 1e-8 * 1.0  # below 1e-6 of its mean: rounding noise of a constant, also ignored
+    net = LBFNet(feature_mean=mean, feature_std=std)
+    assert net.constant_features().nonzero().flatten().tolist() == [5, 30]
+    x = torch.from_numpy(mean + 4.0).reshape(1, 36)
+    x[0, 30] = 0.125  # an 8-spp input: without the rule z = -125000, every hidden unit saturated
+    z = net.standardise(x).numpy()[0]
+    assert z[30] == 0.0 and z[5] == 0.0
+    np.testing.assert_allclose(np.delete(z, [5, 30]), 4.0 / (2.0 + 1e-6), rtol=1e-6)
+    # a feature whose std is small in absolute terms but not relative to its mean still counts
+    small = LBFNet(feature_mean=np.zeros(36, np.float32), feature_std=np.full(36, 1e-3, np.float32))
+    assert not small.constant_features().any()
+
+
 def test_caps():
     net = LBFNet(n_inputs=1, hidden=(1,), n_outputs=1)
     with torch.no_grad():

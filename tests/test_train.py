@@ -120,6 +120,31 @@ def test_nlm_variant_trains_and_exports(dataset, tmp_path):
     assert np.isfinite(ck["metrics"]["val_relmse"])
 
 
+def test_single_spp_training_ignores_the_constant_sampling_rate_and_exports(dataset, tmp_path):
+    """Trained at one spp, the sampling rate is the same for every pixel: the log names it, the net ignores
+    it (so an input at another spp gets the same θ), and the export passes its onnxruntime check (it failed
+    with 3e-3 relative before, from 1/(0 + 1e-6) folded into the first layer)."""
+    import torch
+
+    from lbf.export.onnx_export import export_checkpoint, verify_export
+    from lbf.model import LBFNet
+    from lbf.train.loop import train
+
+    run, lines = tmp_path / "one_spp", []
+    train(_cfg(dataset, run, spp=(4,), epochs=1), log=lines.append)
+    assert any("not an input of the network: sampling_rate" in line for line in lines)
+    ck = _state(run)
+    net = LBFNet.from_checkpoint(ck)
+    assert net.constant_features().nonzero().flatten().tolist() == [30]
+    raw = torch.rand(5, 36) + net.feature_mean
+    other = raw.clone()
+    other[:, 30] = 1.0 / 16
+    with torch.no_grad():
+        assert torch.equal(net(raw), net(other))
+    export_checkpoint(ck, tmp_path / "m.onnx")
+    assert verify_export(net, tmp_path / "m.onnx") < 1e-5
+
+
 # --- issue 10: defects of lbf train, each test failed before its fix ----------------------------------------------
 
 def _argv(data, out, **kw):

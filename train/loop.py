@@ -553,6 +553,9 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> dict[str, Any
             log(f"resuming {paths.run} after epoch {state.epoch}")
         else:
             state = fresh_state(cfg, data)
+            const = [n for n, c in zip(cfg.feature_config().feature_names, state.net.constant_features().tolist()) if c]
+            if const:
+                log(f"constant over the training images, so not an input of the network: {', '.join(const)}")
         if dctx.is_rank0:
             with naming_full_disk(paths.config):
                 save_config(paths.config, cfg)
