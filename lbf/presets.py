@@ -32,7 +32,12 @@ PAPER_FILTER: Final[dict[str, Any]] = {
     "exponent_cutoff": MAX_EXPONENT_CUTOFF,  # 6. no exponent cutoff (float32's normal range ends at exp(-87))
     "color_coefficient": 0.01,         #    and the colour coefficient 0.01 (ours 1/98)
     "color_distance": "linear",        # 7. the colour term on the linear colour (ours: compressed, trained with auto)
+    "albedo_demodulation": False,      # 8. the colour itself is filtered (ours: divided by the albedo first)
 }
+#: FilterConfig fields of "ours" that differ from FilterConfig's defaults. The defaults stay off so that a model
+#: or method that does not ask for albedo demodulation (the fixed-θ ablation, models exported before it) runs
+#: without it; lbf train's default recipe turns it on.
+OURS_FILTER: Final[dict[str, Any]] = {"albedo_demodulation": True}
 
 
 def _check(name: str) -> None:
@@ -47,9 +52,9 @@ def feature_fields(name: str) -> dict[str, Any]:
 
 
 def filter_fields(name: str) -> dict[str, Any]:
-    """The FilterConfig fields preset ``name`` sets (empty for "ours": the defaults)."""
+    """The FilterConfig fields preset ``name`` sets (OURS_FILTER for "ours", PAPER_FILTER for "paper")."""
     _check(name)
-    return dict(PAPER_FILTER) if name == "paper" else {}
+    return dict(PAPER_FILTER) if name == "paper" else dict(OURS_FILTER)
 
 
 def feature_config(name: str, **override: Any) -> FeatureConfig:

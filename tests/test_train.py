@@ -678,3 +678,22 @@ def test_color_distance_auto_resolves_by_variant_and_old_runs_resume_linear(data
     with pytest.raises(Exception, match="color_distance: saved 'linear', given 'auto'"):
         check_run_folder(_cfg(dataset, old))
     check_run_folder(replace(_cfg(dataset, old), color_distance="linear"))
+
+
+def test_run_from_before_albedo_demodulation_resumes_only_without_it(dataset, tmp_path):
+    """A config.json without albedo_demodulation was trained without it: the default (on) is refused there,
+    --no-albedo-demodulation accepted; a new run records the field."""
+    from dataclasses import replace
+
+    from lbf.config import config_to_dict
+    from lbf.train.loop import check_run_folder
+
+    assert _cfg(dataset, tmp_path).albedo_demodulation is True
+    old = tmp_path / "old"
+    old.mkdir()
+    saved = config_to_dict(_cfg(dataset, old))
+    del saved["albedo_demodulation"]
+    (old / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(Exception, match="albedo_demodulation: saved False, given True"):
+        check_run_folder(_cfg(dataset, old))
+    check_run_folder(replace(_cfg(dataset, old), albedo_demodulation=False))

@@ -98,6 +98,10 @@ class TrainConfig:
         "filter weight 0 from this exponent on (87: none, the end of float32's normal range)"))
     color_coefficient: float = field(default=1.0 / 98.0, metadata=_h("lambda of the filter's colour term "
                                                                      "(1/98 ours, 0.01 the LBF authors' code)"))
+    albedo_demodulation: bool = field(default=True, metadata=_h(
+        "filter the colour divided by the pixel's prefiltered first-hit texture and multiply the output by it "
+        "again (texture detail kept; docs/filter.md, \"Albedo demodulation\"; not in the LBF paper; "
+        "--no-albedo-demodulation: the paper's filter)"))
     output_spike_ddof: int = field(default=0, metadata=_h("post-filter spike test's std: 1/(n - ddof), 0 or 1"))
     output_spike_min_neighbours: int = field(default=5, metadata=_h(
         "post-filter spike test: pixels with fewer in-image neighbours are not tested (3: every pixel)"))

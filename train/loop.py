@@ -61,7 +61,8 @@ class NonFiniteTraining(LbfError):
 def filter_config_of(cfg: TrainConfig) -> FilterConfig:
     return FilterConfig(radius=cfg.radius, variant=cfg.variant, color_coefficient=cfg.color_coefficient,
                         color_distance=resolved_color_distance(cfg), spatial=cfg.spatial,
-                        exponent_cutoff=cfg.exponent_cutoff, output_spike_ddof=cfg.output_spike_ddof,
+                        exponent_cutoff=cfg.exponent_cutoff, albedo_demodulation=cfg.albedo_demodulation,
+                        output_spike_ddof=cfg.output_spike_ddof,
                         output_spike_min_neighbours=cfg.output_spike_min_neighbours)
 
 
@@ -160,7 +161,7 @@ class _ImageBank:
         from lbf.train.data import reference_weights
 
         self.images = images
-        self.tensors = [image_tensors(im.inputs, torch.float32) for im in images]
+        self.tensors = [image_tensors(im.inputs, torch.float32, fcfg) for im in images]
         self.secondary = [torch.from_numpy(im.inputs.secondary.reshape(-1, im.inputs.secondary.shape[-1]))
                           for im in images]
         self.reference = [torch.from_numpy(im.reference.reshape(-1, 3)) for im in images]
@@ -257,9 +258,12 @@ def check_run_folder(cfg: TrainConfig) -> RunPaths:
                          f"checkpoints/, metrics.csv)")
     if paths.config.exists():
         saved = load_config(paths.config, TrainConfig)
-        if "color_distance" not in json.loads(paths.config.read_text()):
+        written = json.loads(paths.config.read_text())
+        if "color_distance" not in written:
             # a run from before the option trained with the linear colour term (auto would now mean compressed)
             saved = dataclasses.replace(saved, color_distance="linear")
+        if "albedo_demodulation" not in written:  # likewise: trained before demodulation existed, without it
+            saved = dataclasses.replace(saved, albedo_demodulation=False)
         check_same_config(config_to_dict(saved), config_to_dict(cfg), RESUMABLE_FIELDS, str(paths.run))
     return paths
 

@@ -173,7 +173,7 @@ def fit_theta(inputs: FilterInputs | Sequence[FilterInputs], reference: np.ndarr
     if not realisations:
         raise ValueError("fit_theta needs at least one input")
     inputs = realisations[0]
-    imgs = [image_tensors(r, torch.float32) for r in realisations]
+    imgs = [image_tensors(r, torch.float32, fcfg) for r in realisations]
     ref_all = torch.from_numpy(np.ascontiguousarray(reference, np.float32).reshape(-1, 3))
     theta_out = np.empty((n, k), np.float32)
     out = np.empty((n, 3), np.float32)
@@ -229,7 +229,7 @@ def apply_theta(inputs: FilterInputs, ys: np.ndarray, xs: np.ndarray, theta: np.
 
     ys = np.asarray(ys, np.int64).reshape(-1)
     xs = np.asarray(xs, np.int64).reshape(-1)
-    img = image_tensors(inputs, torch.float32)
+    img = image_tensors(inputs, torch.float32, fcfg)
     out = np.empty((ys.shape[0], 3), np.float32)
     with torch.no_grad():
         for c0 in range(0, ys.shape[0], chunk_pixels):

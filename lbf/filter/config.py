@@ -71,6 +71,10 @@ class FilterConfig:
     exponent_cutoff: float = field(default=EXPONENT_CUTOFF, metadata={
         "help": f"neighbours whose exponent is >= this get weight 0 (at most {MAX_EXPONENT_CUTOFF:g}: the end of "
                 f"float32's normal range, i.e. no cutoff)"})
+    albedo_demodulation: bool = field(default=False, metadata={
+        "help": "average the colour divided by the pixel's (prefiltered, floored) first-hit texture and multiply "
+                "the output by it again: the filter then smooths what multiplies the albedo and keeps texture "
+                "detail (lbf.filter.demodulation; not in the LBF paper)"})
     output_spike_ddof: int = field(default=0, metadata={
         "help": "post-filter spike test: standard deviation of the neighbours with 1/(n - ddof) (0: population, "
                 "1: sample std as in the LBF authors' code)"})
@@ -105,6 +109,8 @@ class FilterConfig:
                              f"variants, not 'nlm'")
         if not 0 < self.exponent_cutoff <= MAX_EXPONENT_CUTOFF:
             raise ValueError(f"exponent_cutoff must be in (0, {MAX_EXPONENT_CUTOFF:g}], got {self.exponent_cutoff!r}")
+        if not isinstance(self.albedo_demodulation, bool):
+            raise ValueError(f"albedo_demodulation must be true or false, got {self.albedo_demodulation!r}")
         if self.output_spike_ddof not in (0, 1):
             raise ValueError(f"output_spike_ddof must be 0 or 1, got {self.output_spike_ddof!r}")
         if not isinstance(self.output_spike_min_neighbours, int) or not 2 <= self.output_spike_min_neighbours <= 8:

@@ -35,6 +35,7 @@ from numba.extending import intrinsic
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
 from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig, distance_color
+from lbf.filter.demodulation import demodulated
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
 
@@ -723,6 +724,8 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     THETA_COLOR_WEIGHT for "bilateral_color"), all >= 0.
     ``tile`` has no effect (kept for callers that pass one): the work items of every variant are bands of
     BAND_H rows, and the result does not depend on the thread count, bit for bit.
+    With ``config.albedo_demodulation`` the kernels filter lbf.filter.demodulation.demodulated(inputs) and the
+    output is multiplied by its remodulation factor.
     Raises ValueError on a shape mismatch, non-finite or negative theta, or (nlm) a patch radius above
     NLM_MAX_PATCH_RADIUS.
     """
@@ -738,6 +741,14 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         # every exponent is then >= 0, which the fast exp and the cutoff rely on (LBFNet outputs are > 0)
         raise ValueError("theta has negative values; the filter parameters must be >= 0")
     theta = theta.astype(np.float32, copy=False)
+    inputs, remodulation = demodulated(inputs, config)
+    out = _filter(inputs, theta, config)
+    return out if remodulation is None else np.multiply(out, remodulation, out=out)
+
+
+def _filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig) -> np.ndarray:
+    """apply_filter's kernels on checked float32 ``theta`` (demodulation done by the caller)."""
+    h, w = inputs.height, inputs.width
     if config.variant == "nlm":
         col, cvar, feat, coef, theta0 = planar_inputs(inputs, theta, config)
         return _run_nlm(col, cvar, feat, coef, theta0, np.ascontiguousarray(theta[..., 6]), config.radius,

@@ -34,6 +34,7 @@ import torch
 
 from lbf import channels as ch
 from lbf.filter.config import COLOR_VAR_EPS, FilterConfig, distance_color
+from lbf.filter.demodulation import demodulated
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
 
 #: Upper bound on the elements of one chunk's largest temporary (neighbours × 13 feature channels).
@@ -52,6 +53,9 @@ class ImageTensors:
     height: int
     width: int
     screen_offset: torch.Tensor | None = None  # (H*W, 2) mean sample position − pixel centre (x, y), or None
+    #: (H*W, 3) factor m of an albedo-demodulating config (lbf.filter.demodulation): the colour above is
+    #: already divided by it, filter_pixels multiplies its outputs by it; None: built without demodulation
+    remodulation: torch.Tensor | None = None
     planar: dict = field(default_factory=dict, repr=False, compare=False)  # name -> (C, H, W) ndarray
     _padded: dict = field(default_factory=dict, repr=False, compare=False)  # pad -> padded colour/var
     _packed: dict = field(default_factory=dict, repr=False, compare=False)  # (radius, mode) -> pack_image
@@ -111,10 +115,15 @@ class ImageTensors:
         return self._packed_pos[radius]
 
 
-def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32) -> ImageTensors:
-    """Wrap ``inputs`` (float32 HWC arrays) as tensors of ``dtype`` (float32 or float64) for filter_pixels."""
+def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32,
+                  config: FilterConfig | None = None) -> ImageTensors:
+    """Wrap ``inputs`` (float32 HWC arrays) as tensors of ``dtype`` (float32 or float64) for filter_pixels.
+
+    A ``config`` with albedo_demodulation stores the demodulated colour and its factor (filter_pixels
+    refuses a demodulating config on tensors built without it, and the reverse)."""
     if dtype not in (torch.float32, torch.float64):
         raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+    inputs, remodulation = demodulated(inputs, config)
     h, w = inputs.height, inputs.width
     npdt = np.float32 if dtype == torch.float32 else np.float64
 
@@ -131,6 +140,7 @@ def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32) -> I
         names["screen_offset"] = off
     return ImageTensors(flat(inputs.color), flat(inputs.color_var), flat(inputs.features),
                         flat(inputs.feature_var), h, w, None if off is None else flat(off),
+                        None if remodulation is None else flat(remodulation),
                         planar={k: planar(v) for k, v in names.items()})
 
 
@@ -429,22 +439,33 @@ def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor
     if not (len(yss) == len(xss) == len(thetas) == m) or (color_dists is not None and len(color_dists) != m):
         raise ValueError("filter_pixels_batch needs one ys, xs, theta (and color_dist) per image")
     dists = [None] * m if color_dists is None else list(color_dists)
+    for img in imgs:
+        if (img.remodulation is not None) != config.albedo_demodulation:
+            raise ValueError("the filter config " + ("demodulates the albedo but the image tensors were built "
+                             "without it" if config.albedo_demodulation else "does not demodulate the albedo but "
+                             "the image tensors were built for a config that does") + ": pass the config to "
+                             "image_tensors")
     checked = [_checked(img, ys, xs, th, config, d, backend)
                for img, ys, xs, th, d in zip(imgs, yss, xss, thetas, dists)]
     if backend == "torch":
-        return [_FilterFunction.apply(th, img, ys, xs, config, nlm)
+        outs = [_FilterFunction.apply(th, img, ys, xs, config, nlm)
                 for img, th, (ys, xs, nlm) in zip(imgs, thetas, checked)]
-    if m == 0:
+    elif m == 0:
         return []
-    grad = torch.is_grad_enabled() and any(th.requires_grad for th in thetas)
-    return list(_NumbaFilterFunction.apply(list(imgs), [c[0] for c in checked], [c[1] for c in checked], config,
-                                           [c[2] for c in checked], grad, *thetas))
+    else:
+        grad = torch.is_grad_enabled() and any(th.requires_grad for th in thetas)
+        outs = list(_NumbaFilterFunction.apply(list(imgs), [c[0] for c in checked], [c[1] for c in checked],
+                                               config, [c[2] for c in checked], grad, *thetas))
+    if not config.albedo_demodulation:
+        return outs
+    return [out * img.remodulation[ys * img.width + xs]
+            for out, img, (ys, xs, _) in zip(outs, imgs, checked)]
 
 
 def filter_image(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
                  dtype: torch.dtype = torch.float64, backend: str = "numba") -> np.ndarray:
     """Whole-image reference evaluation (for tests / small images): (H, W, 3) float32 from theta (H, W, K)."""
-    img = image_tensors(inputs, dtype)
+    img = image_tensors(inputs, dtype, config)
     ys, xs = torch.meshgrid(torch.arange(img.height), torch.arange(img.width), indexing="ij")
     th = torch.from_numpy(np.ascontiguousarray(theta.reshape(-1, theta.shape[-1]))).to(dtype)
     with torch.no_grad():
