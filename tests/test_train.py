@@ -652,13 +652,23 @@ def test_image_weights_keep_sources_apart(monkeypatch, tmp_path):
     assert weighting.image_weights(ims, "baseline", 3, 0.01, tmp_path) == pytest.approx([0.5, 2.0])  # cached apart
 
 
+def _run_folder_without(dataset, run, field: str):
+    """A run folder whose config.json lacks ``field``, as written before that option existed."""
+    from lbf.config import config_to_dict
+
+    run.mkdir()
+    saved = config_to_dict(_cfg(dataset, run))
+    del saved[field]
+    (run / "config.json").write_text(json.dumps(saved))
+    return run
+
+
 def test_color_distance_auto_resolves_by_variant_and_old_runs_resume_linear(dataset, tmp_path):
     """auto = compressed for the bilateral variants, linear for nlm; compressed + nlm is a usage error; a run
     folder saved before the option existed (no color_distance in config.json) counts as linear, so auto is
     refused there and --color-distance linear accepted."""
     from dataclasses import replace
 
-    from lbf.config import config_to_dict
     from lbf.errors import UsageError
     from lbf.train.loop import check_run_folder, filter_config_of
 
@@ -670,11 +680,7 @@ def test_color_distance_auto_resolves_by_variant_and_old_runs_resume_linear(data
         _cfg(dataset, tmp_path / "c", variant="nlm", color_distance="compressed_local").validate()
     assert filter_config_of(_cfg(dataset, tmp_path / "d", color_distance="compressed_local")).color_distance \
         == "compressed_local"
-    old = tmp_path / "old"
-    old.mkdir()
-    saved = config_to_dict(_cfg(dataset, old))
-    del saved["color_distance"]
-    (old / "config.json").write_text(json.dumps(saved))
+    old = _run_folder_without(dataset, tmp_path / "old", "color_distance")
     with pytest.raises(Exception, match="color_distance: saved 'linear', given 'auto'"):
         check_run_folder(_cfg(dataset, old))
     check_run_folder(replace(_cfg(dataset, old), color_distance="linear"))
@@ -685,15 +691,10 @@ def test_run_from_before_albedo_demodulation_resumes_only_without_it(dataset, tm
     --no-albedo-demodulation accepted; a new run records the field."""
     from dataclasses import replace
 
-    from lbf.config import config_to_dict
     from lbf.train.loop import check_run_folder
 
     assert _cfg(dataset, tmp_path).albedo_demodulation is True
-    old = tmp_path / "old"
-    old.mkdir()
-    saved = config_to_dict(_cfg(dataset, old))
-    del saved["albedo_demodulation"]
-    (old / "config.json").write_text(json.dumps(saved))
+    old = _run_folder_without(dataset, tmp_path / "old", "albedo_demodulation")
     with pytest.raises(Exception, match="albedo_demodulation: saved False, given True"):
         check_run_folder(_cfg(dataset, old))
     check_run_folder(replace(_cfg(dataset, old), albedo_demodulation=False))
