@@ -122,9 +122,10 @@ def test_default_model_missing_is_a_clear_error(monkeypatch, tmp_path):
 
 
 @pytest.mark.slow  # ~10 s warm; minutes when numba has to compile the features on a loaded machine
-def test_lbf_tiled_equals_untiled(tmp_path):
+@pytest.mark.parametrize("demodulate", [False, True])
+def test_lbf_tiled_equals_untiled(tmp_path, demodulate):
     pytest.importorskip("lbf.features")
-    model = export_model(tmp_path / "m.onnx", radius=4)
+    model = export_model(tmp_path / "m.onnx", radius=4, albedo_demodulation=demodulate)
     from lbf.features import PREPROCESS_HALO
 
     den = method.LBFDenoiser(model=model, tile=16)  # rounded up to TILE_ALIGN (64), as is the halo
