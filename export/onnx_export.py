@@ -82,13 +82,17 @@ class ConvMLP(nn.Module):
                 conv.bias.copy_(b.float())
             convs.append(conv)
         self.layers = nn.ModuleList(convs)
+        # LBFNet's theta_floor, (1, K, 1, 1); None keeps the graph of a model without one unchanged
+        self.theta_floor = (net.theta_floor.detach().float().reshape(1, -1, 1, 1).clone()
+                            if net.has_theta_floor else None)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         # The same caps as LBFNet.forward (lbf.model constants); the export test compares the two.
         x = features
         for conv in self.layers[:-1]:
             x = torch.sigmoid(conv(x).clamp(*SIGMOID_CLAMP))
-        return nn.functional.softplus(self.layers[-1](x).clamp(max=SOFTPLUS_CAP))
+        theta = nn.functional.softplus(self.layers[-1](x).clamp(max=SOFTPLUS_CAP))
+        return theta if self.theta_floor is None else theta + self.theta_floor
 
 
 def build_metadata(ckpt: dict[str, Any], config: FilterConfig, net: LBFNet, opset: int) -> dict[str, str]:

@@ -43,7 +43,7 @@ def _as_buffer(values: Any, n: int, default: float, name: str) -> torch.Tensor:
 
 
 class LBFNet(nn.Module):
-    """MLP 36 → hidden (sigmoid) → K (softplus), input standardisation inside.
+    """MLP 36 → hidden (sigmoid) → K (softplus, plus ``theta_floor`` when given), input standardisation inside.
 
     forward(raw_secondary (N, n_inputs) float) -> theta (N, n_outputs), every value > 0, order
     channels.THETA_NAMES (+ ``extra_theta``, default THETA_NLM_COLOR, for n_outputs = 7; it only sets the
@@ -52,7 +52,8 @@ class LBFNet(nn.Module):
     """
 
     def __init__(self, n_inputs: int = 36, hidden: Sequence[int] = (10,), n_outputs: int = 6,
-                 feature_mean: Any = None, feature_std: Any = None, extra_theta: str | None = None) -> None:
+                 feature_mean: Any = None, feature_std: Any = None, extra_theta: str | None = None,
+                 theta_floor: Sequence[float] | None = None) -> None:
         super().__init__()
         #: Name of the 7th output (starts at its TYPICAL_THETA): THETA_NLM_COLOR unless given.
         self.extra_theta_name = ch.THETA_NLM_COLOR if extra_theta is None else str(extra_theta)
@@ -61,6 +62,15 @@ class LBFNet(nn.Module):
             raise ValueError(f"layer sizes must be >= 1: n_inputs={n_inputs}, hidden={hidden}, n_outputs={n_outputs}")
         self.init_kwargs: dict[str, Any] = {"n_inputs": int(n_inputs), "hidden": list(hidden),
                                             "n_outputs": int(n_outputs)}
+        floor = _as_buffer(theta_floor, int(n_outputs), 0.0, "theta_floor")
+        if (floor < 0).any():
+            raise ValueError(f"theta_floor {floor.tolist()} has negative values")
+        #: θ = floor + softplus(·): a lower bound per output; only models built with one store it, so the
+        #: graph (and the bits) of every other model are unchanged
+        self.has_theta_floor = bool((floor > 0).any())
+        if self.has_theta_floor:
+            self.init_kwargs["theta_floor"] = [float(v) for v in np.asarray(theta_floor, dtype=np.float64).reshape(-1)]
+        self.register_buffer("theta_floor", floor, persistent=False)
         self.register_buffer("feature_mean", _as_buffer(feature_mean, n_inputs, 0.0, "feature_mean"))
         std = _as_buffer(feature_std, n_inputs, 1.0, "feature_std")
         if (std < 0).any():
@@ -80,6 +90,8 @@ class LBFNet(nn.Module):
             self.output.weight.mul_(0.1)
             for k in range(self.output.out_features):
                 target = max(TYPICAL_THETA[names[k]], INITIAL_THETA_FLOOR) if k < len(names) else 0.1
+                # with a floor, the softplus part starts at what the floor leaves of the typical value
+                target = max(target - float(self.theta_floor[k]), INITIAL_THETA_FLOOR)
                 self.output.bias[k] = _inverse_softplus(target)
 
     def constant_features(self) -> torch.Tensor:
@@ -96,7 +108,8 @@ class LBFNet(nn.Module):
         x = self.standardise(raw_secondary.to(self.feature_mean.dtype))
         for layer in self.hidden_layers:
             x = torch.sigmoid(layer(x).clamp(*SIGMOID_CLAMP))
-        return nn.functional.softplus(self.output(x).clamp(max=SOFTPLUS_CAP))
+        theta = nn.functional.softplus(self.output(x).clamp(max=SOFTPLUS_CAP))
+        return theta + self.theta_floor if self.has_theta_floor else theta
 
     def set_standardisation(self, mean: Any, std: Any) -> None:
         """Replace the stored standardisation (e.g. with training-set statistics)."""

@@ -85,6 +85,25 @@ def test_feature_constant_in_training_exports_accurately(tmp_path, rng):
     np.testing.assert_array_equal(om.ThetaModel(path, threads=1).predict(raw), got)
 
 
+def test_theta_floor_is_exported(tmp_path, rng):
+    """A net trained with a colour-weight floor exports it: onnxruntime matches torch and never goes below it."""
+    ckpt, net = make_checkpoint(5, "bilateral_color")
+    floored = LBFNet(n_outputs=7, theta_floor=[0.0] * 6 + [0.3])
+    state = net.state_dict()
+    floored.load_state_dict(state)
+    ckpt = {**ckpt, **floored.to_checkpoint()}
+    path = tmp_path / "m.onnx"
+    export_checkpoint(ckpt, path)
+    mean, std = floored.feature_mean.numpy(), floored.feature_std.numpy()
+    raw = (mean + 3.0 * std * rng.standard_normal((13, 11, 36))).astype(np.float32)
+    got = om.ThetaModel(path, threads=1).predict(raw)
+    want = _torch_theta(floored, raw)
+    assert (np.abs(got - want) / np.maximum(np.abs(want), 1e-6)).max() < 1e-5
+    assert got[..., 6].min() >= np.float32(0.3)
+    np.testing.assert_allclose(want - _torch_theta(net, raw), np.broadcast_to([0] * 6 + [0.3], want.shape),
+                               atol=1e-6)
+
+
 def test_banded_prediction_equals_one_pass(tmp_path, rng):
     ckpt, _ = make_checkpoint(2)
     export_checkpoint(ckpt, tmp_path / "m.onnx")

@@ -92,6 +92,32 @@ def test_checkpoint_round_trip(tmp_path):
         LBFNet.from_checkpoint({"state_dict": {}})
 
 
+def test_theta_floor_bounds_the_output_and_keeps_the_initial_value():
+    """theta = floor + softplus(.): never below the floor, however negative the pre-activation; the untrained net
+    still starts near the typical value (the softplus part starts at typical - floor); the floor travels with
+    the checkpoint and a net without one keeps its old init_kwargs."""
+    torch.manual_seed(0)
+    floor = [0.0] * 6 + [0.25]
+    net = LBFNet(n_outputs=7, extra_theta="color_weight", theta_floor=floor)
+    assert net.init_kwargs["theta_floor"] == floor
+    with torch.no_grad():
+        net.output.bias[6] = -50.0  # softplus(-50) ~ 2e-22: theta is the floor
+    x = torch.randn(64, 36) * 10
+    theta = net(x)
+    assert torch.all(theta[:, 6] >= 0.25) and theta[:, 6].min().item() == pytest.approx(0.25, abs=1e-6)
+    back = LBFNet.from_checkpoint(net.to_checkpoint())
+    assert torch.equal(back(x), theta)
+    fresh = LBFNet(n_outputs=7, extra_theta="color_weight", theta_floor=floor)
+    start = fresh(torch.zeros(4, 36))[:, 6]
+    assert torch.all((start / TYPICAL_THETA["color_weight"] - 1).abs() < 0.5)  # typical 1.0, as without a floor
+    assert "theta_floor" not in LBFNet(n_outputs=7).init_kwargs
+    assert "theta_floor" not in LBFNet(n_outputs=7, theta_floor=[0.0] * 7).init_kwargs
+    with pytest.raises(ValueError, match="negative"):
+        LBFNet(n_outputs=7, theta_floor=[0.0] * 6 + [-0.1])
+    with pytest.raises(ValueError, match="6 values, expected 7"):
+        LBFNet(n_outputs=7, theta_floor=[0.1] * 6)
+
+
 def test_bad_standardisation_rejected():
     with pytest.raises(ValueError):
         LBFNet(feature_mean=np.zeros(5))

@@ -475,6 +475,23 @@ def test_color_weight_variant_trains_and_starts_at_lambda(dataset, tmp_path):
         assert nlm(torch.zeros(1, 36))[0, 6].item() == pytest.approx(0.5, rel=1e-5)  # the nlm default
 
 
+def test_color_weight_floor_trains_into_the_checkpoint_and_is_refused_without_the_weight(dataset, tmp_path):
+    """--color-weight-floor F: the net's 7th output is F + softplus (stored in the checkpoint's init_kwargs, so
+    the export and a resumed run rebuild it); with a variant that has no learned colour weight, a usage error."""
+    from lbf.errors import UsageError
+    from lbf.train.loop import train
+
+    run = tmp_path / "floor"
+    train(_cfg(dataset, run, epochs=1, steps_per_epoch=2, variant="bilateral_color", color_weight_floor=0.2),
+          log=lambda s: None)
+    ck = _state(run)
+    assert ck["init_kwargs"]["theta_floor"] == [0.0] * 6 + [0.2]
+    with pytest.raises(UsageError, match="--color-weight-floor 0.2: only the bilateral_color"):
+        _cfg(dataset, tmp_path / "x", color_weight_floor=0.2).validate()
+    with pytest.raises(UsageError, match="--color-weight-floor -1"):
+        _cfg(dataset, tmp_path / "y", variant="bilateral_color", color_weight_floor=-1.0).validate()
+
+
 def test_cosine_learning_rate_by_hand():
     import math
 

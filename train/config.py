@@ -102,6 +102,9 @@ class TrainConfig:
         "filter the colour divided by the pixel's prefiltered first-hit texture and multiply the output by it "
         "again (texture detail kept; docs/filter.md, \"Albedo demodulation\"; not in the LBF paper; "
         "--no-albedo-demodulation: the paper's filter)"))
+    color_weight_floor: float = field(default=0.0, metadata=_h(
+        "--variant bilateral_color: lower bound of the learned per-pixel colour weight (theta = floor + "
+        "softplus), so the colour term keeps rejecting outliers where the network turns it down; 0: none"))
     output_spike_ddof: int = field(default=0, metadata=_h("post-filter spike test's std: 1/(n - ddof), 0 or 1"))
     output_spike_min_neighbours: int = field(default=5, metadata=_h(
         "post-filter spike test: pixels with fewer in-image neighbours are not tested (3: every pixel)"))
@@ -143,6 +146,11 @@ class TrainConfig:
              f"--color-distance {self.color_distance}: the nlm variant's patch distance is linear only; "
              f"use linear or auto with --variant nlm"),
             (self.loss_epsilon > 0, f"--loss-epsilon {self.loss_epsilon}: must be > 0"),
+            (0 <= self.color_weight_floor < float("inf"),
+             f"--color-weight-floor {self.color_weight_floor}: must be a number >= 0"),
+            (self.color_weight_floor == 0 or self.variant == "bilateral_color",
+             f"--color-weight-floor {self.color_weight_floor}: only the bilateral_color variant has a learned "
+             f"colour weight (--variant bilateral_color)"),
             (self.threads >= 0, f"--threads {self.threads}: must be >= 0"),
             (self.ref_noise_target > 0 and self.ref_noise_target < float("inf"),
              f"--ref-noise-target {self.ref_noise_target}: must be a positive number"),

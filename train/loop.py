@@ -332,8 +332,11 @@ def fresh_state(cfg: TrainConfig, data: TrainData) -> TrainState:
     fcfg = filter_config_of(cfg)
     mean, std = fit_standardisation(data.train_images, seed=cfg.seed)
     extra = fcfg.theta_names[6] if fcfg.num_theta > 6 else None
+    floor = None
+    if cfg.color_weight_floor > 0:  # validate() allows it with bilateral_color only: its 7th θ is the weight
+        floor = [0.0] * (fcfg.num_theta - 1) + [float(cfg.color_weight_floor)]
     net = LBFNet(n_inputs=len(cfg.feature_config().feature_names), hidden=tuple(cfg.hidden), n_outputs=fcfg.num_theta,
-                 feature_mean=mean, feature_std=std, extra_theta=extra)
+                 feature_mean=mean, feature_std=std, extra_theta=extra, theta_floor=floor)
     return TrainState(net, torch.optim.Adam(net.parameters(), lr=cfg.lr), rng)
 
 
