@@ -492,6 +492,23 @@ def test_color_weight_floor_trains_into_the_checkpoint_and_is_refused_without_th
         _cfg(dataset, tmp_path / "y", variant="bilateral_color", color_weight_floor=-1.0).validate()
 
 
+def test_color_guard_reaches_the_filter_config_and_is_refused_without_the_weight(dataset, tmp_path):
+    """--color-guard-radius R / --color-guard-threshold T go into the run's FilterConfig (so the exported model
+    and lbf denoise guard the same way); with a variant that has no learned colour weight, a usage error."""
+    from lbf.errors import UsageError
+    from lbf.train.loop import filter_config_of
+
+    fcfg = filter_config_of(_cfg(dataset, tmp_path / "g", variant="bilateral_color", color_guard_radius=6,
+                                 color_guard_threshold=0.3))
+    assert (fcfg.color_guard_radius, fcfg.color_guard_threshold) == (6, 0.3)
+    assert filter_config_of(_cfg(dataset, tmp_path / "h")).color_guard_radius == 0
+    with pytest.raises(UsageError, match="--color-guard-radius 6: only the bilateral_color"):
+        _cfg(dataset, tmp_path / "x", color_guard_radius=6).validate()
+    with pytest.raises(UsageError, match="--color-guard-threshold 1.5"):
+        _cfg(dataset, tmp_path / "y", variant="bilateral_color", color_guard_radius=6,
+             color_guard_threshold=1.5).validate()
+
+
 def test_cosine_learning_rate_by_hand():
     import math
 

@@ -105,6 +105,11 @@ class TrainConfig:
     color_weight_floor: float = field(default=0.0, metadata=_h(
         "--variant bilateral_color: lower bound of the learned per-pixel colour weight (theta = floor + "
         "softplus), so the colour term keeps rejecting outliers where the network turns it down; 0: none"))
+    color_guard_radius: int = field(default=0, metadata=_h(
+        "--variant bilateral_color: raise the learned colour weight to >= 1 at pixels with a much brighter pixel "
+        "within this radius (lbf.filter.color_guard, docs/filter.md); 0: off"))
+    color_guard_threshold: float = field(default=0.4, metadata=_h(
+        "the colour guard's contrast in c/(1+c) units, in (0, 1)"))
     output_spike_ddof: int = field(default=0, metadata=_h("post-filter spike test's std: 1/(n - ddof), 0 or 1"))
     output_spike_min_neighbours: int = field(default=5, metadata=_h(
         "post-filter spike test: pixels with fewer in-image neighbours are not tested (3: every pixel)"))
@@ -148,6 +153,12 @@ class TrainConfig:
             (self.loss_epsilon > 0, f"--loss-epsilon {self.loss_epsilon}: must be > 0"),
             (0 <= self.color_weight_floor < float("inf"),
              f"--color-weight-floor {self.color_weight_floor}: must be a number >= 0"),
+            (self.color_guard_radius >= 0, f"--color-guard-radius {self.color_guard_radius}: must be >= 0"),
+            (self.color_guard_radius == 0 or self.variant == "bilateral_color",
+             f"--color-guard-radius {self.color_guard_radius}: only the bilateral_color variant has a learned "
+             f"colour weight (--variant bilateral_color)"),
+            (0 < self.color_guard_threshold < 1,
+             f"--color-guard-threshold {self.color_guard_threshold}: must be in (0, 1)"),
             (self.color_weight_floor == 0 or self.variant == "bilateral_color",
              f"--color-weight-floor {self.color_weight_floor}: only the bilateral_color variant has a learned "
              f"colour weight (--variant bilateral_color)"),

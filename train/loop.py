@@ -62,6 +62,7 @@ def filter_config_of(cfg: TrainConfig) -> FilterConfig:
     return FilterConfig(radius=cfg.radius, variant=cfg.variant, color_coefficient=cfg.color_coefficient,
                         color_distance=resolved_color_distance(cfg), spatial=cfg.spatial,
                         exponent_cutoff=cfg.exponent_cutoff, albedo_demodulation=cfg.albedo_demodulation,
+                        color_guard_radius=cfg.color_guard_radius, color_guard_threshold=cfg.color_guard_threshold,
                         output_spike_ddof=cfg.output_spike_ddof,
                         output_spike_min_neighbours=cfg.output_spike_min_neighbours)
 

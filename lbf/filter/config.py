@@ -75,6 +75,12 @@ class FilterConfig:
         "help": "average the colour divided by the pixel's (prefiltered, floored) first-hit texture and multiply "
                 "the output by it again: the filter then smooths what multiplies the albedo and keeps texture "
                 "detail (lbf.filter.demodulation; not in the LBF paper)"})
+    color_guard_radius: int = field(default=0, metadata={
+        "help": "'bilateral_color': raise the learned colour weight to >= 1 at pixels with a much brighter pixel "
+                "within this radius (lbf.filter.color_guard; keeps small highlights apart); 0: off"})
+    color_guard_threshold: float = field(default=0.4, metadata={
+        "help": "the colour guard's contrast: the window's maximum of the compressed level c/(1+c) minus the "
+                "pixel's, in (0, 1)"})
     output_spike_ddof: int = field(default=0, metadata={
         "help": "post-filter spike test: standard deviation of the neighbours with 1/(n - ddof) (0: population, "
                 "1: sample std as in the LBF authors' code)"})
@@ -111,6 +117,13 @@ class FilterConfig:
             raise ValueError(f"exponent_cutoff must be in (0, {MAX_EXPONENT_CUTOFF:g}], got {self.exponent_cutoff!r}")
         if not isinstance(self.albedo_demodulation, bool):
             raise ValueError(f"albedo_demodulation must be true or false, got {self.albedo_demodulation!r}")
+        if not isinstance(self.color_guard_radius, int) or self.color_guard_radius < 0:
+            raise ValueError(f"color_guard_radius must be an integer >= 0, got {self.color_guard_radius!r}")
+        if self.color_guard_radius > 0 and self.variant != "bilateral_color":
+            raise ValueError("color_guard_radius raises the learned colour weight of the 'bilateral_color' variant; "
+                             f"the {self.variant!r} variant has none")
+        if not 0 < self.color_guard_threshold < 1:
+            raise ValueError(f"color_guard_threshold must be in (0, 1), got {self.color_guard_threshold!r}")
         if self.output_spike_ddof not in (0, 1):
             raise ValueError(f"output_spike_ddof must be 0 or 1, got {self.output_spike_ddof!r}")
         if not isinstance(self.output_spike_min_neighbours, int) or not 2 <= self.output_spike_min_neighbours <= 8:

@@ -34,6 +34,7 @@ from numba.extending import intrinsic
 
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
+from lbf.filter.color_guard import guarded_theta
 from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig, distance_color
 from lbf.filter.demodulation import demodulated
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
@@ -724,6 +725,7 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     THETA_COLOR_WEIGHT for "bilateral_color"), all >= 0.
     ``tile`` has no effect (kept for callers that pass one): the work items of every variant are bands of
     BAND_H rows, and the result does not depend on the thread count, bit for bit.
+    With ``config.color_guard_radius`` θ_colour is first raised at the guarded pixels (lbf.filter.color_guard).
     With ``config.albedo_demodulation`` the kernels filter lbf.filter.demodulation.demodulated(inputs) and the
     output is multiplied by its remodulation factor.
     Raises ValueError on a shape mismatch, non-finite or negative theta, or (nlm) a patch radius above
@@ -740,7 +742,7 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     if (theta < 0).any():
         # every exponent is then >= 0, which the fast exp and the cutoff rely on (LBFNet outputs are > 0)
         raise ValueError("theta has negative values; the filter parameters must be >= 0")
-    theta = theta.astype(np.float32, copy=False)
+    theta = guarded_theta(theta.astype(np.float32, copy=False), inputs.color, config)  # before demodulating
     inputs, remodulation = demodulated(inputs, config)
     out = _filter(inputs, theta, config)
     return out if remodulation is None else np.multiply(out, remodulation, out=out)

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from lbf import channels as ch
+from lbf.filter import color_guard
 from lbf.filter.config import COLOR_VAR_EPS, FilterConfig, distance_color
 from lbf.filter.demodulation import demodulated
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
@@ -56,6 +57,9 @@ class ImageTensors:
     #: (H*W, 3) factor m of an albedo-demodulating config (lbf.filter.demodulation): the colour above is
     #: already divided by it, filter_pixels multiplies its outputs by it; None: built without demodulation
     remodulation: torch.Tensor | None = None
+    #: (H*W,) 1.0 where a config with a colour guard raises θ_colour to >= 1 (lbf.filter.color_guard), else 0;
+    #: None: built without a guard
+    color_guard: torch.Tensor | None = None
     planar: dict = field(default_factory=dict, repr=False, compare=False)  # name -> (C, H, W) ndarray
     _padded: dict = field(default_factory=dict, repr=False, compare=False)  # pad -> padded colour/var
     _packed: dict = field(default_factory=dict, repr=False, compare=False)  # (radius, mode) -> pack_image
@@ -120,9 +124,12 @@ def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32,
     """Wrap ``inputs`` (float32 HWC arrays) as tensors of ``dtype`` (float32 or float64) for filter_pixels.
 
     A ``config`` with albedo_demodulation stores the demodulated colour and its factor (filter_pixels
-    refuses a demodulating config on tensors built without it, and the reverse)."""
+    refuses a demodulating config on tensors built without it, and the reverse); one with a colour guard
+    stores its mask (the same rule)."""
     if dtype not in (torch.float32, torch.float64):
         raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+    guard = (color_guard.guard_mask(inputs.color, config.color_guard_radius, config.color_guard_threshold)
+             if color_guard.guards(config) else None)  # from the colour before demodulation, as apply_filter
     inputs, remodulation = demodulated(inputs, config)
     h, w = inputs.height, inputs.width
     npdt = np.float32 if dtype == torch.float32 else np.float64
@@ -141,6 +148,7 @@ def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32,
     return ImageTensors(flat(inputs.color), flat(inputs.color_var), flat(inputs.features),
                         flat(inputs.feature_var), h, w, None if off is None else flat(off),
                         None if remodulation is None else flat(remodulation),
+                        None if guard is None else torch.from_numpy(guard.reshape(-1).astype(npdt)),
                         planar={k: planar(v) for k, v in names.items()})
 
 
@@ -445,8 +453,16 @@ def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor
                              "without it" if config.albedo_demodulation else "does not demodulate the albedo but "
                              "the image tensors were built for a config that does") + ": pass the config to "
                              "image_tensors")
+        if (img.color_guard is not None) != color_guard.guards(config):
+            raise ValueError("the filter config " + ("guards the colour weight but the image tensors were built "
+                             "without the guard" if color_guard.guards(config) else "has no colour guard but the "
+                             "image tensors were built for a config that has one") + ": pass the config to "
+                             "image_tensors")
     checked = [_checked(img, ys, xs, th, config, d, backend)
                for img, ys, xs, th, d in zip(imgs, yss, xss, thetas, dists)]
+    if color_guard.guards(config):  # θ_colour >= 1 at guarded pixels; the gradient flows where it is not raised
+        thetas = [torch.cat([th[:, :6], torch.maximum(th[:, 6:7], img.color_guard[ys * img.width + xs][:, None])], 1)
+                  for th, img, (ys, xs, _) in zip(thetas, imgs, checked)]
     if backend == "torch":
         outs = [_FilterFunction.apply(th, img, ys, xs, config, nlm)
                 for img, th, (ys, xs, nlm) in zip(imgs, thetas, checked)]

@@ -59,6 +59,7 @@ def pipeline_halo(config: Any, feature_config: Any = None) -> int:
         extra = 0
     if config.color_distance == "compressed_local":
         extra += 1  # the compared variance looks at the 8 neighbours (lbf.filter.config.local_level)
+    extra += int(getattr(config, "color_guard_radius", 0))  # the guard looks this far for a brighter pixel
     return int(preprocess_halo(feature_config)) + int(config.radius) + int(extra) + SPIKE_HALO
 
 

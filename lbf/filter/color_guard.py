@@ -1,0 +1,64 @@
+"""The colour guard of the "bilateral_color" variant (FilterConfig.color_guard_radius; docs/filter.md).
+
+The learned colour weight θ_colour turns the colour term down where that smooths noise, and the network
+cannot see where the colour term is all that keeps a small highlight apart (a light's reflection on a
+black mirror sphere, a caustic on a flat floor: the features are flat there). The guard raises θ_colour
+to at least 1 (the constant λ of the plain bilateral filter) at every pixel that has a much brighter
+pixel near it:
+
+    ū = mean over RGB of c / (1 + c),  c = max(colour, 0)       (the prepared colour, before demodulation)
+    guarded  ⇔  max over the (2R+1)² window of ū  −  ū_i  >  threshold      (window truncated at the border)
+
+ū lies in [0, 1), so the threshold is a contrast in compressed units, the same for any exposure where c ≫ 1.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def compressed_level(color: np.ndarray) -> np.ndarray:
+    """ū (H, W) float32 in [0, 1): the mean over RGB of c / (1 + c), c = max(colour, 0); colour (H, W, 3)."""
+    c = np.maximum(np.asarray(color, np.float32), np.float32(0.0))
+    return np.ascontiguousarray((c / (np.float32(1.0) + c)).mean(axis=-1, dtype=np.float32))
+
+
+def window_max(level: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) float32: the maximum of ``level`` (H, W) over the (2·radius+1)² window, truncated at the border."""
+    out = np.array(level, np.float32, copy=True)
+    for axis in (0, 1):
+        src = out.copy()
+        n = src.shape[axis]
+        for d in range(1, min(int(radius), n - 1) + 1):
+            lo = [slice(None)] * 2
+            hi = [slice(None)] * 2
+            lo[axis], hi[axis] = slice(0, n - d), slice(d, n)
+            np.maximum(out[tuple(lo)], src[tuple(hi)], out=out[tuple(lo)])  # the neighbour d after
+            np.maximum(out[tuple(hi)], src[tuple(lo)], out=out[tuple(hi)])  # the neighbour d before
+    return out
+
+
+def guard_mask(color: np.ndarray, radius: int, threshold: float) -> np.ndarray:
+    """(H, W) bool: pixels within ``radius`` of a pixel whose ū exceeds theirs by more than ``threshold``."""
+    level = compressed_level(color)
+    return (window_max(level, radius) - level) > np.float32(threshold)
+
+
+def guards(config: Any) -> bool:
+    """True when ``config`` (a FilterConfig) guards the colour weight."""
+    return getattr(config, "variant", None) == "bilateral_color" and getattr(config, "color_guard_radius", 0) > 0
+
+
+def guarded_theta(theta: np.ndarray, color: np.ndarray, config: Any) -> np.ndarray:
+    """θ (H, W, 7) with θ_colour raised to >= 1 at the guarded pixels of ``color`` (H, W, 3); θ itself when
+    the config has no guard (a copy otherwise; float32)."""
+    if not guards(config):
+        return theta
+    mask = guard_mask(color, config.color_guard_radius, config.color_guard_threshold)
+    out = np.array(theta, np.float32, copy=True)
+    out[..., 6] = np.where(mask, np.maximum(out[..., 6], np.float32(1.0)), out[..., 6])
+    return out
+
+
+__all__ = ["compressed_level", "window_max", "guard_mask", "guards", "guarded_theta"]
