@@ -33,11 +33,15 @@ PAPER_FILTER: Final[dict[str, Any]] = {
     "color_coefficient": 0.01,         #    and the colour coefficient 0.01 (ours 1/98)
     "color_distance": "linear",        # 7. the colour term on the linear colour (ours: compressed, trained with auto)
     "albedo_demodulation": False,      # 8. the colour itself is filtered (ours: divided by the albedo first)
+    "variant": "bilateral",            # 9. the constant colour coefficient (ours: a learned per-pixel weight,
+    "color_guard_radius": 0,           #    floored and guarded near bright pixels)
 }
+#: Training fields of the "paper" preset outside the two configs: the paper's network (one hidden layer of 10).
+PAPER_NETWORK: Final[dict[str, Any]] = {"hidden": (10,)}
 #: FilterConfig fields of "ours" that differ from FilterConfig's defaults. The defaults stay off so that a model
 #: or method that does not ask for albedo demodulation (the fixed-θ ablation, models exported before it) runs
 #: without it; lbf train's default recipe turns it on.
-OURS_FILTER: Final[dict[str, Any]] = {"albedo_demodulation": True}
+OURS_FILTER: Final[dict[str, Any]] = {"albedo_demodulation": True, "variant": "bilateral_color", "color_guard_radius": 6}
 
 
 def _check(name: str) -> None:

@@ -40,7 +40,8 @@ def _random_inputs(rng: np.random.Generator, h: int, w: int) -> FilterInputs:
 
 def test_paper_preset_sets_every_listed_difference():
     assert presets.feature_config("ours") == FeatureConfig()
-    assert presets.filter_config("ours") == FilterConfig(albedo_demodulation=True)  # lbf train's recipe
+    ours = FilterConfig(albedo_demodulation=True, variant="bilateral_color", color_guard_radius=6)
+    assert presets.filter_config("ours") == ours  # lbf train's recipe
     fc, gc = presets.feature_config("paper"), presets.filter_config("paper")
     assert (fc.color_spike_test, fc.spike_ddof, fc.mad, fc.prefilter_count_outside) == \
         ("variance", 1, "per_channel", True)
@@ -48,9 +49,10 @@ def test_paper_preset_sets_every_listed_difference():
         (1, 3, "mean_position", 0.01)
     assert gc.exponent_cutoff == 87.0
     assert presets.preset_of(fc, gc) == "paper"
-    assert presets.preset_of(FeatureConfig(), FilterConfig(albedo_demodulation=True)) == "ours"
+    assert presets.preset_of(FeatureConfig(), ours) == "ours"
     assert presets.preset_of(FeatureConfig(), FilterConfig()) == "custom"  # a model trained before demodulation
-    assert gc.albedo_demodulation is False
+    assert presets.preset_of(FeatureConfig(), FilterConfig(albedo_demodulation=True)) == "custom"  # before the guard
+    assert gc.albedo_demodulation is False and (gc.variant, gc.color_guard_radius) == ("bilateral", 0)
     assert presets.preset_of(replace(fc, mad="group"), gc) == "custom"
     assert {r[1] for r in presets.differences("paper")} == {*presets.PAPER_FEATURES, *presets.PAPER_FILTER}
     with pytest.raises(ValueError, match="unknown preset"):
@@ -81,8 +83,11 @@ def test_train_config_preset_and_override(tmp_path):
     assert cfg.preset == "paper" and cfg.mad == "group" and cfg.spike_ddof == 1
     assert filter_config_of(cfg) == presets.filter_config("paper")
     assert cfg.feature_config() == presets.feature_config("paper", mad="group")
-    # "ours" trains the bilateral colour term with the compressed distance (--color-distance auto), demodulated
-    assert filter_config_of(TrainConfig()) == FilterConfig(color_distance="compressed", albedo_demodulation=True)
+    assert cfg.hidden == (10,) and TrainConfig().hidden == (20,)  # the paper's network, ours twice as wide
+    # "ours" trains the learned colour weight with the compressed distance (--color-distance auto), demodulated
+    # and guarded
+    assert filter_config_of(TrainConfig()) == FilterConfig(color_distance="compressed", albedo_demodulation=True,
+                                                           variant="bilateral_color", color_guard_radius=6)
     assert TrainConfig().feature_config() == FeatureConfig()
     assert with_preset(cfg, "ours") == replace(TrainConfig(), preset="ours")
 

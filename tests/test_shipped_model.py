@@ -23,9 +23,15 @@ def test_metadata_matches_code(shipped):
     from lbf.inference.onnx_model import ThetaModel
 
     model = ThetaModel(MODELS / "default.onnx")
-    assert model.num_theta == len(ch.THETA_NAMES)
+    from lbf.config import config_to_dict
+
+    assert config_to_dict(model.filter_config) == shipped["filter_config"]  # the ONNX metadata and default.json
+    assert model.num_theta == model.filter_config.num_theta and model.filter_config.theta_names[:6] == ch.THETA_NAMES
     theta = model.predict(np.zeros((4, 5, len(ch.SECONDARY_FEATURE_NAMES)), np.float32))
     assert theta.shape == (4, 5, model.num_theta) and (theta > 0).all()
+    if model.filter_config.variant == "bilateral_color":  # the colour weight's floor is part of the graph
+        floor = shipped["train_config"].get("color_weight_floor", 0.0)
+        assert (theta[..., 6] >= np.float32(floor)).all()
 
 
 def test_feature_code_unchanged_since_training(shipped):

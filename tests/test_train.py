@@ -475,9 +475,9 @@ def test_color_weight_variant_trains_and_starts_at_lambda(dataset, tmp_path):
         assert nlm(torch.zeros(1, 36))[0, 6].item() == pytest.approx(0.5, rel=1e-5)  # the nlm default
 
 
-def test_color_weight_floor_trains_into_the_checkpoint_and_is_refused_without_the_weight(dataset, tmp_path):
+def test_color_weight_floor_trains_into_the_checkpoint_and_only_with_the_weight(dataset, tmp_path):
     """--color-weight-floor F: the net's 7th output is F + softplus (stored in the checkpoint's init_kwargs, so
-    the export and a resumed run rebuild it); with a variant that has no learned colour weight, a usage error."""
+    the export and a resumed run rebuild it); a variant without a learned colour weight builds no floor."""
     from lbf.errors import UsageError
     from lbf.train.loop import train
 
@@ -486,24 +486,26 @@ def test_color_weight_floor_trains_into_the_checkpoint_and_is_refused_without_th
           log=lambda s: None)
     ck = _state(run)
     assert ck["init_kwargs"]["theta_floor"] == [0.0] * 6 + [0.2]
-    with pytest.raises(UsageError, match="--color-weight-floor 0.2: only the bilateral_color"):
-        _cfg(dataset, tmp_path / "x", color_weight_floor=0.2).validate()
+    train(_cfg(dataset, tmp_path / "x", epochs=1, steps_per_epoch=2, variant="bilateral", color_weight_floor=0.2),
+          log=lambda s: None)
+    ck = _state(tmp_path / "x")
+    assert "theta_floor" not in ck["init_kwargs"] and ck["init_kwargs"]["n_outputs"] == 6
     with pytest.raises(UsageError, match="--color-weight-floor -1"):
         _cfg(dataset, tmp_path / "y", variant="bilateral_color", color_weight_floor=-1.0).validate()
 
 
 def test_color_guard_reaches_the_filter_config_and_is_refused_without_the_weight(dataset, tmp_path):
     """--color-guard-radius R / --color-guard-threshold T go into the run's FilterConfig (so the exported model
-    and lbf denoise guard the same way); with a variant that has no learned colour weight, a usage error."""
+    and lbf denoise guard the same way); a variant without a learned colour weight gets no guard."""
     from lbf.errors import UsageError
     from lbf.train.loop import filter_config_of
 
     fcfg = filter_config_of(_cfg(dataset, tmp_path / "g", variant="bilateral_color", color_guard_radius=6,
                                  color_guard_threshold=0.3))
     assert (fcfg.color_guard_radius, fcfg.color_guard_threshold) == (6, 0.3)
-    assert filter_config_of(_cfg(dataset, tmp_path / "h")).color_guard_radius == 0
-    with pytest.raises(UsageError, match="--color-guard-radius 6: only the bilateral_color"):
-        _cfg(dataset, tmp_path / "x", color_guard_radius=6).validate()
+    assert filter_config_of(_cfg(dataset, tmp_path / "h")).color_guard_radius == 6  # the recipe's
+    assert filter_config_of(_cfg(dataset, tmp_path / "i", variant="bilateral")).color_guard_radius == 0
+    assert filter_config_of(_cfg(dataset, tmp_path / "j", variant="nlm")).color_guard_radius == 0
     with pytest.raises(UsageError, match="--color-guard-threshold 1.5"):
         _cfg(dataset, tmp_path / "y", variant="bilateral_color", color_guard_radius=6,
              color_guard_threshold=1.5).validate()
@@ -732,3 +734,17 @@ def test_run_from_before_albedo_demodulation_resumes_only_without_it(dataset, tm
     with pytest.raises(Exception, match="albedo_demodulation: saved False, given True"):
         check_run_folder(_cfg(dataset, old))
     check_run_folder(replace(_cfg(dataset, old), albedo_demodulation=False))
+
+
+def test_run_from_before_the_colour_weight_floor_and_guard_resumes_only_without_them(dataset, tmp_path):
+    """A config.json without color_weight_floor / color_guard_radius was trained without them: the recipe's
+    values are refused there, 0 accepted."""
+    from dataclasses import replace
+
+    from lbf.train.loop import check_run_folder
+
+    for field, off in (("color_weight_floor", 0.0), ("color_guard_radius", 0)):
+        old = _run_folder_without(dataset, tmp_path / field, field)
+        with pytest.raises(Exception, match=f"{field}: saved"):
+            check_run_folder(_cfg(dataset, old))
+        check_run_folder(replace(_cfg(dataset, old), **{field: off}))

@@ -42,8 +42,8 @@ class TrainConfig:
         "at the last step of --epochs)", choices=("constant", "cosine")))
     lr_min_factor: float = field(default=0.05, metadata=_h("final learning rate of --lr-schedule cosine, as a "
                                                              "fraction of --lr"))
-    hidden: tuple[int, ...] = field(default=(10,), metadata=_h("hidden layer sizes of the per-pixel MLP"))
-    variant: str = field(default="bilateral", metadata=_h(
+    hidden: tuple[int, ...] = field(default=(20,), metadata=_h("hidden layer sizes of the per-pixel MLP"))
+    variant: str = field(default="bilateral_color", metadata=_h(
         "filter variant: colour term per pixel (bilateral), NL-means patch (nlm), or per pixel times a learned "
         "per-pixel weight (bilateral_color)", choices=("bilateral", "nlm", "bilateral_color")))
     color_distance: str = field(default="auto", metadata=_h(
@@ -102,12 +102,13 @@ class TrainConfig:
         "filter the colour divided by the pixel's prefiltered first-hit texture and multiply the output by it "
         "again (texture detail kept; docs/filter.md, \"Albedo demodulation\"; not in the LBF paper; "
         "--no-albedo-demodulation: the paper's filter)"))
-    color_weight_floor: float = field(default=0.0, metadata=_h(
-        "--variant bilateral_color: lower bound of the learned per-pixel colour weight (theta = floor + "
-        "softplus), so the colour term keeps rejecting outliers where the network turns it down; 0: none"))
-    color_guard_radius: int = field(default=0, metadata=_h(
-        "--variant bilateral_color: raise the learned colour weight to >= 1 at pixels with a much brighter pixel "
-        "within this radius (lbf.filter.color_guard, docs/filter.md); 0: off"))
+    color_weight_floor: float = field(default=0.3, metadata=_h(
+        "lower bound of bilateral_color's learned per-pixel colour weight (theta = floor + softplus), so the "
+        "colour term keeps rejecting outliers where the network turns it down; 0: none; the other variants "
+        "have no learned colour weight and do not use it"))
+    color_guard_radius: int = field(default=6, metadata=_h(
+        "raise bilateral_color's learned colour weight to >= 1 at pixels with a much brighter pixel within this "
+        "radius (lbf.filter.color_guard, docs/filter.md); 0: off; the other variants do not use it"))
     color_guard_threshold: float = field(default=0.4, metadata=_h(
         "the colour guard's contrast in c/(1+c) units, in (0, 1)"))
     output_spike_ddof: int = field(default=0, metadata=_h("post-filter spike test's std: 1/(n - ddof), 0 or 1"))
@@ -154,14 +155,10 @@ class TrainConfig:
             (0 <= self.color_weight_floor < float("inf"),
              f"--color-weight-floor {self.color_weight_floor}: must be a number >= 0"),
             (self.color_guard_radius >= 0, f"--color-guard-radius {self.color_guard_radius}: must be >= 0"),
-            (self.color_guard_radius == 0 or self.variant == "bilateral_color",
-             f"--color-guard-radius {self.color_guard_radius}: only the bilateral_color variant has a learned "
-             f"colour weight (--variant bilateral_color)"),
+
             (0 < self.color_guard_threshold < 1,
              f"--color-guard-threshold {self.color_guard_threshold}: must be in (0, 1)"),
-            (self.color_weight_floor == 0 or self.variant == "bilateral_color",
-             f"--color-weight-floor {self.color_weight_floor}: only the bilateral_color variant has a learned "
-             f"colour weight (--variant bilateral_color)"),
+
             (self.threads >= 0, f"--threads {self.threads}: must be >= 0"),
             (self.ref_noise_target > 0 and self.ref_noise_target < float("inf"),
              f"--ref-noise-target {self.ref_noise_target}: must be a positive number"),
@@ -196,7 +193,9 @@ def with_preset(cfg: TrainConfig, name: str) -> TrainConfig:
         fields = {**presets.feature_fields(name), **presets.filter_fields(name)}
     except ValueError as exc:
         raise UsageError(f"--preset {name!r}: {exc}") from None
+    if name == "paper":
+        fields.update(presets.PAPER_NETWORK)
     if name == "ours":  # the defaults of every preset field
         base = TrainConfig()
-        fields = {k: getattr(base, k) for k in (*presets.PAPER_FEATURES, *presets.PAPER_FILTER)}
+        fields = {k: getattr(base, k) for k in (*presets.PAPER_FEATURES, *presets.PAPER_FILTER, *presets.PAPER_NETWORK)}
     return dataclasses.replace(cfg, preset=name, **fields)

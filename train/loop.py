@@ -62,7 +62,8 @@ def filter_config_of(cfg: TrainConfig) -> FilterConfig:
     return FilterConfig(radius=cfg.radius, variant=cfg.variant, color_coefficient=cfg.color_coefficient,
                         color_distance=resolved_color_distance(cfg), spatial=cfg.spatial,
                         exponent_cutoff=cfg.exponent_cutoff, albedo_demodulation=cfg.albedo_demodulation,
-                        color_guard_radius=cfg.color_guard_radius, color_guard_threshold=cfg.color_guard_threshold,
+                        color_guard_radius=cfg.color_guard_radius if cfg.variant == "bilateral_color" else 0,
+                        color_guard_threshold=cfg.color_guard_threshold,
                         output_spike_ddof=cfg.output_spike_ddof,
                         output_spike_min_neighbours=cfg.output_spike_min_neighbours)
 
@@ -265,6 +266,9 @@ def check_run_folder(cfg: TrainConfig) -> RunPaths:
             saved = dataclasses.replace(saved, color_distance="linear")
         if "albedo_demodulation" not in written:  # likewise: trained before demodulation existed, without it
             saved = dataclasses.replace(saved, albedo_demodulation=False)
+        for key in ("color_weight_floor", "color_guard_radius"):  # likewise: trained without floor or guard
+            if key not in written:
+                saved = dataclasses.replace(saved, **{key: 0.0 if key == "color_weight_floor" else 0})
         check_same_config(config_to_dict(saved), config_to_dict(cfg), RESUMABLE_FIELDS, str(paths.run))
     return paths
 
@@ -334,7 +338,7 @@ def fresh_state(cfg: TrainConfig, data: TrainData) -> TrainState:
     mean, std = fit_standardisation(data.train_images, seed=cfg.seed)
     extra = fcfg.theta_names[6] if fcfg.num_theta > 6 else None
     floor = None
-    if cfg.color_weight_floor > 0:  # validate() allows it with bilateral_color only: its 7th θ is the weight
+    if cfg.color_weight_floor > 0 and cfg.variant == "bilateral_color":  # its 7th θ is the colour weight
         floor = [0.0] * (fcfg.num_theta - 1) + [float(cfg.color_weight_floor)]
     net = LBFNet(n_inputs=len(cfg.feature_config().feature_names), hidden=tuple(cfg.hidden), n_outputs=fcfg.num_theta,
                  feature_mean=mean, feature_std=std, extra_theta=extra, theta_floor=floor)
