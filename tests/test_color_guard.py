@@ -136,3 +136,37 @@ def test_pipeline_halo_grows_by_the_guard_radius():
     from lbf.inference.method import pipeline_halo
 
     assert pipeline_halo(GUARDED) == pipeline_halo(replace(GUARDED, color_guard_radius=0)) + 2
+
+
+def test_dual_buffer_estimate_guards_both_halves_with_the_full_colour():
+    """The LBF error estimate filters each half buffer with one θ: the network's, raised by the guard mask of
+    the full buffers' colour (a mask per 2-spp half would differ between the halves and count as variance)."""
+    from lbf.features import prepare_inputs
+    from lbf.features.spikes import remove_output_spikes
+    from lbf.inference.method import LBFDenoiser
+    from lbf.sampling import relative_error
+    from lbf.synthetic import synthetic_buffers
+    from lbf import channels as ch
+
+    bufs, _ = synthetic_buffers(32, 32, 8, seed=1)
+    c = bufs[ch.COLOR]
+    for arr, value in ((c.mean, 6.0), (c.half0, 9.0), (c.half1, 3.0)):  # a small, noisy highlight
+        arr[10:14, 18:22] = value
+    c.var[10:14, 18:22] = 2.25
+    d = LBFDenoiser(estimate_scale=1)
+    if not cg.guards(d.config):
+        pytest.skip("the shipped model has no colour guard")
+    inputs = prepare_inputs(bufs, d.feature_config)
+    mask = cg.guard_mask(inputs.color, d.config.color_guard_radius, d.config.color_guard_threshold)
+    assert mask.any() and not mask.all()  # the guard acts on part of this image
+    theta = cg.guarded_theta(d.theta_for(inputs), inputs.color, d.config)
+    once = replace(d.config, color_guard_radius=0)
+    halves = []
+    for half in (bufs[ch.COLOR].half0, bufs[ch.COLOR].half1):
+        hin = replace(inputs, color=np.ascontiguousarray(half, np.float32),
+                      color_var=np.ascontiguousarray(2.0 * inputs.color_var, np.float32))
+        halves.append(np.asarray(remove_output_spikes(fast.apply_filter(hin, theta, once),
+                                                      ddof=once.output_spike_ddof,
+                                                      min_neighbours=once.output_spike_min_neighbours), np.float64))
+    want = relative_error((halves[0] - halves[1]) ** 2 / 4.0, (halves[0] + halves[1]) / 2.0)
+    np.testing.assert_array_equal(d.error_estimate(bufs), want)

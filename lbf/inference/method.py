@@ -138,7 +138,8 @@ class _FilterDenoiser:
     def error_estimate(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W) float32 relative expected squared error of the output: the dual-buffer estimate.
 
-        theta is predicted once from the full buffers; each half buffer's colour (its own mean,
+        theta is predicted once from the full buffers (and raised by a colour guard from the full buffers'
+        colour, lbf.filter.color_guard); each half buffer's colour (its own mean,
         variance 2x the full mean's) is filtered with that same theta, giving f0 and f1. The halves
         are independent, so E[(f0 - f1)^2] / 4 estimates the variance left in the filtered output.
         It does not see the filter's bias (a bias common to both halves cancels in f0 - f1);
@@ -178,8 +179,13 @@ class _FilterDenoiser:
         from lbf.filter.fast import apply_filter
         from lbf.sampling import relative_error
 
+        from lbf.filter.color_guard import guarded_theta
+
         inputs = prepare_inputs(buffers, self.feature_config)
-        theta = self.theta_for(inputs)
+        # the colour guard from the full buffers' colour, once: both halves get the same θ (a mask from each
+        # half's 2-spp colour would differ between them and its differences would count as variance)
+        theta = guarded_theta(self.theta_for(inputs), inputs.color, config)
+        config = replace(config, color_guard_radius=0)
         c = buffers[ch.COLOR]
         halves = []
         for half in (c.half0, c.half1):
