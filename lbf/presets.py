@@ -39,9 +39,10 @@ PAPER_FILTER: Final[dict[str, Any]] = {
 #: Training fields of the "paper" preset outside the two configs: the paper's network (one hidden layer of 10).
 PAPER_NETWORK: Final[dict[str, Any]] = {"hidden": (10,)}
 #: FilterConfig fields of "ours" that differ from FilterConfig's defaults. The defaults stay off so that a model
-#: or method that does not ask for albedo demodulation (the fixed-θ ablation, models exported before it) runs
-#: without it; lbf train's default recipe turns it on.
-OURS_FILTER: Final[dict[str, Any]] = {"albedo_demodulation": True, "variant": "bilateral_color", "color_guard_radius": 6}
+#: or method that does not ask for them (the fixed-θ ablation, models exported before them) runs without them;
+#: lbf train's default recipe turns them on.
+OURS_FILTER: Final[dict[str, Any]] = {"albedo_demodulation": True, "variant": "bilateral_color",
+                                      "color_guard_radius": 6}
 
 
 def _check(name: str) -> None:

@@ -155,10 +155,8 @@ class TrainConfig:
             (0 <= self.color_weight_floor < float("inf"),
              f"--color-weight-floor {self.color_weight_floor}: must be a number >= 0"),
             (self.color_guard_radius >= 0, f"--color-guard-radius {self.color_guard_radius}: must be >= 0"),
-
             (0 < self.color_guard_threshold < 1,
              f"--color-guard-threshold {self.color_guard_threshold}: must be in (0, 1)"),
-
             (self.threads >= 0, f"--threads {self.threads}: must be >= 0"),
             (self.ref_noise_target > 0 and self.ref_noise_target < float("inf"),
              f"--ref-noise-target {self.ref_noise_target}: must be a positive number"),

@@ -176,10 +176,9 @@ class _FilterDenoiser:
         """The dual-buffer estimate of ``error_estimate`` on ``buffers`` with filter ``config``."""
         from lbf.features import prepare_inputs
         from lbf.features.spikes import remove_output_spikes
+        from lbf.filter.color_guard import guarded_theta
         from lbf.filter.fast import apply_filter
         from lbf.sampling import relative_error
-
-        from lbf.filter.color_guard import guarded_theta
 
         inputs = prepare_inputs(buffers, self.feature_config)
         # the colour guard from the full buffers' colour, once: both halves get the same θ (a mask from each
