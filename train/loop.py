@@ -252,6 +252,12 @@ def _plot(path: Path, rows: list[dict[str, Any]]) -> None:
 
 # --- set-up and resume -------------------------------------------------------------------------------------------
 
+#: What a run folder whose config.json lacks a field was trained with: the linear colour term (auto now means
+#: compressed), no albedo demodulation, no colour-weight floor, no colour guard.
+BEFORE_THE_OPTION: dict[str, Any] = {"color_distance": "linear", "albedo_demodulation": False,
+                                     "color_weight_floor": 0.0, "color_guard_radius": 0}
+
+
 def check_run_folder(cfg: TrainConfig) -> RunPaths:
     """Refuse an ``--out`` that cannot be this run's folder (a file, or a folder of another config)."""
     paths = RunPaths(Path(cfg.out))
@@ -261,14 +267,8 @@ def check_run_folder(cfg: TrainConfig) -> RunPaths:
     if paths.config.exists():
         saved = load_config(paths.config, TrainConfig)
         written = json.loads(paths.config.read_text())
-        if "color_distance" not in written:
-            # a run from before the option trained with the linear colour term (auto would now mean compressed)
-            saved = dataclasses.replace(saved, color_distance="linear")
-        if "albedo_demodulation" not in written:  # likewise: trained before demodulation existed, without it
-            saved = dataclasses.replace(saved, albedo_demodulation=False)
-        for key in ("color_weight_floor", "color_guard_radius"):  # likewise: trained without floor or guard
-            if key not in written:
-                saved = dataclasses.replace(saved, **{key: 0.0 if key == "color_weight_floor" else 0})
+        # a run from before an option was trained as that option's absence (not as its default now)
+        saved = dataclasses.replace(saved, **{k: v for k, v in BEFORE_THE_OPTION.items() if k not in written})
         check_same_config(config_to_dict(saved), config_to_dict(cfg), RESUMABLE_FIELDS, str(paths.run))
     return paths
 

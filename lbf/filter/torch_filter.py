@@ -433,6 +433,19 @@ def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: 
                                color_dists=None if color_dist is None else [color_dist], backend=backend)[0]
 
 
+def _refuse_tensors_of_another_config(img: ImageTensors, config: FilterConfig) -> None:
+    """ValueError unless ``img`` was built (image_tensors) for what ``config`` does to the inputs."""
+    for wanted, built, missing, extra in (
+            (config.albedo_demodulation, img.remodulation is not None,
+             "demodulates the albedo but the image tensors were built without it",
+             "does not demodulate the albedo but the image tensors were built for a config that does"),
+            (color_guard.guards(config), img.color_guard is not None,
+             "guards the colour weight but the image tensors were built without the guard",
+             "has no colour guard but the image tensors were built for a config that has one")):
+        if wanted != built:
+            raise ValueError(f"the filter config {missing if wanted else extra}: pass the config to image_tensors")
+
+
 def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor], xss: Sequence[torch.Tensor],
                         thetas: Sequence[torch.Tensor], config: FilterConfig, *,
                         color_dists: Sequence[torch.Tensor | None] | None = None,
@@ -448,16 +461,7 @@ def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor
         raise ValueError("filter_pixels_batch needs one ys, xs, theta (and color_dist) per image")
     dists = [None] * m if color_dists is None else list(color_dists)
     for img in imgs:
-        if (img.remodulation is not None) != config.albedo_demodulation:
-            raise ValueError("the filter config " + ("demodulates the albedo but the image tensors were built "
-                             "without it" if config.albedo_demodulation else "does not demodulate the albedo but "
-                             "the image tensors were built for a config that does") + ": pass the config to "
-                             "image_tensors")
-        if (img.color_guard is not None) != color_guard.guards(config):
-            raise ValueError("the filter config " + ("guards the colour weight but the image tensors were built "
-                             "without the guard" if color_guard.guards(config) else "has no colour guard but the "
-                             "image tensors were built for a config that has one") + ": pass the config to "
-                             "image_tensors")
+        _refuse_tensors_of_another_config(img, config)
     checked = [_checked(img, ys, xs, th, config, d, backend)
                for img, ys, xs, th, d in zip(imgs, yss, xss, thetas, dists)]
     if color_guard.guards(config):  # θ_colour >= 1 at guarded pixels; the gradient flows where it is not raised
