@@ -78,10 +78,13 @@ def default_model(path: Path, seed: int = 0) -> Path:
     return path
 
 
-# `lbf denoise` as `python -m lbf` would run it, then the process's own peak RSS. VmHWM is per address
-# space; getrusage/wait4's ru_maxrss would also count the forked copy of this (torch-loaded) process.
-_WRAPPER = ("import sys; from lbf.cli import main; rc = main(sys.argv[1:]); "
-            "sys.stderr.write([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0]); sys.exit(rc)")
+# `lbf denoise` as the `lbf` command runs it (lbf.cli.main() without arguments: its own process, with the
+# process-wide set-up and end_process), then the process's own peak RSS, written by an atexit handler (end_process
+# runs them). VmHWM is per address space; getrusage/wait4's ru_maxrss would also count the forked copy of this
+# (torch-loaded) process.
+_WRAPPER = ("import atexit, sys; atexit.register(lambda: sys.stderr.write([l for l in open('/proc/self/status') "
+            "if l.startswith('VmHWM')][0])); sys.argv = ['lbf'] + sys.argv[1:]; from lbf.cli import main; "
+            "sys.exit(main())")
 _HWM = re.compile(r"VmHWM:\s+(\d+) kB")
 
 

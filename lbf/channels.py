@@ -96,6 +96,9 @@ THETA_NAMES: Final[tuple[str, ...]] = ("spatial",) + SECONDARY_GROUPS
 THETA_NLM_COLOR: Final = "nlm_color"
 #: Extra output of the "bilateral_color" variant: a per-pixel factor on the bilateral colour coefficient λ.
 THETA_COLOR_WEIGHT: Final = "color_weight"
+#: Last output of a filter with a noisy blend (FilterConfig.noisy_blend): β with the output's share
+#: α = 1 − exp(−β) of the filtered colour, the rest the pixel's own noisy colour (lbf.filter.blend).
+THETA_NOISY_BLEND: Final = "noisy_blend"
 
 #: Per-sample record channels (RPF input), in storage order.
 SAMPLE_CHANNELS: Final[tuple[str, ...]] = (

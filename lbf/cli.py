@@ -121,6 +121,10 @@ def version_report() -> str:
 HUGEPAGE_ENV = "NUMPY_MADVISE_HUGEPAGE"
 
 
+#: subcommands whose own process ends right after its work (end_process): skipping the interpreter's teardown
+#: (freeing every module and the pipeline's arrays one object at a time) saves 0.2-0.3 s of a 720p denoise.
+ENDS_WITHOUT_TEARDOWN = ("denoise",)
+
 #: subcommands that free and allocate the same large arrays again and again (lbf denoise: one set per tile,
 #: and per stage within one): they run with glibc's malloc keeping freed memory (lbf._memory).
 KEEPS_FREED_MEMORY = ("denoise",)
@@ -166,7 +170,26 @@ def main(argv: list[str] | None = None) -> int:
         finally:  # one command, one listener: in-process callers (tests, scripts) must not collect them
             event.unregister("numba:compile", listener)
 
-    return run_cli(f"lbf {name}", entry, rest)
+    code = run_cli(f"lbf {name}", entry, rest)
+    if own_process and name in ENDS_WITHOUT_TEARDOWN:
+        end_process(code)
+    return code
+
+
+def end_process(code: int) -> None:
+    """End the process with exit status ``code`` now: run the atexit handlers, flush stdout and stderr, then
+    ``os._exit``. What it skips is the interpreter's finalisation (module teardown, freeing each remaining object),
+    which has nothing left to do once a command's output is renamed into place. A failed flush (a closed pipe)
+    ends with status 120, as Python's own exit does."""
+    import atexit
+
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            code = code or 120
+    os._exit(code)
 
 
 if __name__ == "__main__":

@@ -46,17 +46,20 @@ class LBFNet(nn.Module):
     """MLP 36 → hidden (sigmoid) → K (softplus, plus ``theta_floor`` when given), input standardisation inside.
 
     forward(raw_secondary (N, n_inputs) float) -> theta (N, n_outputs), every value > 0, order
-    channels.THETA_NAMES (+ ``extra_theta``, default THETA_NLM_COLOR, for n_outputs = 7; it only sets the
-    initial bias, not stored). ``feature_mean``/``feature_std``
+    channels.THETA_NAMES (+ ``extra_theta``: the name of output 7, default THETA_NLM_COLOR, or the names of
+    outputs 7, 8, …; they only set the initial biases and are not stored). ``feature_mean``/``feature_std``
     (n_inputs,) are stored as buffers (saved with the state dict); defaults 0 and 1.
     """
 
     def __init__(self, n_inputs: int = 36, hidden: Sequence[int] = (10,), n_outputs: int = 6,
-                 feature_mean: Any = None, feature_std: Any = None, extra_theta: str | None = None,
+                 feature_mean: Any = None, feature_std: Any = None, extra_theta: str | Sequence[str] | None = None,
                  theta_floor: Sequence[float] | None = None) -> None:
         super().__init__()
-        #: Name of the 7th output (starts at its TYPICAL_THETA): THETA_NLM_COLOR unless given.
-        self.extra_theta_name = ch.THETA_NLM_COLOR if extra_theta is None else str(extra_theta)
+        #: Names of the outputs after the 6 of THETA_NAMES (each starts at its TYPICAL_THETA): THETA_NLM_COLOR
+        #: unless given.
+        self.extra_theta_names: tuple[str, ...] = (
+            (ch.THETA_NLM_COLOR,) if extra_theta is None
+            else (str(extra_theta),) if isinstance(extra_theta, str) else tuple(str(n) for n in extra_theta))
         hidden = tuple(int(h) for h in hidden)
         if n_inputs < 1 or n_outputs < 1 or any(h < 1 for h in hidden):
             raise ValueError(f"layer sizes must be >= 1: n_inputs={n_inputs}, hidden={hidden}, n_outputs={n_outputs}")
@@ -84,7 +87,7 @@ class LBFNet(nn.Module):
     def _init_output(self) -> None:
         from lbf.filter.config import TYPICAL_THETA
 
-        names = ch.THETA_NAMES + (self.extra_theta_name,)
+        names = ch.THETA_NAMES + self.extra_theta_names
         with torch.no_grad():
             # Small output weights: θ starts near TYPICAL_THETA and the hidden layer steers it from there.
             self.output.weight.mul_(0.1)

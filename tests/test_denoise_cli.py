@@ -313,3 +313,37 @@ def test_denoise_never_imports_torch(tmp_path, which):
     assert "LOADED=\n" in res.stdout  # neither torch nor mitsuba
     img = exr.read_rgb(tmp_path / "o.exr")
     assert img.shape == (40, 36, 3) and np.isfinite(img).all()
+
+
+_END_PROCESS_SCRIPT = """
+import atexit, sys
+from lbf.cli import end_process
+atexit.register(lambda: print("atexit ran", file=sys.stderr))
+print("buffered", end="")
+end_process(int(sys.argv[1]))
+print("not reached")
+"""
+
+
+def test_end_process_runs_atexit_flushes_and_keeps_the_status(tmp_path):
+    """The own process of `lbf denoise` ends through end_process: its atexit handlers run, buffered output is
+    written, the status is the command's, and nothing after it runs."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    for code in (0, 2):
+        res = subprocess.run([sys.executable, "-c", _END_PROCESS_SCRIPT, str(code)], capture_output=True, text=True,
+                             env=env, cwd=tmp_path, timeout=60)
+        assert (res.returncode, res.stdout, res.stderr) == (code, "buffered", "atexit ran\n")
+
+
+def test_denoise_command_ends_with_its_status_and_output(tmp_path):
+    """`python -m lbf denoise` (its own process, so it ends through end_process): status 0, the summary line on
+    stderr, the output in place; a second run without --force: status 2 and the one-line error."""
+    inp = write_input(tmp_path / "in.exr", h=24, w=20)
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    cmd = [sys.executable, "-m", "lbf", "denoise", str(inp), "-o", str(tmp_path / "o.exr"), "--method", "noisy"]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "-> " in res.stderr and "with noisy" in res.stderr
+    assert exr.read_rgb(tmp_path / "o.exr").shape == (24, 20, 3)
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    assert res.returncode == 2 and "exists; pass --force" in res.stderr

@@ -111,6 +111,9 @@ class TrainConfig:
         "radius (lbf.filter.color_guard, docs/filter.md); 0: off; the other variants do not use it"))
     color_guard_threshold: float = field(default=0.4, metadata=_h(
         "the colour guard's contrast in c/(1+c) units, in (0, 1)"))
+    noisy_blend: bool = field(default=False, metadata=_h(
+        "one more learned per-pixel output: the filter's result is blended with the pixel's noisy colour, "
+        "alpha = 1 - exp(-beta) of the filtered one (lbf.filter.blend; docs/filter.md, \"Noisy blend\")"))
     output_spike_ddof: int = field(default=0, metadata=_h("post-filter spike test's std: 1/(n - ddof), 0 or 1"))
     output_spike_min_neighbours: int = field(default=5, metadata=_h(
         "post-filter spike test: pixels with fewer in-image neighbours are not tested (3: every pixel)"))

@@ -63,7 +63,7 @@ def filter_config_of(cfg: TrainConfig) -> FilterConfig:
                         color_distance=resolved_color_distance(cfg), spatial=cfg.spatial,
                         exponent_cutoff=cfg.exponent_cutoff, albedo_demodulation=cfg.albedo_demodulation,
                         color_guard_radius=cfg.color_guard_radius if cfg.variant == "bilateral_color" else 0,
-                        color_guard_threshold=cfg.color_guard_threshold,
+                        color_guard_threshold=cfg.color_guard_threshold, noisy_blend=cfg.noisy_blend,
                         output_spike_ddof=cfg.output_spike_ddof,
                         output_spike_min_neighbours=cfg.output_spike_min_neighbours)
 
@@ -336,10 +336,11 @@ def fresh_state(cfg: TrainConfig, data: TrainData) -> TrainState:
     rng = np.random.default_rng(cfg.seed)
     fcfg = filter_config_of(cfg)
     mean, std = fit_standardisation(data.train_images, seed=cfg.seed)
-    extra = fcfg.theta_names[6] if fcfg.num_theta > 6 else None
+    extra = fcfg.theta_names[6:] or None
     floor = None
     if cfg.color_weight_floor > 0 and cfg.variant == "bilateral_color":  # its 7th θ is the colour weight
-        floor = [0.0] * (fcfg.num_theta - 1) + [float(cfg.color_weight_floor)]
+        floor = [0.0] * fcfg.num_theta
+        floor[6] = float(cfg.color_weight_floor)
     net = LBFNet(n_inputs=len(cfg.feature_config().feature_names), hidden=tuple(cfg.hidden), n_outputs=fcfg.num_theta,
                  feature_mean=mean, feature_std=std, extra_theta=extra, theta_floor=floor)
     return TrainState(net, torch.optim.Adam(net.parameters(), lr=cfg.lr), rng)

@@ -42,6 +42,7 @@ COLOR_VAR_EPS: Final[float] = 1e-10
 TYPICAL_THETA: Final[dict[str, float]] = {
     "spatial": 0.005, ch.WORLD: 0.0, ch.NORMAL: 0.01, ch.TEXTURE1: 0.09, ch.TEXTURE2: 0.8,
     ch.VISIBILITY: 1.3, ch.THETA_NLM_COLOR: 0.5, ch.THETA_COLOR_WEIGHT: 1.0,
+    ch.THETA_NOISY_BLEND: 5.0,  # α = 1 − e^−5 ≈ 0.993: an untrained net starts at (almost) the plain filter
 }
 
 
@@ -81,6 +82,10 @@ class FilterConfig:
     color_guard_threshold: float = field(default=0.4, metadata={
         "help": "the colour guard's contrast: the window's maximum of the compressed level c/(1+c) minus the "
                 "pixel's, in (0, 1)"})
+    noisy_blend: bool = field(default=False, metadata={
+        "help": "one more learned per-pixel parameter β (the last): the output is α·filtered + (1 − α)·the "
+                "pixel's noisy colour with α = 1 − exp(−β), before the post-filter spike removal "
+                "(lbf.filter.blend; not in the LBF paper)"})
     output_spike_ddof: int = field(default=0, metadata={
         "help": "post-filter spike test: standard deviation of the neighbours with 1/(n - ddof) (0: population, "
                 "1: sample std as in the LBF authors' code)"})
@@ -122,6 +127,8 @@ class FilterConfig:
         if self.color_guard_radius > 0 and self.variant != "bilateral_color":
             raise ValueError("color_guard_radius raises the learned colour weight of the 'bilateral_color' variant; "
                              f"the {self.variant!r} variant has none")
+        if not isinstance(self.noisy_blend, bool):
+            raise ValueError(f"noisy_blend must be true or false, got {self.noisy_blend!r}")
         if not 0 < self.color_guard_threshold < 1:
             raise ValueError(f"color_guard_threshold must be in (0, 1), got {self.color_guard_threshold!r}")
         if self.output_spike_ddof not in (0, 1):
@@ -132,14 +139,16 @@ class FilterConfig:
 
     @property
     def num_theta(self) -> int:
-        """Number of per-pixel parameters: 6 (channels.THETA_NAMES), 7 with the 'nlm' or 'bilateral_color' one."""
+        """Number of per-pixel parameters: 6 (channels.THETA_NAMES), 7 with the 'nlm' or 'bilateral_color' one,
+        one more with noisy_blend."""
         return len(self.theta_names)
 
     @property
     def theta_names(self) -> tuple[str, ...]:
         """Names of the parameters in theta order."""
         extra = EXTRA_THETA.get(self.variant)
-        return ch.THETA_NAMES + ((extra,) if extra else ())
+        return (ch.THETA_NAMES + ((extra,) if extra else ())
+                + ((ch.THETA_NOISY_BLEND,) if self.noisy_blend else ()))
 
     @property
     def window(self) -> int:

@@ -34,6 +34,7 @@ from numba.extending import intrinsic
 
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
+from lbf.filter.blend import blend, without_blend
 from lbf.filter.color_guard import guarded_theta
 from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig, distance_color
 from lbf.filter.demodulation import demodulated
@@ -722,12 +723,13 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     """Filter the whole image: (H, W, 3) float32 from ``inputs`` and per-pixel ``theta`` (H, W, K) float32.
 
     K = config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR for the "nlm" variant,
-    THETA_COLOR_WEIGHT for "bilateral_color"), all >= 0.
+    THETA_COLOR_WEIGHT for "bilateral_color", then THETA_NOISY_BLEND with noisy_blend), all >= 0.
     ``tile`` has no effect (kept for callers that pass one): the work items of every variant are bands of
     BAND_H rows, and the result does not depend on the thread count, bit for bit.
     With ``config.color_guard_radius`` θ_colour is first raised at the guarded pixels (lbf.filter.color_guard).
     With ``config.albedo_demodulation`` the kernels filter lbf.filter.demodulation.demodulated(inputs) and the
-    output is multiplied by its remodulation factor.
+    output is multiplied by its remodulation factor. With ``config.noisy_blend`` theta's last channel is β and the
+    result is lbf.filter.blend.blend(filtered, inputs.color, β).
     Raises ValueError on a shape mismatch, non-finite or negative theta, or (nlm) a patch radius above
     NLM_MAX_PATCH_RADIUS.
     """
@@ -742,10 +744,14 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     if (theta < 0).any():
         # every exponent is then >= 0, which the fast exp and the cutoff rely on (LBFNet outputs are > 0)
         raise ValueError("theta has negative values; the filter parameters must be >= 0")
+    noisy = inputs.color
+    theta, beta, config = without_blend(theta, config)
     theta = guarded_theta(theta.astype(np.float32, copy=False), inputs.color, config)  # before demodulating
     inputs, remodulation = demodulated(inputs, config)
     out = _filter(inputs, theta, config)
-    return out if remodulation is None else np.multiply(out, remodulation, out=out)
+    if remodulation is not None:
+        np.multiply(out, remodulation, out=out)
+    return out if beta is None else blend(out, noisy, beta)
 
 
 def _filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig) -> np.ndarray:

@@ -26,7 +26,7 @@ its backward is Σ_j w_ij·D_k·(c̄_j − ĉ_i) = M_k − S_k·(ĉ_i − c̄_i)
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -34,6 +34,7 @@ import torch
 
 from lbf import channels as ch
 from lbf.filter import color_guard
+from lbf.filter.blend import blend_torch
 from lbf.filter.config import COLOR_VAR_EPS, FilterConfig, distance_color
 from lbf.filter.demodulation import demodulated
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
@@ -65,6 +66,11 @@ class ImageTensors:
     _packed: dict = field(default_factory=dict, repr=False, compare=False)  # (radius, mode) -> pack_image
     _distance: dict = field(default_factory=dict, repr=False, compare=False)  # mode -> compared colour/var
     _packed_pos: dict = field(default_factory=dict, repr=False, compare=False)  # radius -> pack_positions
+
+    def noisy_color(self, index: torch.Tensor) -> torch.Tensor:
+        """(N, 3) the noisy colour c̄ of the flat pixel indices ``index`` in its own units (remodulated)."""
+        c = self.color[index]
+        return c if self.remodulation is None else c * self.remodulation[index]
 
     @property
     def dtype(self) -> torch.dtype:
@@ -424,7 +430,7 @@ def filter_pixels(img: ImageTensors, ys: torch.Tensor, xs: torch.Tensor, theta: 
     """Filtered colour (N, 3) at pixels (ys[n], xs[n]) with per-pixel parameters theta (N, K).
 
     ``ys``, ``xs``: LongTensor(N) pixel coordinates inside the image; ``theta`` of img's dtype, K =
-    config.num_theta, order channels.THETA_NAMES (+ THETA_NLM_COLOR). Differentiable in theta only.
+    config.num_theta, order config.theta_names. Differentiable in theta only.
     ``color_dist``: optional precomputed nlm_color_distance(img, ys, xs, config) for the "nlm" variant.
     ``backend``: "numba" (default; parallel CPU kernels, per-pixel memory only) or "torch" (pure torch
     ops chunked over window offsets; the reference the numba kernels are tested against).
@@ -464,6 +470,11 @@ def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor
         _refuse_tensors_of_another_config(img, config)
     checked = [_checked(img, ys, xs, th, config, d, backend)
                for img, ys, xs, th, d in zip(imgs, yss, xss, thetas, dists)]
+    blended = config.noisy_blend
+    if blended:  # the kernels filter with the other θ; the blend comes last (lbf.filter.blend)
+        betas = [th[:, -1] for th in thetas]
+        thetas = [th[:, :-1] for th in thetas]
+        config = replace(config, noisy_blend=False)
     if color_guard.guards(config):  # θ_colour >= 1 at guarded pixels; the gradient flows where it is not raised
         thetas = [torch.cat([th[:, :6], torch.maximum(th[:, 6:7], img.color_guard[ys * img.width + xs][:, None])], 1)
                   for th, img, (ys, xs, _) in zip(thetas, imgs, checked)]
@@ -476,10 +487,12 @@ def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor
         grad = torch.is_grad_enabled() and any(th.requires_grad for th in thetas)
         outs = list(_NumbaFilterFunction.apply(list(imgs), [c[0] for c in checked], [c[1] for c in checked],
                                                config, [c[2] for c in checked], grad, *thetas))
-    if not config.albedo_demodulation:
+    if config.albedo_demodulation:
+        outs = [out * img.remodulation[ys * img.width + xs] for out, img, (ys, xs, _) in zip(outs, imgs, checked)]
+    if not blended:
         return outs
-    return [out * img.remodulation[ys * img.width + xs]
-            for out, img, (ys, xs, _) in zip(outs, imgs, checked)]
+    return [blend_torch(out, img.noisy_color(ys * img.width + xs), beta)
+            for out, img, beta, (ys, xs, _) in zip(outs, imgs, betas, checked)]
 
 
 def filter_image(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
