@@ -23,9 +23,11 @@ def test_metadata_matches_code(shipped):
     from lbf.inference.onnx_model import ThetaModel
 
     model = ThetaModel(MODELS / "default.onnx")
-    from lbf.config import config_to_dict
+    from lbf.filter.config import FilterConfig
 
-    assert config_to_dict(model.filter_config) == shipped["filter_config"]  # the ONNX metadata and default.json
+    # the ONNX metadata and default.json describe the same filter (fields added since then default to what
+    # their absence meant)
+    assert model.filter_config == FilterConfig(**shipped["filter_config"])
     assert model.num_theta == model.filter_config.num_theta and model.filter_config.theta_names[:6] == ch.THETA_NAMES
     theta = model.predict(np.zeros((4, 5, len(ch.SECONDARY_FEATURE_NAMES)), np.float32))
     assert theta.shape == (4, 5, model.num_theta) and (theta > 0).all()
