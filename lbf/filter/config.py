@@ -19,8 +19,10 @@ EXTRA_THETA: Final[dict[str, str]] = {"nlm": ch.THETA_NLM_COLOR, "bilateral_colo
 #: colour means over the sum of their variances) or "compressed" (the same on c/(1+c), each variance mapped by
 #: the derivative squared, 1/(1+c)^4: a bright, very noisy neighbour no longer looks close to a dim centre) or
 #: "compressed_local" (the same u, the derivative taken at the pixel's colour capped at its brightest 8-neighbour:
-#: a lone firefly keeps a large variance and is averaged away, a highlight of two or more pixels stays apart).
-COLOR_DISTANCES: Final[tuple[str, ...]] = ("linear", "compressed", "compressed_local")
+#: a lone firefly keeps a large variance and is averaged away, a highlight of two or more pixels stays apart) or
+#: "compressed_prefiltered" (the same u and variance, NL-means prefiltered like the features: the term compares
+#: a less noisy guide colour, as the cross filters of RDFC and NFOR do; the filter still averages the noisy colour).
+COLOR_DISTANCES: Final[tuple[str, ...]] = ("linear", "compressed", "compressed_local", "compressed_prefiltered")
 
 #: A neighbour whose exponent is >= this gets weight 0 in both implementations (FilterConfig.exponent_cutoff's
 #: default). The centre pixel always has exponent 0 (weight 1), so skipping changes an output by at most
@@ -158,12 +160,14 @@ class FilterConfig:
 
 def distance_color(color: np.ndarray, color_var: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
     """The colour and variance the bilateral colour term compares, from planar (3, H, W) or HWC float arrays
-    ("compressed_local": planar only, it looks at each pixel's 8 neighbours).
+    ("compressed_local": planar only, it looks at each pixel's 8 neighbours; "compressed_prefiltered": planar only).
 
     "linear": the inputs themselves (no copy). "compressed": u = c/(1+c) and var·(1+c)^-4 (the variance of u
     to first order), with c clamped at 0; same shape and dtype as the inputs. Values in [0, 1) for u.
     "compressed_local": the same u and var·(1+m)^-4 with m = local_level(c): the derivative of the compression
-    taken at a colour no pixel can raise on its own (docs/filter.md).
+    taken at a colour no pixel can raise on its own (docs/filter.md). "compressed_prefiltered" (planar only): the
+    compressed u and its variance through the features' NL-means prefilter (lbf.features.prefilter, one group of
+    three channels), which reads lbf.features.prefilter.PREFILTER_REACH pixels around each pixel.
     """
     if mode == "linear":
         return color, color_var
@@ -176,7 +180,21 @@ def distance_color(color: np.ndarray, color_var: np.ndarray, mode: str) -> tuple
     if mode == "compressed_local":
         g = (1 / (1 + local_level(c))).astype(dt, copy=False)
     g2 = g * g
-    return u, (color_var * (g2 * g2)).astype(dt, copy=False)
+    uvar = (color_var * (g2 * g2)).astype(dt, copy=False)
+    if mode == "compressed_prefiltered":
+        return prefiltered_guide(u, uvar)
+    return u, uvar
+
+
+def prefiltered_guide(u: np.ndarray, uvar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The "compressed_prefiltered" guide: planar (3, H, W) u and its variance NL-means prefiltered as one group
+    (lbf.features.prefilter.nlm_prefilter_planar, in float32), returned in the inputs' dtype."""
+    from lbf.features.prefilter import nlm_prefilter_planar
+
+    if u.ndim != 3 or u.shape[0] != 3:
+        raise ValueError(f"compressed_prefiltered needs planar (3, H, W) colour, got shape {u.shape}")
+    gu, gv = nlm_prefilter_planar(u, uvar, np.array([0, 3], np.int64))
+    return gu.astype(u.dtype, copy=False), gv.astype(u.dtype, copy=False)
 
 
 def local_level(c: np.ndarray) -> np.ndarray:

@@ -59,6 +59,10 @@ def pipeline_halo(config: Any, feature_config: Any = None) -> int:
         extra = 0
     if config.color_distance == "compressed_local":
         extra += 1  # the compared variance looks at the 8 neighbours (lbf.filter.config.local_level)
+    elif config.color_distance == "compressed_prefiltered":
+        from lbf.features.prefilter import PREFILTER_REACH
+
+        extra += PREFILTER_REACH  # the compared colour is NL-means prefiltered (lbf.filter.config.prefiltered_guide)
     extra += int(getattr(config, "color_guard_radius", 0))  # the guard looks this far for a brighter pixel
     return int(preprocess_halo(feature_config)) + int(config.radius) + int(extra) + SPIKE_HALO
 
