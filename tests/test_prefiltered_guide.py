@@ -10,7 +10,7 @@ import pytest
 
 from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
 from lbf.filter import fast
-from lbf.filter.config import FilterConfig, distance_color, prefiltered_guide
+from lbf.filter.config import GUIDE_CONSISTENCY, FilterConfig, distance_color, prefiltered_guide
 from lbf.filter_inputs import FilterInputs
 
 GUIDED = FilterConfig(radius=4, variant="bilateral_color", color_distance="compressed_prefiltered",
@@ -33,11 +33,15 @@ def test_guide_by_hand(rng):
     col, var = np.moveaxis(inp.color, -1, 0), np.moveaxis(inp.color_var, -1, 0)
     u = col / (1 + col)
     uvar = var / (1 + col) ** 4
-    want_u, want_v = nlm_prefilter_planar(u.astype(np.float32), uvar.astype(np.float32), np.array([0, 3]))
+    pu, pv = nlm_prefilter_planar(u.astype(np.float32), uvar.astype(np.float32), np.array([0, 3]))
+    w = np.exp(-((pu - u) ** 2).mean(0) / (GUIDE_CONSISTENCY * uvar.mean(0) + 1e-12))
     got_u, got_v = distance_color(col, var, "compressed_prefiltered")
-    np.testing.assert_allclose(got_u, want_u, rtol=1e-6)
-    np.testing.assert_allclose(got_v, want_v, rtol=1e-5)
+    np.testing.assert_allclose(got_u, u + w * (pu - u), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(got_v, uvar + w * (pv - uvar), rtol=1e-4, atol=1e-9)
     assert np.abs(got_u - u).max() > 1e-3  # the prefilter does change the compared colour
+    # some pixels (the edge, the firefly's surroundings) were changed by more than their noise explains and keep
+    # mostly their own u; others take mostly the prefiltered one
+    assert w.min() < 0.5 < w.max()
     gu, gv = prefiltered_guide(u.astype(np.float64), uvar.astype(np.float64))
     assert gu.dtype == gv.dtype == np.float64  # the torch reference's float64 tensors stay float64
     with pytest.raises(ValueError, match="planar"):

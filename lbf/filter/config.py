@@ -186,15 +186,29 @@ def distance_color(color: np.ndarray, color_var: np.ndarray, mode: str) -> tuple
     return u, uvar
 
 
+#: The guide's consistency scale k: a pixel takes the prefiltered colour with weight exp(−Δ²/(k·V)), Δ² the mean
+#: squared change the prefilter made, V the mean variance of u (both over RGB). Where the prefilter changed
+#: more than the noise explains (a small highlight smoothed into its surroundings) the pixel keeps its own
+#: u. k = 4 was picked with the shipped network's θ on the two validation splits (docs/benchmarks.md).
+GUIDE_CONSISTENCY: Final[float] = 4.0
+
+
 def prefiltered_guide(u: np.ndarray, uvar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The "compressed_prefiltered" guide: planar (3, H, W) u and its variance NL-means prefiltered as one group
-    (lbf.features.prefilter.nlm_prefilter_planar, in float32), returned in the inputs' dtype."""
+    """The "compressed_prefiltered" guide from planar (3, H, W) u and its variance: their NL-means prefiltered
+    values (lbf.features.prefilter.nlm_prefilter_planar as one group, in float32) mixed with u and its variance
+    per pixel by the weight w = exp(−mean_c (ũ − u)² / (GUIDE_CONSISTENCY · mean_c V_u)): (u + w(ũ − u),
+    V_u + w(Ṽ − V_u)), in the inputs' dtype."""
     from lbf.features.prefilter import nlm_prefilter_planar
 
     if u.ndim != 3 or u.shape[0] != 3:
         raise ValueError(f"compressed_prefiltered needs planar (3, H, W) colour, got shape {u.shape}")
     gu, gv = nlm_prefilter_planar(u, uvar, np.array([0, 3], np.int64))
-    return gu.astype(u.dtype, copy=False), gv.astype(u.dtype, copy=False)
+    u32, v32 = np.asarray(u, np.float32), np.asarray(uvar, np.float32)
+    change = ((gu - u32) ** 2).mean(axis=0)
+    w = np.exp(-change / (np.float32(GUIDE_CONSISTENCY) * v32.mean(axis=0) + np.float32(1e-12)))
+    guide = u32 + w * (gu - u32)
+    gvar = v32 + w * (gv - v32)
+    return guide.astype(u.dtype, copy=False), gvar.astype(u.dtype, copy=False)
 
 
 def local_level(c: np.ndarray) -> np.ndarray:
