@@ -708,7 +708,8 @@ def test_color_distance_auto_resolves_by_variant_and_old_runs_resume_linear(data
     from lbf.errors import UsageError
     from lbf.train.loop import check_run_folder, filter_config_of
 
-    assert filter_config_of(_cfg(dataset, tmp_path / "a")).color_distance == "compressed"
+    assert filter_config_of(_cfg(dataset, tmp_path / "a")).color_distance == "compressed_prefiltered"  # the guide
+    assert filter_config_of(_cfg(dataset, tmp_path / "a", color_guide=False)).color_distance == "compressed"
     assert filter_config_of(_cfg(dataset, tmp_path / "b", variant="nlm")).color_distance == "linear"
     with pytest.raises(UsageError, match="nlm"):
         _cfg(dataset, tmp_path / "c", variant="nlm", color_distance="compressed").validate()
@@ -720,6 +721,24 @@ def test_color_distance_auto_resolves_by_variant_and_old_runs_resume_linear(data
     with pytest.raises(Exception, match="color_distance: saved 'linear', given 'auto'"):
         check_run_folder(_cfg(dataset, old))
     check_run_folder(replace(_cfg(dataset, old), color_distance="linear"))
+
+
+def test_color_guide_applies_to_the_compressed_distance_and_old_runs_resume_without_it(dataset, tmp_path):
+    """--color-guide (the default) turns the compressed distance into the prefiltered guide's and leaves the
+    others alone; a run folder from before the option (no color_guide in config.json) resumes only with
+    --no-color-guide."""
+    from dataclasses import replace
+
+    from lbf.train.loop import check_run_folder, filter_config_of
+
+    for given, want in (("compressed", "compressed_prefiltered"), ("linear", "linear"),
+                        ("compressed_local", "compressed_local"), ("compressed_prefiltered", "compressed_prefiltered")):
+        assert filter_config_of(_cfg(dataset, tmp_path / "a", color_distance=given)).color_distance == want
+    assert filter_config_of(_cfg(dataset, tmp_path / "a", variant="nlm")).color_distance == "linear"
+    old = _run_folder_without(dataset, tmp_path / "old", "color_guide")
+    with pytest.raises(Exception, match="color_guide: saved False, given True"):
+        check_run_folder(_cfg(dataset, old))
+    check_run_folder(replace(_cfg(dataset, old), color_guide=False))
 
 
 def test_run_from_before_albedo_demodulation_resumes_only_without_it(dataset, tmp_path):

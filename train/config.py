@@ -51,6 +51,11 @@ class TrainConfig:
         "with its variance mapped by the derivative (docs/filter.md; measured better, docs/benchmarks.md); auto: "
         "compressed for the bilateral variants, linear for nlm (whose patch distance is linear only)",
         choices=("auto", *COLOR_DISTANCES)))
+    color_guide: bool = field(default=True, metadata=_h(
+        "with the compressed distance (auto's for the bilateral variants): compare the NL-means prefiltered "
+        "compressed colour instead (FilterConfig.color_distance compressed_prefiltered; docs/filter.md; measured "
+        "better, docs/benchmarks.md \"the prefiltered colour guide\"); --no-color-guide: the plain compressed "
+        "colour; other distances do not use it"))
     radius: int = field(default=27, metadata=_h("filter window radius r (window (2r+1)^2)"))
     loss_epsilon: float = field(default=0.01, metadata=_h("epsilon of the relative-MSE loss"))
     seed: int = field(default=0, metadata=_h("seed of the validation split, initialisation and pixel sampling"))
@@ -178,10 +183,14 @@ class TrainConfig:
 
 
 def resolved_color_distance(cfg: "TrainConfig") -> str:
-    """The FilterConfig.color_distance of a run: --color-distance, with auto resolved by the variant."""
-    if cfg.color_distance == "auto":
-        return "linear" if cfg.variant == "nlm" else "compressed"
-    return cfg.color_distance
+    """The FilterConfig.color_distance of a run: --color-distance, with auto resolved by the variant, and the
+    compressed distance made the prefiltered guide's with --color-guide."""
+    distance = cfg.color_distance
+    if distance == "auto":
+        distance = "linear" if cfg.variant == "nlm" else "compressed"
+    if distance == "compressed" and cfg.color_guide:
+        distance = "compressed_prefiltered"
+    return distance
 
 
 def with_preset(cfg: TrainConfig, name: str) -> TrainConfig:

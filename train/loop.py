@@ -253,9 +253,9 @@ def _plot(path: Path, rows: list[dict[str, Any]]) -> None:
 # --- set-up and resume -------------------------------------------------------------------------------------------
 
 #: What a run folder whose config.json lacks a field was trained with: the linear colour term (auto now means
-#: compressed), no albedo demodulation, no colour-weight floor, no colour guard.
+#: compressed), no albedo demodulation, no colour-weight floor, no colour guard, no prefiltered colour guide.
 BEFORE_THE_OPTION: dict[str, Any] = {"color_distance": "linear", "albedo_demodulation": False,
-                                     "color_weight_floor": 0.0, "color_guard_radius": 0}
+                                     "color_weight_floor": 0.0, "color_guard_radius": 0, "color_guide": False}
 
 
 def check_run_folder(cfg: TrainConfig) -> RunPaths:
