@@ -84,10 +84,11 @@ def test_train_config_preset_and_override(tmp_path):
     assert filter_config_of(cfg) == presets.filter_config("paper")
     assert cfg.feature_config() == presets.feature_config("paper", mad="group")
     assert cfg.hidden == (10,) and TrainConfig().hidden == (20,)  # the paper's network, ours twice as wide
-    # "ours" trains the learned colour weight with the compressed distance (--color-distance auto), demodulated
-    # and guarded
-    assert filter_config_of(TrainConfig()) == FilterConfig(color_distance="compressed", albedo_demodulation=True,
-                                                           variant="bilateral_color", color_guard_radius=6)
+    # "ours" trains the learned colour weight with the compressed distance (--color-distance auto) on the
+    # prefiltered guide (--color-guide), demodulated and guarded
+    assert filter_config_of(TrainConfig()) == FilterConfig(color_distance="compressed_prefiltered",
+                                                           albedo_demodulation=True, variant="bilateral_color",
+                                                           color_guard_radius=6)
     assert TrainConfig().feature_config() == FeatureConfig()
     assert with_preset(cfg, "ours") == replace(TrainConfig(), preset="ours")
 
