@@ -13,6 +13,7 @@ from lbf.filter import blend as bl
 from lbf.filter import fast
 from lbf.filter.config import TYPICAL_THETA, FilterConfig
 from lbf.filter_inputs import FilterInputs
+from _gradcheck import assert_central_differences
 
 BLENDED = FilterConfig(radius=3, variant="bilateral_color", color_guard_radius=2, color_distance="compressed",
                        albedo_demodulation=True, noisy_blend=True)
@@ -85,19 +86,10 @@ def test_gradient_in_beta_by_finite_differences(rng):
     inp, theta = _inputs(rng), _theta(rng)
     img = tf.image_tensors(inp, torch.float64, BLENDED)
     ys, xs = torch.tensor([2, 5, 8]), torch.tensor([3, 7, 10])
-    t = torch.from_numpy(theta[ys, xs].astype(np.float64)).requires_grad_()
     weights = torch.tensor([[1.0, -2.0, 0.5]], dtype=torch.float64)
-    (tf.filter_pixels(img, ys, xs, t, BLENDED) * weights).sum().backward()
-    h = 1e-6
-    for k in (0, 3, 7):
-        up, down = t.detach().clone(), t.detach().clone()
-        up[:, k] += h
-        down[:, k] -= h
-        with torch.no_grad():
-            fd = ((tf.filter_pixels(img, ys, xs, up, BLENDED) - tf.filter_pixels(img, ys, xs, down, BLENDED))
-                  * weights).sum(1) / (2 * h)
-        np.testing.assert_allclose(t.grad[:, k].numpy(), fd.numpy(), rtol=1e-5, atol=1e-9)
-    assert t.grad[:, 7].abs().min() > 0
+    grad = assert_central_differences(lambda t: (tf.filter_pixels(img, ys, xs, t, BLENDED) * weights).sum(1),
+                                      torch.from_numpy(theta[ys, xs].astype(np.float64)), (0, 3, 7))
+    assert grad[:, 7].abs().min() > 0
 
 
 def test_network_has_the_extra_output_and_starts_near_the_plain_filter():

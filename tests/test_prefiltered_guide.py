@@ -12,6 +12,7 @@ from lbf.features.prefilter import PREFILTER_REACH, nlm_prefilter_planar
 from lbf.filter import fast
 from lbf.filter.config import GUIDE_CONSISTENCY, FilterConfig, distance_color, prefiltered_guide
 from lbf.filter_inputs import FilterInputs
+from _gradcheck import assert_central_differences
 
 GUIDED = FilterConfig(radius=4, variant="bilateral_color", color_distance="compressed_prefiltered",
                       color_guard_radius=2, albedo_demodulation=True)
@@ -78,16 +79,8 @@ def test_training_filter_equals_inference_filter(rng):
                                    rtol=1e-4, atol=1e-6)
     img = tf.image_tensors(inp, torch.float64, GUIDED)
     ys, xs = torch.tensor([3, 10, 15]), torch.tensor([4, 11, 20])
-    t = torch.from_numpy(theta[ys, xs].astype(np.float64)).requires_grad_()
-    tf.filter_pixels(img, ys, xs, t, GUIDED).sum().backward()
-    h = 1e-6
-    for k in (0, 3, 6):
-        up, down = t.detach().clone(), t.detach().clone()
-        up[:, k] += h
-        down[:, k] -= h
-        with torch.no_grad():
-            fd = (tf.filter_pixels(img, ys, xs, up, GUIDED) - tf.filter_pixels(img, ys, xs, down, GUIDED)).sum(1) / (2 * h)
-        np.testing.assert_allclose(t.grad[:, k].numpy(), fd.numpy(), rtol=1e-4, atol=1e-8)
+    assert_central_differences(lambda t: tf.filter_pixels(img, ys, xs, t, GUIDED).sum(1),
+                               torch.from_numpy(theta[ys, xs].astype(np.float64)), (0, 3, 6), rtol=1e-4, atol=1e-8)
 
 
 def test_tiles_equal_the_whole_image_with_the_grown_halo(tmp_path, tiny_buffers):
