@@ -21,6 +21,7 @@ import os
 import struct
 import sys
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
@@ -275,13 +276,48 @@ def _read_plain(path: Path, layout: _PlainLayout, groups: dict[str, list[str]],
     h, w = r1 - r0, layout.width
     out = {key: np.empty((h, w, len(names)), np.float32) for key, names in groups.items()}
     stride = 8 + layout.row_bytes
-    block_rows = max(1, min(h, _BLOCK_BYTES // stride))
+    # large reads in two halves of the rows on two threads: file reads and numpy's copies release the GIL, and
+    # the kernel faults in each half's fresh output pages on its own thread
+    parts = _read_threads if h * stride >= _THREADED_READ_BYTES else 1
+    cuts = [h * i // parts for i in range(parts + 1)]
+    if parts == 1:
+        _read_plain_rows(path, layout, groups, r0, 0, h, out)
+        return out
+    with ThreadPoolExecutor(parts, thread_name_prefix="lbf-read") as pool:
+        for job in [pool.submit(_read_plain_rows, path, layout, groups, r0, a, b, out)
+                    for a, b in zip(cuts[:-1], cuts[1:])]:
+            job.result()  # the first error (a truncated or corrupt chunk) is raised here
+    return out
+
+
+#: Reads of at least this many bytes are split over _read_threads threads (_read_plain).
+_THREADED_READ_BYTES = 32 << 20
+#: Threads of a large plain read: 2 (the reads are bound by memory, not by arithmetic), 1 on a one-core machine;
+#: set_read_threads changes it (`lbf denoise --threads`).
+_read_threads = min(2, os.cpu_count() or 1)
+
+
+def set_read_threads(threads: int) -> None:
+    """Read large uncompressed files on at most ``threads`` threads (>= 1; more than 2 is read as 2)."""
+    global _read_threads
+    if int(threads) < 1:
+        raise ValueError(f"threads must be >= 1, got {threads!r}")
+    _read_threads = min(2, int(threads))
+
+
+def _read_plain_rows(path: Path, layout: _PlainLayout, groups: dict[str, list[str]], r0: int, a: int, b: int,
+                     out: dict[str, np.ndarray]) -> None:
+    """Rows [a, b) of _read_plain's output (image rows r0 + a .. r0 + b) into ``out``, a block of scanlines at a
+    time, with its own file handle and block buffer."""
+    w = layout.width
+    stride = 8 + layout.row_bytes
+    block_rows = max(1, min(b - a, _BLOCK_BYTES // stride))
     buf = np.empty((block_rows, stride), np.uint8)
     expect = np.arange(block_rows, dtype=np.int32)
     with open(path, "rb") as f:
-        f.seek(layout.first_chunk + r0 * stride)
-        for y in range(0, h, block_rows):
-            n = min(block_rows, h - y)
+        f.seek(layout.first_chunk + (r0 + a) * stride)
+        for y in range(a, b, block_rows):
+            n = min(block_rows, b - y)
             block = buf[:n]
             if f.readinto(memoryview(block).cast("B")) != n * stride:
                 raise _truncated(path, f"scanline {layout.y0 + r0 + y} cut short")
@@ -293,7 +329,6 @@ def _read_plain(path: Path, layout: _PlainLayout, groups: dict[str, list[str]],
                 for j, name in enumerate(names):
                     dtype, off = layout.channels[name]
                     dst[y:y + n, :, j] = block[:, 8 + off:8 + off + w * dtype.itemsize].view(dtype)
-    return out
 
 
 def _read_library(path: Path, groups: dict[str, list[str]]) -> dict[str, np.ndarray]:

@@ -145,8 +145,33 @@ def test_plain_reader_handles_half_channels_and_refuses_uint(tmp_path, bufs):
         exr.read_buffers(up)
 
 
-@pytest.mark.parametrize("damage", ["half", "last_byte", "table", "leader"])
-def test_damaged_plain_files_are_one_quiet_line(tmp_path, bufs, capfd, damage):
+def test_plain_reader_on_two_threads_reads_the_same(tmp_path, bufs, monkeypatch):
+    """Large reads are split over two threads (exr._read_threads): with the threshold at 0 and blocks of two
+    scanlines, whole files and row ranges read exactly as on one thread; set_read_threads(1) reads on one."""
+    p = tmp_path / "b.exr"
+    exr.write_buffers(p, bufs)
+    one = exr.read_buffers(p)
+    band = exr.read_buffers(p, rows=(3, bufs.height - 2))
+    monkeypatch.setattr(exr, "_THREADED_READ_BYTES", 0)
+    monkeypatch.setattr(exr, "_BLOCK_BYTES", 2 * (8 + exr._plain_layout(p).row_bytes))
+    monkeypatch.setattr(exr, "_read_threads", 2)
+    _assert_same(exr.read_buffers(p), one, ALL_STAT_KEYS)
+    _assert_same(exr.read_buffers(p, rows=(3, bufs.height - 2)), band, ALL_STAT_KEYS)
+    exr.set_read_threads(1)
+    assert exr._read_threads == 1
+    _assert_same(exr.read_buffers(p), one, ALL_STAT_KEYS)
+    exr.set_read_threads(8)
+    assert exr._read_threads == 2
+    with pytest.raises(ValueError, match="threads"):
+        exr.set_read_threads(0)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("damage", ["half", "last_byte", "table", "leader", "late_leader"])
+def test_damaged_plain_files_are_one_quiet_line(tmp_path, bufs, capfd, damage, threads, monkeypatch):
+    if threads == 2:  # the two-thread read (exr._read_threads) of a small file
+        monkeypatch.setattr(exr, "_THREADED_READ_BYTES", 0)
+        monkeypatch.setattr(exr, "_read_threads", 2)
     p = tmp_path / "b.exr"
     exr.write_buffers(p, bufs)
     data = bytearray(p.read_bytes())
@@ -157,8 +182,9 @@ def test_damaged_plain_files_are_one_quiet_line(tmp_path, bufs, capfd, damage):
         data = data[:-1]
     elif damage == "table":
         data = data[: layout.first_chunk - 8 * bufs.height + 8]  # header plus one table entry
-    else:  # the y of scanline 5's chunk no longer says 5
-        at = layout.first_chunk + 5 * (8 + layout.row_bytes)
+    else:  # the y of scanline 5's chunk (or of the second-to-last one's, in the second thread's half) is wrong
+        line = 5 if damage == "leader" else bufs.height - 2
+        at = layout.first_chunk + line * (8 + layout.row_bytes)
         data[at:at + 4] = (999).to_bytes(4, "little")
     bad = tmp_path / "bad.exr"
     bad.write_bytes(bytes(data))

@@ -70,8 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{AUTO_TILE}-px tiles' halos add ~10 %% to the work, 512-px ones ~40 %%), else {AUTO_TILE}, "
                         "which bounds the memory")
     p.add_argument("--threads", type=int, default=None, metavar="N",
-                   help="threads for the numba kernels and the onnxruntime network (default: all cores; "
-                        "oidn always uses all cores)")
+                   help="threads for the numba kernels and the onnxruntime network, and at most this many (up "
+                        "to 2) for reading a large uncompressed input (default: all cores; oidn always uses all "
+                        "cores)")
     p.add_argument("--sanitize", action="store_true",
                    help="replace NaN by 0 and +/-Inf by the channel's largest/smallest finite value "
                         "(default: refuse inputs holding them)")
@@ -150,8 +151,10 @@ def run(args: argparse.Namespace) -> str:
         args.tile = auto_tile(*exr.read_image_size(inp))
     options = _method_options(args.method, args)
     t0 = time.perf_counter()
-    if args.threads is not None and args.method not in NO_KERNEL_METHODS:
-        _limit_numba_threads(args.threads)
+    if args.threads is not None:
+        exr.set_read_threads(args.threads)
+        if args.method not in NO_KERNEL_METHODS:
+            _limit_numba_threads(args.threads)
     method = cls(**options)  # load and validate the model before reading a large input
     tm = time.perf_counter()
     reads = method_reads(method)  # the instance: a model's pipeline may read more (the screen positions)
