@@ -279,10 +279,10 @@ def _read_plain(path: Path, layout: _PlainLayout, groups: dict[str, list[str]],
     # large reads in two halves of the rows on two threads: file reads and numpy's copies release the GIL, and
     # the kernel faults in each half's fresh output pages on its own thread
     parts = _read_threads if h * stride >= _THREADED_READ_BYTES else 1
-    cuts = [h * i // parts for i in range(parts + 1)]
     if parts == 1:
         _read_plain_rows(path, layout, groups, r0, 0, h, out)
         return out
+    cuts = [h * i // parts for i in range(parts + 1)]
     with ThreadPoolExecutor(parts, thread_name_prefix="lbf-read") as pool:
         for job in [pool.submit(_read_plain_rows, path, layout, groups, r0, a, b, out)
                     for a, b in zip(cuts[:-1], cuts[1:])]:
