@@ -9,7 +9,7 @@ synthetic scene (lbf.synthetic + lbf.features.prepare_inputs), r = 27 unless --r
 - ``fast`` : lbf.filter.fast.apply_filter on the whole image: wall and CPU seconds, pairs per second
   and per CPU-second, cycles per pair (--ghz) and the fraction of the float32 FMA peak (OPS_PER_PAIR
   operations per pair against --peak-lanes per core); with --ab also the previous kernels
-  (bench/_fast_reference.py, or with --ref 2dad96d / ff93657 bench/_fast_reference_<ref>.py) alternating with the
+  (bench/_fast_reference_<ref>.py, --ref 2dad96d by default, or ff93657) alternating with the
   new ones in the same child, and their ratio; unless
   --no-torch, the peer torch filter_pixels (no grad) over the same pixels in the same child;
 - ``train``: the training filter at the training loop's real batch shape (lbf.train defaults: --images-per-batch
@@ -169,7 +169,7 @@ def child_fast(args) -> dict:
 
 
 #: --ref: frozen copies of earlier lbf.filter.fast kernels, by commit
-_REFERENCES = {"f6247da": "_fast_reference", "2dad96d": "_fast_reference_2dad96d", "ff93657": "_fast_reference_ff93657"}
+_REFERENCES = {"2dad96d": "_fast_reference_2dad96d", "ff93657": "_fast_reference_ff93657"}
 
 
 def _train_images(args) -> list:
@@ -311,11 +311,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ab", action="store_true",
                    help="fast / train: also time the previous kernels (fast: bench/_fast_reference*.py, see --ref; "
                         "train: bench/_train_reference.py) in the same child, alternating")
-    p.add_argument("--ref", default="f6247da", choices=sorted(_REFERENCES),
-                   help="--ab: which previous kernels: f6247da (before the December round, bench/_fast_reference.py; "
-                        "default), 2dad96d (the December round's, bench/_fast_reference_2dad96d.py) or ff93657 "
-                        "(the nlm kernel before its banded rewrite, bench/_fast_reference_ff93657.py; bilateral "
-                        "variants: the current kernels on both sides)")
+    p.add_argument("--ref", default="2dad96d", choices=sorted(_REFERENCES),
+                   help="--ab: which previous kernels: 2dad96d (the December round's, bench/_fast_reference_2dad96d.py; "
+                        "default) or ff93657 (the nlm kernel before its banded rewrite, bench/_fast_reference_ff93657.py; "
+                        "bilateral variants: the current kernels on both sides)")
     p.add_argument("--no-torch", action="store_true", help="fast: skip the torch reference (its forward is slow at 720p)")
     p.add_argument("--ghz", type=float, default=2.6, help="clock for cycles per pair (default 2.6)")
     p.add_argument("--peak-lanes", type=float, default=84.5e9,

@@ -655,3 +655,55 @@ def test_fast_nlm_rejects_large_patch(rng):
     cfg = FilterConfig(radius=1, variant="nlm", nlm_patch_radius=fast.NLM_MAX_PATCH_RADIUS + 1)
     with pytest.raises(ValueError, match="nlm_patch_radius"):
         fast.apply_filter(inp, np.zeros((6, 6, 7), np.float32), cfg)
+
+
+def _pair_rows(rng):
+    """Random packed scratch rows of the bilateral kernel: A (stride CA) and a ring of three partner rows
+    (stride CB), with positive coefficients, variances and factors, partner limits at the cutoff."""
+    nch, ca, cb = fast._NCH, fast.CA, fast.CB
+    ra = rng.random(nch * ca).astype(np.float32)
+    ring = rng.random(3 * nch * cb).astype(np.float32)
+    for buf, stride, rows in ((ra, ca, 1), (ring, cb, 3)):
+        for r in range(rows):
+            base = r * nch * stride
+            for ch, scale in ((fast._T, 0.05), (fast._L, 2.0)):
+                buf[base + ch * stride:base + ch * stride + stride] *= scale
+            buf[base + fast._M * stride:base + (fast._M + 1) * stride] = fast._CUTOFF2
+    return ra, ring
+
+
+def test_two_row_pair_block_equals_two_one_row_passes(rng):
+    """_pair_block2 (explicit vector code for two partner rows) against _pair_pass run once per row: the
+    same weights and sums to float32 rounding, for A's sums (both rows) and each partner's."""
+    from numba import njit
+
+    nch, ca, cb = fast._NCH, fast.CA, fast.CB
+    ra, ring = _pair_rows(rng)
+    s2 = (np.float32(5.0), np.float32(10.0))
+    rows = (0, 2)  # ring slots of the two partner rows (not adjacent: any two slots)
+    kb = 7         # partner lanes start 7 columns into the scratch row (an unaligned dx)
+
+    @njit
+    def by_block(ra, ring, aa, abr):
+        for j in range(0, ca, 16):
+            fast._pair_block2(ra, aa, j, ring, abr,
+                              (rows[0] * nch * cb + kb + j, rows[1] * nch * cb + kb + j,
+                               rows[0] * 4 * cb + kb + j, rows[1] * 4 * cb + kb + j), s2)
+
+    @njit
+    def by_pass(ra, ring, aa, abr):
+        for i in range(2):
+            fast._pair_pass(ra, ring[rows[i] * nch * cb + kb:], aa, abr[rows[i] * 4 * cb + kb:], ca, s2[i])
+
+    results = []
+    for fn in (by_block, by_pass):
+        aa = np.ones(4 * ca, np.float32)
+        abr = np.ones(3 * 4 * cb, np.float32)
+        fn(ra, ring, aa, abr)
+        results.append((aa, abr))
+    (aa1, abr1), (aa2, abr2) = results
+    assert (aa1[:ca] > 1.0).all() and (abr1[kb:kb + ca] > 1.0).any()  # the pairs did add weight
+    np.testing.assert_allclose(aa1, aa2, rtol=2e-6)
+    np.testing.assert_allclose(abr1, abr2, rtol=2e-6)
+    untouched = np.ones(4 * cb, np.float32)
+    np.testing.assert_array_equal(abr1[4 * cb:8 * cb], untouched)  # slot 1 is no partner row

@@ -7,10 +7,13 @@ Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every p
   per feature channel;
 - "bilateral" (_filter_bilateral): each pixel pair (p, p + o) is computed once for both centres (the
   squared differences and the colour term are symmetric; θ0, the coefficients and the per-pixel λ are
-  the centre's), in a branch-free 512-bit vector loop over packed 64-column scratch rows with the
-  exponents in registers; work items are bands of BAND_H rows that compute the pairs whose first partner
-  they hold (no pair twice) and keep the sums that reach the rows below them, added in a fixed order
-  (_finish_bilateral), so the result does not depend on the thread count;
+  the centre's), in branch-free 512-bit vector code over packed 64-column scratch rows with the
+  exponents in registers, two partner rows (offsets dy, dy + 1) per pass so that the first partners'
+  channels are loaded once for both (_pair_block2: the vector code written out as an LLVM intrinsic,
+  which LLVM's loop vectoriser does not produce from a numba loop); work items are bands of BAND_H rows
+  that compute the pairs whose first partner they hold (no pair twice) and keep the sums that reach the
+  rows below them, added in a fixed order (_finish_bilateral), so the result does not depend on the
+  thread count;
 - its weights are 2^(−e·log2 e) (log2 e folded into the packed coefficients), a polynomial +
   exponent-bit construction because numba has no vectorised libm exp here; neighbours with
   e >= EXPONENT_CUTOFF get weight 0 (as in the torch version, a select), and a whole offset is skipped
@@ -30,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 from lbf._compile_helper import wait_for
@@ -207,6 +211,161 @@ def _pair_pass(ra, rb, aa, ab, n, s2):
             ab[(1 + c) * CB + k] += wb * ra[(_C + c) * CA + k]
 
 
+_V16 = ir.VectorType(ir.FloatType(), 16)
+_I32X16 = ir.VectorType(ir.IntType(32), 16)
+#: the bilateral kernel's fast-math flags (_BILATERAL_OPTS) on the explicit vector code
+_FM = ("nnan", "ninf", "nsz", "arcp", "contract", "afn")
+
+
+def _is_f32_vector(t) -> bool:
+    return isinstance(t, types.Array) and t.dtype == types.float32 and t.ndim == 1 and t.layout == "C"
+
+
+def _is_int64_tuple(t, n: int) -> bool:
+    return isinstance(t, types.UniTuple) and len(t) == n and isinstance(t.dtype, types.Integer) \
+        and t.dtype.bitwidth == 64
+
+
+def _make_pair_block(nrows: int):
+    """An intrinsic ``block(ra, aa, ia, ring, abr, offs, s2s)``: 16 lanes of the pairs (A, B_i) at one dx for
+    nrows partner rows B_0 .. B_{nrows-1} of the ring, as explicit 512-bit vector code, so that A's 38 channels
+    are loaded once for all the rows (LLVM's loop vectoriser does not vectorise _pair_pass written for two rows:
+    too many run-time alias checks). A = lanes ia .. ia + 15 of ra (channel stride CA), its sums in aa at the
+    same offsets; B_i = lanes offs[i] .. of ring (channel stride CB), its sums in abr from offs[nrows + i], at
+    squared distance s2s[i]. Per row the operations and their order are _pair_pass's; A's sums add the rows
+    in order. All arrays 1-D C-contiguous float32, offsets int64, no bounds checks (the caller's layout).
+    Two rows measured best (three and four: no faster, more registers spilled; docs/benchmarks.md)."""
+
+    @intrinsic
+    def block(typingctx, ra, aa, ia, ring, abr, offs, s2s):
+        if not (all(_is_f32_vector(t) for t in (ra, aa, ring, abr)) and isinstance(ia, types.Integer)
+                and ia.bitwidth == 64 and _is_int64_tuple(offs, 2 * nrows) and isinstance(s2s, types.UniTuple)
+                and len(s2s) == nrows and s2s.dtype == types.float32):
+            return None
+        sig = types.void(ra, aa, ia, ring, abr, offs, s2s)
+
+        def codegen(context, builder, signature, args):
+            ra_v, aa_v, ia_v, ring_v, abr_v, offs_v, s2s_v = args
+            at = signature.args
+
+            def data(k, v):
+                return context.make_array(at[k])(context, builder, v).data
+
+            pra, paa, pring, pabr = data(0, ra_v), data(1, aa_v), data(3, ring_v), data(4, abr_v)
+            i64 = ir.IntType(64)
+            vp = _V16.as_pointer()
+
+            def addr(ptr, base, off):
+                return builder.bitcast(builder.gep(ptr, [builder.add(base, ir.Constant(i64, off))]), vp)
+
+            def ld(ptr, base, off):
+                return builder.load(addr(ptr, base, off), align=4)
+
+            def st(ptr, base, off, v):
+                builder.store(v, addr(ptr, base, off), align=4)
+
+            def const(x):
+                return ir.Constant(_V16, [float(np.float32(x))] * 16)
+
+            def splat(x):
+                v = builder.insert_element(ir.Constant(_V16, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+                return builder.shuffle_vector(v, ir.Constant(_V16, ir.Undefined), ir.Constant(_I32X16, [0] * 16))
+
+            def add(a, b):
+                return builder.fadd(a, b, flags=_FM)
+
+            def sub(a, b):
+                return builder.fsub(a, b, flags=_FM)
+
+            def mul(a, b):
+                return builder.fmul(a, b, flags=_FM)
+
+            floor = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16, [_V16]), "llvm.floor.v16f32")
+            half, one, zero = const(0.5), const(1.0), const(0.0)
+            cP = [const(c) for c in (_P1, _P2, _P3, _P4, _P5)]
+            ones_bits, step = const(_EXP_ONE_BITS), const(_EXP_STEP)
+
+            def exp2_neg(e):
+                n = builder.call(floor, [add(e, half)], fastmath=_FM)
+                x = sub(n, e)
+                p = add(cP[3], mul(x, cP[4]))
+                p = add(cP[2], mul(x, p))
+                p = add(cP[1], mul(x, p))
+                p = add(cP[0], mul(x, p))
+                p = add(one, mul(x, p))
+                bits = builder.fptosi(sub(ones_bits, mul(n, step)), _I32X16)
+                return mul(p, builder.bitcast(bits, _V16))
+
+            rows = range(nrows)
+            ib = [builder.extract_value(offs_v, i) for i in rows]
+            jb = [builder.extract_value(offs_v, nrows + i) for i in rows]
+            s2 = [splat(builder.extract_value(s2s_v, i)) for i in rows]
+            eps = const(COLOR_VAR_EPS)
+
+            def A(ch):
+                return ld(pra, ia_v, ch * CA)
+
+            def B(i, ch):
+                return ld(pring, ib[i], ch * CB)
+
+            ta = A(_T)
+            ea = [mul(ta, s2[i]) for i in rows]
+            eb = [mul(B(i, _T), s2[i]) for i in rows]
+
+            def features(qs, ea, eb):
+                for q in qs:
+                    f, k = A(_F + q), A(_K + q)
+                    for i in rows:
+                        d = sub(f, B(i, _F + q))
+                        d = mul(d, d)
+                        ea[i] = add(ea[i], mul(k, d))
+                        eb[i] = add(eb[i], mul(B(i, _K + q), d))
+
+            features(range(_HALF), ea, eb)
+            cd = [zero] * nrows
+            for c in range(3):
+                da = A(_D + c)
+                va = add(eps, A(_V + c))
+                for i in rows:
+                    d = sub(da, B(i, _D + c))
+                    cd[i] = add(cd[i], builder.fdiv(mul(d, d), add(va, B(i, _V + c)), flags=_FM))
+            la = A(_L)
+            ea2 = [mul(la, cd[i]) for i in rows]
+            eb2 = [mul(B(i, _L), cd[i]) for i in rows]
+            features(range(_HALF, FEATURE_CHANNELS), ea2, eb2)
+            ma = A(_M)
+
+            def weight(e, limit):
+                return builder.select(builder.fcmp_ordered("<", e, limit, flags=_FM), exp2_neg(e), zero)
+
+            wa = [weight(add(ea[i], ea2[i]), B(i, _M)) for i in rows]
+            wb = [weight(add(eb[i], eb2[i]), ma) for i in rows]
+            acc = ld(paa, ia_v, 0)
+            for i in rows:
+                acc = add(acc, wa[i])
+            st(paa, ia_v, 0, acc)
+            for i in rows:
+                st(pabr, jb[i], 0, add(ld(pabr, jb[i], 0), wb[i]))
+            for c in range(3):
+                ca = A(_C + c)
+                o = (1 + c) * CA
+                acc = ld(paa, ia_v, o)
+                for i in rows:
+                    acc = add(acc, mul(wa[i], B(i, _C + c)))
+                st(paa, ia_v, o, acc)
+                o = (1 + c) * CB
+                for i in rows:
+                    st(pabr, jb[i], o, add(ld(pabr, jb[i], o), mul(wb[i], ca)))
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return block
+
+
+#: The bilateral kernel's pair pass for two partner rows at once.
+_pair_block2 = _make_pair_block(2)
+
 @njit(inline="always", error_model="numpy")
 def _aligned(n):
     """A zeroed float32 array of n elements whose data starts at a multiple of 64 bytes (whole cache lines
@@ -309,8 +468,13 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
                     _copy_row(ra, CA, pk, y, c0, CA, _NCH, _M)
                     for k in range(4 * CA):
                         aa[k] = zero
-                    for dy in range(0, min(r, h - 1 - y) + 1):
+                    dymax = min(r, h - 1 - y)
+                    # dy = 0 alone (dx > 0 only), then partner rows in twos (A's channels loaded once for both)
+                    dy = 0
+                    while dy <= dymax:
+                        two = dy > 0 and dy + 1 <= dymax
                         s = (y + dy) % nring
+                        s_ = (y + dy + 1) % nring
                         rb = ring[s * _NCH * CB:(s + 1) * _NCH * CB]
                         ab = abr[s * 4 * CB:(s + 1) * 4 * CB]
                         for dx in range(max(lo, 1) if dy == 0 else lo, hi + 1):
@@ -326,7 +490,15 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
                             ka = ((pa - c0) // _VEC) * _VEC
                             kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
                             kb = ka + dx - lo
-                            _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2)
+                            if two:
+                                for j in range(0, kn, _VEC):
+                                    _pair_block2(ra, aa, ka + j, ring, abr,
+                                                 (s * _NCH * CB + kb + j, s_ * _NCH * CB + kb + j,
+                                                  s * 4 * CB + kb + j, s_ * 4 * CB + kb + j),
+                                                 (s2, np.float32((dy + 1) * (dy + 1) + dx * dx)))
+                            else:
+                                _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2)
+                        dy += 2 if two else 1
                     _flush(acc, y - y0, aa, CA, c0, CA, w)
                 for s in range(nring):
                     if slot_row[s] >= 0:
