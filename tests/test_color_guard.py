@@ -170,3 +170,66 @@ def test_dual_buffer_estimate_guards_both_halves_with_the_full_colour():
                                                       min_neighbours=once.output_spike_min_neighbours), np.float64))
     want = relative_error((halves[0] - halves[1]) ** 2 / 4.0, (halves[0] + halves[1]) / 2.0)
     np.testing.assert_array_equal(d.error_estimate(bufs), want)
+
+
+def _noisy_surface(rng, h: int = 24, w: int = 26) -> FilterInputs:
+    """A dark surface with noise whose bright samples make single pixels look like highlights (4 spp: a
+    quarter of the pixels hold one bright sample), and one real two-by-two highlight at (12, 12)."""
+    f32 = np.float32
+    color = np.full((h, w, 3), 0.02, f32)
+    spikes = rng.random((h, w)) < 0.15
+    color[spikes] = 2.0
+    color[12:14, 12:14] = 3.0
+    var = np.where(spikes[..., None], f32(1.0), f32(1e-4)).repeat(3, -1).astype(f32)
+    var[12:14, 12:14] = 1e-3
+    features = np.zeros((h, w, 13), f32)
+    return FilterInputs(color, var, features, np.full((h, w, 13), 1e-3, f32), np.zeros((h, w, 36), f32), 4)
+
+
+def test_guard_color_is_the_colour_or_its_prefilter(rng):
+    from lbf.features.prefilter import nlm_prefilter_planar
+
+    inp = _noisy_surface(rng)
+    assert cg.guard_color(inp, GUARDED) is inp.color
+    assert cg.guard_color(inp, replace(GUARDED, color_guard_radius=0, color_guard_source="prefiltered")) is inp.color
+    pre = replace(GUARDED, color_guard_source="prefiltered")
+    got = cg.guard_color(inp, pre)
+    want, _ = nlm_prefilter_planar(np.ascontiguousarray(np.moveaxis(inp.color, -1, 0)),
+                                   np.ascontiguousarray(np.moveaxis(inp.color_var, -1, 0)), np.array([0, 3]))
+    assert got.shape == inp.color.shape and got.dtype == np.float32
+    np.testing.assert_array_equal(got, np.moveaxis(want, 0, -1))
+    # the prefilter takes the noise spikes down: far fewer pixels are guarded (here 29 against 508), and the
+    # dark pixels beside the real highlight stay guarded
+    raw_mask = cg.guard_mask(inp.color, 2, 0.4)
+    pre_mask = cg.guard_mask(got, 2, 0.4)
+    assert pre_mask.sum() * 5 < raw_mask.sum()
+    assert pre_mask[12, 11] and pre_mask[13, 11] and pre_mask[14, 12]
+
+
+def test_guard_floor_sets_the_raised_value_in_both_filters(rng):
+    inp = _highlight()
+    theta = (0.02 * rng.random((15, 17, 7))).astype(np.float32)
+    mask = cg.guard_mask(inp.color, 2, 0.4)
+    for floor in (1.0, 2.5):
+        cfg = replace(GUARDED, color_guard_floor=floor)
+        out = cg.guarded_theta(theta, inp.color, cfg)
+        np.testing.assert_array_equal(out[..., 6][mask], np.float32(floor))
+        np.testing.assert_array_equal(out[..., 6][~mask], theta[..., 6][~mask])
+    from lbf.filter import torch_filter as tf
+
+    cfg = replace(GUARDED, color_guard_floor=2.5)
+    want = fast.apply_filter(inp, theta, cfg)
+    np.testing.assert_allclose(tf.filter_image(inp, theta, cfg, torch.float64), want, rtol=1e-4, atol=1e-7)
+    assert np.abs(want - fast.apply_filter(inp, theta, GUARDED)).max() > 0
+    with pytest.raises(ValueError, match="color_guard_floor"):
+        replace(GUARDED, color_guard_floor=0.0)
+    with pytest.raises(ValueError, match="color_guard_source"):
+        replace(GUARDED, color_guard_source="reference")
+
+
+def test_pipeline_halo_grows_by_the_prefilter_reach_with_a_prefiltered_guard():
+    from lbf.features.prefilter import PREFILTER_REACH
+    from lbf.inference.method import pipeline_halo
+
+    pre = replace(GUARDED, color_guard_source="prefiltered")
+    assert pipeline_halo(pre) == pipeline_halo(GUARDED) + PREFILTER_REACH

@@ -116,6 +116,11 @@ class TrainConfig:
         "radius (lbf.filter.color_guard, docs/filter.md); 0: off; the other variants do not use it"))
     color_guard_threshold: float = field(default=0.4, metadata=_h(
         "the colour guard's contrast in c/(1+c) units, in (0, 1)"))
+    color_guard_source: str = field(default="color", metadata=_h(
+        "the colour the guard's mask compares: color (the pixels' own) or prefiltered (its NL-means prefilter: "
+        "a noisy bright neighbour is not taken for a highlight)", choices=("color", "prefiltered")))
+    color_guard_floor: float = field(default=1.0, metadata=_h(
+        "the value the colour guard raises the learned colour weight to (> 0; 1: the plain filter's lambda)"))
     noisy_blend: bool = field(default=False, metadata=_h(
         "one more learned per-pixel output: the filter's result is blended with the pixel's noisy colour, "
         "alpha = 1 - exp(-beta) of the filtered one (lbf.filter.blend; docs/filter.md, \"Noisy blend\")"))
@@ -165,6 +170,7 @@ class TrainConfig:
             (self.color_guard_radius >= 0, f"--color-guard-radius {self.color_guard_radius}: must be >= 0"),
             (0 < self.color_guard_threshold < 1,
              f"--color-guard-threshold {self.color_guard_threshold}: must be in (0, 1)"),
+            (0 < self.color_guard_floor < float("inf"), f"--color-guard-floor {self.color_guard_floor}: must be > 0"),
             (self.threads >= 0, f"--threads {self.threads}: must be >= 0"),
             (self.ref_noise_target > 0 and self.ref_noise_target < float("inf"),
              f"--ref-noise-target {self.ref_noise_target}: must be a positive number"),

@@ -63,7 +63,8 @@ def filter_config_of(cfg: TrainConfig) -> FilterConfig:
                         color_distance=resolved_color_distance(cfg), spatial=cfg.spatial,
                         exponent_cutoff=cfg.exponent_cutoff, albedo_demodulation=cfg.albedo_demodulation,
                         color_guard_radius=cfg.color_guard_radius if cfg.variant == "bilateral_color" else 0,
-                        color_guard_threshold=cfg.color_guard_threshold, noisy_blend=cfg.noisy_blend,
+                        color_guard_threshold=cfg.color_guard_threshold, color_guard_source=cfg.color_guard_source,
+                        color_guard_floor=cfg.color_guard_floor, noisy_blend=cfg.noisy_blend,
                         output_spike_ddof=cfg.output_spike_ddof,
                         output_spike_min_neighbours=cfg.output_spike_min_neighbours)
 

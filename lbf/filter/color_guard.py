@@ -10,6 +10,9 @@ pixel near it:
     guarded  ⇔  max over the (2R+1)² window of ū  −  ū_i  >  threshold      (window truncated at the border)
 
 ū lies in [0, 1), so the threshold is a contrast in compressed units, the same for any exposure where c ≫ 1.
+FilterConfig.color_guard_floor sets the raised value (default 1), and FilterConfig.color_guard_source what
+colour the mask compares: the pixels' own ("color", default) or its NL-means prefilter ("prefiltered",
+guard_color), with which a noisy bright neighbour no longer counts as a much brighter pixel.
 """
 from __future__ import annotations
 
@@ -50,15 +53,36 @@ def guards(config: Any) -> bool:
     return getattr(config, "variant", None) == "bilateral_color" and getattr(config, "color_guard_radius", 0) > 0
 
 
+def guard_color(inputs: Any, config: Any) -> np.ndarray:
+    """(H, W, 3) float32: the colour the guard's mask compares for FilterInputs ``inputs`` (before
+    demodulation): ``inputs.color``, or for ``config.color_guard_source == "prefiltered"`` its NL-means
+    prefilter with ``inputs.color_var`` (lbf.features.prefilter.nlm_prefilter_planar, the three channels as one
+    group; it reaches PREFILTER_REACH pixels). ``inputs.color`` also when the config has no guard."""
+    if not guards(config) or getattr(config, "color_guard_source", "color") == "color":
+        return inputs.color
+    from lbf.features.prefilter import nlm_prefilter_planar
+
+    def planar(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(np.moveaxis(np.asarray(a, np.float32), -1, 0))
+
+    mean, _ = nlm_prefilter_planar(planar(inputs.color), planar(inputs.color_var), np.array([0, 3], np.int64))
+    return np.ascontiguousarray(np.moveaxis(mean, 0, -1), dtype=np.float32)
+
+
+def guard_floor(config: Any) -> float:
+    """The value θ_colour is raised to at the guarded pixels (FilterConfig.color_guard_floor, default 1)."""
+    return float(getattr(config, "color_guard_floor", 1.0))
+
+
 def guarded_theta(theta: np.ndarray, color: np.ndarray, config: Any) -> np.ndarray:
-    """θ (H, W, 7) with θ_colour raised to >= 1 at the guarded pixels of ``color`` (H, W, 3); θ itself when
-    the config has no guard (a copy otherwise; float32)."""
+    """θ (H, W, 7) with θ_colour raised to >= color_guard_floor at the guarded pixels of ``color`` (H, W, 3: what
+    guard_color returns); θ itself when the config has no guard (a copy otherwise; float32)."""
     if not guards(config):
         return theta
     mask = guard_mask(color, config.color_guard_radius, config.color_guard_threshold)
     out = np.array(theta, np.float32, copy=True)
-    out[..., 6] = np.where(mask, np.maximum(out[..., 6], np.float32(1.0)), out[..., 6])
+    out[..., 6] = np.where(mask, np.maximum(out[..., 6], np.float32(guard_floor(config))), out[..., 6])
     return out
 
 
-__all__ = ["compressed_level", "window_max", "guard_mask", "guards", "guarded_theta"]
+__all__ = ["compressed_level", "window_max", "guard_mask", "guards", "guard_color", "guard_floor", "guarded_theta"]

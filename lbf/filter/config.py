@@ -34,6 +34,8 @@ MAX_EXPONENT_CUTOFF: Final[float] = 87.0
 #: Spatial distance of the filter: "pixel" (‖Δ pixel index‖², pixel centres) or "mean_position"
 #: (‖p̄_i − p̄_j‖², p̄ the per-pixel mean raster position of the samples: the LBF authors' code).
 SPATIAL_MODES: Final[tuple[str, ...]] = ("pixel", "mean_position")
+#: What the colour guard's mask compares (FilterConfig.color_guard_source; lbf.filter.color_guard.guard_color).
+GUARD_SOURCES: Final[tuple[str, ...]] = ("color", "prefiltered")
 
 #: Added to the colour variance sum in the colour distance (avoids 0/0 on noise-free pixels).
 COLOR_VAR_EPS: Final[float] = 1e-10
@@ -84,6 +86,12 @@ class FilterConfig:
     color_guard_threshold: float = field(default=0.4, metadata={
         "help": "the colour guard's contrast: the window's maximum of the compressed level c/(1+c) minus the "
                 "pixel's, in (0, 1)"})
+    color_guard_source: str = field(default="color", metadata={
+        "help": "the colour the guard's mask compares: 'color' (the pixels' colour) or 'prefiltered' (its NL-means "
+                "prefilter, so that noise alone does not look like a brighter pixel)", "choices": GUARD_SOURCES})
+    color_guard_floor: float = field(default=1.0, metadata={
+        "help": "the learned colour weight is raised to at least this at guarded pixels (> 0; 1: the plain "
+                "filter's lambda)"})
     noisy_blend: bool = field(default=False, metadata={
         "help": "one more learned per-pixel parameter β (the last): the output is α·filtered + (1 − α)·the "
                 "pixel's noisy colour with α = 1 − exp(−β), before the post-filter spike removal "
@@ -133,6 +141,11 @@ class FilterConfig:
             raise ValueError(f"noisy_blend must be true or false, got {self.noisy_blend!r}")
         if not 0 < self.color_guard_threshold < 1:
             raise ValueError(f"color_guard_threshold must be in (0, 1), got {self.color_guard_threshold!r}")
+        if self.color_guard_source not in GUARD_SOURCES:
+            raise ValueError(f"color_guard_source must be one of {', '.join(GUARD_SOURCES)}, "
+                             f"got {self.color_guard_source!r}")
+        if not (isinstance(self.color_guard_floor, (int, float)) and 0 < self.color_guard_floor < float("inf")):
+            raise ValueError(f"color_guard_floor must be a finite number > 0, got {self.color_guard_floor!r}")
         if self.output_spike_ddof not in (0, 1):
             raise ValueError(f"output_spike_ddof must be 0 or 1, got {self.output_spike_ddof!r}")
         if not isinstance(self.output_spike_min_neighbours, int) or not 2 <= self.output_spike_min_neighbours <= 8:

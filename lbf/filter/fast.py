@@ -39,7 +39,7 @@ from numba.extending import intrinsic
 from lbf._compile_helper import wait_for
 from lbf._parallel import run
 from lbf.filter.blend import blend, without_blend
-from lbf.filter.color_guard import guarded_theta
+from lbf.filter.color_guard import guard_color, guarded_theta
 from lbf.filter.config import COLOR_VAR_EPS, EXPONENT_CUTOFF, FilterConfig, distance_color
 from lbf.filter.demodulation import demodulated
 from lbf.filter_inputs import FEATURE_CHANNELS, FilterInputs, group_slices
@@ -918,7 +918,8 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
         raise ValueError("theta has negative values; the filter parameters must be >= 0")
     noisy = inputs.color
     theta, beta, config = without_blend(theta, config)
-    theta = guarded_theta(theta.astype(np.float32, copy=False), inputs.color, config)  # before demodulating
+    # the guard from the colour before demodulating
+    theta = guarded_theta(theta.astype(np.float32, copy=False), guard_color(inputs, config), config)
     inputs, remodulation = demodulated(inputs, config)
     out = _filter(inputs, theta, config)
     if remodulation is not None:

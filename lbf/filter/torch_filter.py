@@ -58,7 +58,8 @@ class ImageTensors:
     #: (H*W, 3) factor m of an albedo-demodulating config (lbf.filter.demodulation): the colour above is
     #: already divided by it, filter_pixels multiplies its outputs by it; None: built without demodulation
     remodulation: torch.Tensor | None = None
-    #: (H*W,) 1.0 where a config with a colour guard raises θ_colour to >= 1 (lbf.filter.color_guard), else 0;
+    #: (H*W,) 1.0 where a config with a colour guard raises θ_colour (to >= its color_guard_floor; the mask from
+    #: lbf.filter.color_guard.guard_color), else 0;
     #: None: built without a guard
     color_guard: torch.Tensor | None = None
     planar: dict = field(default_factory=dict, repr=False, compare=False)  # name -> (C, H, W) ndarray
@@ -134,7 +135,8 @@ def image_tensors(inputs: FilterInputs, dtype: torch.dtype = torch.float32,
     stores its mask (the same rule)."""
     if dtype not in (torch.float32, torch.float64):
         raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
-    guard = (color_guard.guard_mask(inputs.color, config.color_guard_radius, config.color_guard_threshold)
+    guard = (color_guard.guard_mask(color_guard.guard_color(inputs, config), config.color_guard_radius,
+                                    config.color_guard_threshold)
              if color_guard.guards(config) else None)  # from the colour before demodulation, as apply_filter
     inputs, remodulation = demodulated(inputs, config)
     h, w = inputs.height, inputs.width
@@ -475,8 +477,10 @@ def filter_pixels_batch(imgs: Sequence[ImageTensors], yss: Sequence[torch.Tensor
         betas = [th[:, -1] for th in thetas]
         thetas = [th[:, :-1] for th in thetas]
         config = replace(config, noisy_blend=False)
-    if color_guard.guards(config):  # θ_colour >= 1 at guarded pixels; the gradient flows where it is not raised
-        thetas = [torch.cat([th[:, :6], torch.maximum(th[:, 6:7], img.color_guard[ys * img.width + xs][:, None])], 1)
+    if color_guard.guards(config):  # θ_colour >= the floor at guarded pixels; the gradient flows where it is not raised
+        floor = color_guard.guard_floor(config)
+        thetas = [torch.cat([th[:, :6], torch.maximum(th[:, 6:7], img.color_guard[ys * img.width + xs][:, None] * floor)],
+                            1)
                   for th, img, (ys, xs, _) in zip(thetas, imgs, checked)]
     if backend == "torch":
         outs = [_FilterFunction.apply(th, img, ys, xs, config, nlm)

@@ -63,7 +63,12 @@ def pipeline_halo(config: Any, feature_config: Any = None) -> int:
         from lbf.features.prefilter import PREFILTER_REACH
 
         extra += PREFILTER_REACH  # the compared colour is NL-means prefiltered (lbf.filter.config.prefiltered_guide)
-    extra += int(getattr(config, "color_guard_radius", 0))  # the guard looks this far for a brighter pixel
+    guard = int(getattr(config, "color_guard_radius", 0))
+    extra += guard  # the guard looks this far for a brighter pixel
+    if guard and getattr(config, "color_guard_source", "color") == "prefiltered":
+        from lbf.features.prefilter import PREFILTER_REACH
+
+        extra += PREFILTER_REACH  # ... in its NL-means prefiltered colour
     return int(preprocess_halo(feature_config)) + int(config.radius) + int(extra) + SPIKE_HALO
 
 
@@ -180,14 +185,14 @@ class _FilterDenoiser:
         """The dual-buffer estimate of ``error_estimate`` on ``buffers`` with filter ``config``."""
         from lbf.features import prepare_inputs
         from lbf.features.spikes import remove_output_spikes
-        from lbf.filter.color_guard import guarded_theta
+        from lbf.filter.color_guard import guard_color, guarded_theta
         from lbf.filter.fast import apply_filter
         from lbf.sampling import relative_error
 
         inputs = prepare_inputs(buffers, self.feature_config)
         # the colour guard from the full buffers' colour, once: both halves get the same θ (a mask from each
         # half's 2-spp colour would differ between them and its differences would count as variance)
-        theta = guarded_theta(self.theta_for(inputs), inputs.color, config)
+        theta = guarded_theta(self.theta_for(inputs), guard_color(inputs, config), config)
         config = replace(config, color_guard_radius=0)
         c = buffers[ch.COLOR]
         halves = []
