@@ -474,7 +474,7 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
                     while dy <= dymax:
                         two = dy > 0 and dy + 1 <= dymax
                         s = (y + dy) % nring
-                        s_ = (y + dy + 1) % nring
+                        s_next = (y + dy + 1) % nring
                         rb = ring[s * _NCH * CB:(s + 1) * _NCH * CB]
                         ab = abr[s * 4 * CB:(s + 1) * 4 * CB]
                         for dx in range(max(lo, 1) if dy == 0 else lo, hi + 1):
@@ -493,8 +493,8 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
                             if two:
                                 for j in range(0, kn, _VEC):
                                     _pair_block2(ra, aa, ka + j, ring, abr,
-                                                 (s * _NCH * CB + kb + j, s_ * _NCH * CB + kb + j,
-                                                  s * 4 * CB + kb + j, s_ * 4 * CB + kb + j),
+                                                 (s * _NCH * CB + kb + j, s_next * _NCH * CB + kb + j,
+                                                  s * 4 * CB + kb + j, s_next * 4 * CB + kb + j),
                                                  (s2, np.float32((dy + 1) * (dy + 1) + dx * dx)))
                             else:
                                 _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2)
