@@ -60,13 +60,11 @@ def guard_color(inputs: Any, config: Any) -> np.ndarray:
     group; it reaches PREFILTER_REACH pixels). ``inputs.color`` also when the config has no guard."""
     if not guards(config) or getattr(config, "color_guard_source", "color") == "color":
         return inputs.color
+    from lbf.features._kernels import to_hwc, to_planar
     from lbf.features.prefilter import nlm_prefilter_planar
 
-    def planar(a: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(np.moveaxis(np.asarray(a, np.float32), -1, 0))
-
-    mean, _ = nlm_prefilter_planar(planar(inputs.color), planar(inputs.color_var), np.array([0, 3], np.int64))
-    return np.ascontiguousarray(np.moveaxis(mean, 0, -1), dtype=np.float32)
+    mean, _ = nlm_prefilter_planar(to_planar(inputs.color), to_planar(inputs.color_var), np.array([0, 3], np.int64))
+    return to_hwc(mean)
 
 
 def guard_floor(config: Any) -> float:
