@@ -136,12 +136,12 @@ def main(argv: list[str] | None = None) -> int:
     model = Path(args.model) if args.model else default_model(work / "bench_model.onnx", args.seed)
     results = []
     for method in args.methods:
-        extra = ["--tile", str(args.tile)] if method in ("lbf", "cbf") else []
-        if method == "lbf":
+        extra = ["--tile", str(args.tile)] if method in ("lbf", "lbf-select", "cbf") else []
+        if method in ("lbf", "lbf-select"):
             extra += ["--model", str(model)]
         r = run_denoise(inp, work / f"out_{method}.exr", method, extra, work / f"{method}.log", repo)
         results.append(r)
-        print(f"{method:>5}: wall {r['wall_s']:8.2f} s  (setup {r.get('setup_s', float('nan')):.2f}, "
+        print(f"{method:>10}: wall {r['wall_s']:8.2f} s  (setup {r.get('setup_s', float('nan')):.2f}, "
               f"read {r.get('read_s', float('nan')):.2f}, "
               f"denoise {r.get('denoise_s', float('nan')):.2f}, write {r.get('write_s', float('nan')):.2f})  "
               f"peak RSS {r['peak_rss_mb']:.1f} MiB", flush=True)

@@ -32,7 +32,7 @@ import threading
 import numpy as np
 
 #: method -> the part of its kernels the helper compiles
-PARTS: dict[str, str] = {"lbf": "filter", "cbf": "filter"}
+PARTS: dict[str, str] = {"lbf": "filter", "lbf-select": "filter", "cbf": "filter"}
 _started: subprocess.Popen | None = None
 _stages: dict[str, str] = {}   # stage -> "start" | "done", as the helper reported
 _cond = threading.Condition()

@@ -27,7 +27,7 @@ from typing import Callable, TextIO
 #: (docs/benchmarks.md, "First-call compile time"; lbf/cbf with the compile helper on the second core,
 #: about 15 s without it); rpf: its compile part only (its warm run alone takes ~40 CPU s). Only used
 #: in the notice.
-COLD_SECONDS: dict[str, int] = {"lbf": 10, "cbf": 10, "sure": 3, "lwr": 15, "nlm": 3, "rpf": 5}
+COLD_SECONDS: dict[str, int] = {"lbf": 10, "lbf-select": 10, "cbf": 10, "sure": 3, "lwr": 15, "nlm": 3, "rpf": 5}
 
 
 def default_cache_dir() -> Path:

@@ -63,6 +63,7 @@ class NoisyInput:
 METHODS: dict[str, str] = {
     "noisy": "lbf.methods:NoisyInput",
     "lbf": "lbf.inference.method:LBFDenoiser",
+    "lbf-select": "lbf.inference.method:SelectingLBFDenoiser",
     "cbf": "lbf.inference.method:FixedThetaDenoiser",
     "oidn": "lbf.oidn:OIDNDenoiser",
     "nlm": "lbf.baselines.nlm:NLMDenoiser",
@@ -92,6 +93,8 @@ def method_reads(method: object) -> tuple[str, ...] | None:
     return None if reads is None else tuple(reads)
 
 
+#: Methods that run an exported LBF network: they take the ``model`` option (None: the shipped model).
+MODEL_METHODS: tuple[str, ...] = ("lbf", "lbf-select")
 #: Methods whose ``denoise`` runs no numba kernel (the CLI then never imports numba).
 NO_KERNEL_METHODS: tuple[str, ...] = ("noisy", "oidn")
 

@@ -231,7 +231,7 @@ def test_nan_inf_refused_then_sanitized(tmp_path, capsys):
 def test_option_errors(tmp_path, capsys):
     inp = write_input(tmp_path / "in.exr")
     assert run_cli(inp, "-o", tmp_path / "o.exr", "--method", "noisy", "--model", "m.onnx") == 2
-    assert "--model applies to --method lbf only" in capsys.readouterr().err
+    assert "--model applies to --method lbf and lbf-select only" in capsys.readouterr().err
     assert run_cli(inp, "-o", tmp_path / "o.exr", "--method", "cbf", "--tile", "-3") == 2
     assert "--tile -3" in capsys.readouterr().err
 

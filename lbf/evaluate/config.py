@@ -35,7 +35,7 @@ class EvaluateConfig:
     scenes: Optional[tuple[str, ...]] = field(default=None, metadata={
         "help": "scene ids to evaluate (None: every scene of the manifest)"})
     model: Optional[str] = field(default=None, metadata={
-        "help": "ONNX model for the 'lbf' method (passed to it as the 'model' option)"})
+        "help": "ONNX model for the 'lbf' and 'lbf-select' methods (passed to them as the 'model' option)"})
     models: tuple[str, ...] = field(default=(), metadata={
         "help": "extra rows NAME=MODEL.onnx (e.g. ablations): each runs the 'lbf' method with that model file, "
                 "under the method name NAME (after --methods in the tables)"})
@@ -84,9 +84,11 @@ class EvaluateConfig:
         self.named_models()  # checks the NAME=PATH entries
 
     def model_file(self, name: str) -> str | None:
-        """The model file row ``name`` is given: its --models path, --model for 'lbf', else None (for 'lbf' the
-        shipped default then)."""
-        if name == "lbf":
+        """The model file row ``name`` is given: its --models path, --model for 'lbf' and 'lbf-select', else None
+        (for those two the shipped default then)."""
+        from lbf.methods import MODEL_METHODS
+
+        if name in MODEL_METHODS:
             return self.model or None
         return self.named_models().get(name)
 

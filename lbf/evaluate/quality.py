@@ -45,7 +45,8 @@ class QualityConfig:
 
     data: str = field(default="data/heldout", metadata={"help": "held-out dataset (lbf datagen folder)"})
     out: str = field(default="out/quality", metadata={"help": "report folder (reruns resume)"})
-    methods: tuple[str, ...] = field(default=("noisy", "nlm", "sure", "lwr", "rpf", "cbf", "lbf", "oidn"),
+    methods: tuple[str, ...] = field(default=("noisy", "nlm", "sure", "lwr", "rpf", "cbf", "lbf", "lbf-select",
+                                              "oidn"),
                                      metadata={"help": "methods of the lbf.methods registry, in table order"})
     models: tuple[str, ...] = field(default=(), metadata={
         "help": "extra LBF rows NAME=MODEL.onnx (ablations, the paper preset's model, ...)"})

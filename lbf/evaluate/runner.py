@@ -40,7 +40,7 @@ from lbf.evaluate.config import EQUAL_TIME, RESULT_DEFINING_FIELDS, EvaluateConf
 from lbf.evaluate.results import FAILED, OK, RESULTS_NAME, SKIPPED, ResultRow, read_results, write_results
 from lbf.exr import read_buffers, read_header, read_image_size, read_reference, read_rgb, samples_path, write_rgb
 from lbf.fsutil import check_result_folder
-from lbf.methods import Denoiser, create_method
+from lbf.methods import MODEL_METHODS, Denoiser, create_method
 from lbf.metrics import crop_border, psnr, relmse, ssim
 
 CONFIG_NAME = "config.json"
@@ -328,7 +328,7 @@ class _EvalRun:
         if name in self.model_digests:
             return self.model_digests[name]
         path: str | Path | None = self.cfg.model_file(name)
-        if name == "lbf" and path is None:
+        if name in MODEL_METHODS and path is None:
             from lbf.inference.method import DEFAULT_MODEL
 
             path = DEFAULT_MODEL
@@ -343,8 +343,8 @@ class _EvalRun:
     def plan(self) -> None:
         """The (scene, spp, method) rows wanted, and which of them must be computed."""
         cfg = self.cfg
-        if cfg.model and "lbf" not in cfg.methods:
-            self.say("--model is given but 'lbf' is not among --methods: the model is not used")
+        if cfg.model and not set(MODEL_METHODS) & set(cfg.methods):
+            self.say("--model is given but neither 'lbf' nor 'lbf-select' is among --methods: the model is not used")
         for scene in self.scenes:
             missing = [s for s in cfg.spp if s not in scene.spp]
             if missing:

@@ -29,6 +29,7 @@ the accumulators (4·(BAND_H + r)/BAND_H floats per pixel); nothing else scales 
 """
 from __future__ import annotations
 
+from dataclasses import replace
 
 import numpy as np
 from llvmlite import ir
@@ -226,7 +227,7 @@ def _is_int64_tuple(t, n: int) -> bool:
         and t.dtype.bitwidth == 64
 
 
-def _make_pair_block(nrows: int):
+def _make_pair_block(nrows: int, scaled: bool = False):
     """An intrinsic ``block(ra, aa, ia, ring, abr, offs, s2s)``: 16 lanes of the pairs (A, B_i) at one dx for
     nrows partner rows B_0 .. B_{nrows-1} of the ring, as explicit 512-bit vector code, so that A's 38 channels
     are loaded once for all the rows (LLVM's loop vectoriser does not vectorise _pair_pass written for two rows:
@@ -234,137 +235,162 @@ def _make_pair_block(nrows: int):
     same offsets; B_i = lanes offs[i] .. of ring (channel stride CB), its sums in abr from offs[nrows + i], at
     squared distance s2s[i]. Per row the operations and their order are _pair_pass's; A's sums add the rows
     in order. All arrays 1-D C-contiguous float32, offsets int64, no bounds checks (the caller's layout).
-    Two rows measured best (three and four: no faster, more registers spilled; docs/benchmarks.md)."""
+    Two rows measured best (three and four: no faster, more registers spilled; docs/benchmarks.md).
 
-    @intrinsic
-    def block(typingctx, ra, aa, ia, ring, abr, offs, s2s):
-        if not (all(_is_f32_vector(t) for t in (ra, aa, ring, abr)) and isinstance(ia, types.Integer)
-                and ia.bitwidth == 64 and _is_int64_tuple(offs, 2 * nrows) and isinstance(s2s, types.UniTuple)
-                and len(s2s) == nrows and s2s.dtype == types.float32):
-            return None
-        sig = types.void(ra, aa, ia, ring, abr, offs, s2s)
+    ``scaled``: ``block(ra, aa, ia, ring, abr, offs, s2s, scales)`` with ``scales`` a tuple of float32: the
+    weights 2^(−s·e) of every exponent scale s (cut off where s·e reaches the limit) from one exponent, scale
+    j's four sums at channels 4j .. 4j + 3 of aa and abr (lbf-select's candidates, lbf.filter.selection)."""
 
-        def codegen(context, builder, signature, args):
-            ra_v, aa_v, ia_v, ring_v, abr_v, offs_v, s2s_v = args
-            at = signature.args
+    def codegen(context, builder, signature, args):
+        ra_v, aa_v, ia_v, ring_v, abr_v, offs_v, s2s_v = args[:7]
+        at = signature.args
 
-            def data(k, v):
-                return context.make_array(at[k])(context, builder, v).data
+        def data(k, v):
+            return context.make_array(at[k])(context, builder, v).data
 
-            pra, paa, pring, pabr = data(0, ra_v), data(1, aa_v), data(3, ring_v), data(4, abr_v)
-            i64 = ir.IntType(64)
-            vp = _V16.as_pointer()
+        pra, paa, pring, pabr = data(0, ra_v), data(1, aa_v), data(3, ring_v), data(4, abr_v)
+        i64 = ir.IntType(64)
+        vp = _V16.as_pointer()
 
-            def addr(ptr, base, off):
-                return builder.bitcast(builder.gep(ptr, [builder.add(base, ir.Constant(i64, off))]), vp)
+        def addr(ptr, base, off):
+            return builder.bitcast(builder.gep(ptr, [builder.add(base, ir.Constant(i64, off))]), vp)
 
-            def ld(ptr, base, off):
-                return builder.load(addr(ptr, base, off), align=4)
+        def ld(ptr, base, off):
+            return builder.load(addr(ptr, base, off), align=4)
 
-            def st(ptr, base, off, v):
-                builder.store(v, addr(ptr, base, off), align=4)
+        def st(ptr, base, off, v):
+            builder.store(v, addr(ptr, base, off), align=4)
 
-            def const(x):
-                return ir.Constant(_V16, [float(np.float32(x))] * 16)
+        def const(x):
+            return ir.Constant(_V16, [float(np.float32(x))] * 16)
 
-            def splat(x):
-                v = builder.insert_element(ir.Constant(_V16, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
-                return builder.shuffle_vector(v, ir.Constant(_V16, ir.Undefined), ir.Constant(_I32X16, [0] * 16))
+        def splat(x):
+            v = builder.insert_element(ir.Constant(_V16, ir.Undefined), x, ir.Constant(ir.IntType(32), 0))
+            return builder.shuffle_vector(v, ir.Constant(_V16, ir.Undefined), ir.Constant(_I32X16, [0] * 16))
 
-            def add(a, b):
-                return builder.fadd(a, b, flags=_FM)
+        def add(a, b):
+            return builder.fadd(a, b, flags=_FM)
 
-            def sub(a, b):
-                return builder.fsub(a, b, flags=_FM)
+        def sub(a, b):
+            return builder.fsub(a, b, flags=_FM)
 
-            def mul(a, b):
-                return builder.fmul(a, b, flags=_FM)
+        def mul(a, b):
+            return builder.fmul(a, b, flags=_FM)
 
-            floor = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16, [_V16]), "llvm.floor.v16f32")
-            half, one, zero = const(0.5), const(1.0), const(0.0)
-            cP = [const(c) for c in (_P1, _P2, _P3, _P4, _P5)]
-            ones_bits, step = const(_EXP_ONE_BITS), const(_EXP_STEP)
+        floor = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16, [_V16]), "llvm.floor.v16f32")
+        half, one, zero = const(0.5), const(1.0), const(0.0)
+        cP = [const(c) for c in (_P1, _P2, _P3, _P4, _P5)]
+        ones_bits, step = const(_EXP_ONE_BITS), const(_EXP_STEP)
 
-            def exp2_neg(e):
-                n = builder.call(floor, [add(e, half)], fastmath=_FM)
-                x = sub(n, e)
-                p = add(cP[3], mul(x, cP[4]))
-                p = add(cP[2], mul(x, p))
-                p = add(cP[1], mul(x, p))
-                p = add(cP[0], mul(x, p))
-                p = add(one, mul(x, p))
-                bits = builder.fptosi(sub(ones_bits, mul(n, step)), _I32X16)
-                return mul(p, builder.bitcast(bits, _V16))
+        def exp2_neg(e):
+            n = builder.call(floor, [add(e, half)], fastmath=_FM)
+            x = sub(n, e)
+            p = add(cP[3], mul(x, cP[4]))
+            p = add(cP[2], mul(x, p))
+            p = add(cP[1], mul(x, p))
+            p = add(cP[0], mul(x, p))
+            p = add(one, mul(x, p))
+            bits = builder.fptosi(sub(ones_bits, mul(n, step)), _I32X16)
+            return mul(p, builder.bitcast(bits, _V16))
 
-            rows = range(nrows)
-            ib = [builder.extract_value(offs_v, i) for i in rows]
-            jb = [builder.extract_value(offs_v, nrows + i) for i in rows]
-            s2 = [splat(builder.extract_value(s2s_v, i)) for i in rows]
-            eps = const(COLOR_VAR_EPS)
+        rows = range(nrows)
+        ib = [builder.extract_value(offs_v, i) for i in rows]
+        jb = [builder.extract_value(offs_v, nrows + i) for i in rows]
+        s2 = [splat(builder.extract_value(s2s_v, i)) for i in rows]
+        eps = const(COLOR_VAR_EPS)
 
-            def A(ch):
-                return ld(pra, ia_v, ch * CA)
+        def A(ch):
+            return ld(pra, ia_v, ch * CA)
 
-            def B(i, ch):
-                return ld(pring, ib[i], ch * CB)
+        def B(i, ch):
+            return ld(pring, ib[i], ch * CB)
 
-            ta = A(_T)
-            ea = [mul(ta, s2[i]) for i in rows]
-            eb = [mul(B(i, _T), s2[i]) for i in rows]
+        ta = A(_T)
+        ea = [mul(ta, s2[i]) for i in rows]
+        eb = [mul(B(i, _T), s2[i]) for i in rows]
 
-            def features(qs, ea, eb):
-                for q in qs:
-                    f, k = A(_F + q), A(_K + q)
-                    for i in rows:
-                        d = sub(f, B(i, _F + q))
-                        d = mul(d, d)
-                        ea[i] = add(ea[i], mul(k, d))
-                        eb[i] = add(eb[i], mul(B(i, _K + q), d))
-
-            features(range(_HALF), ea, eb)
-            cd = [zero] * nrows
-            for c in range(3):
-                da = A(_D + c)
-                va = add(eps, A(_V + c))
+        def features(qs, ea, eb):
+            for q in qs:
+                f, k = A(_F + q), A(_K + q)
                 for i in rows:
-                    d = sub(da, B(i, _D + c))
-                    cd[i] = add(cd[i], builder.fdiv(mul(d, d), add(va, B(i, _V + c)), flags=_FM))
-            la = A(_L)
-            ea2 = [mul(la, cd[i]) for i in rows]
-            eb2 = [mul(B(i, _L), cd[i]) for i in rows]
-            features(range(_HALF, FEATURE_CHANNELS), ea2, eb2)
-            ma = A(_M)
+                    d = sub(f, B(i, _F + q))
+                    d = mul(d, d)
+                    ea[i] = add(ea[i], mul(k, d))
+                    eb[i] = add(eb[i], mul(B(i, _K + q), d))
 
-            def weight(e, limit):
-                return builder.select(builder.fcmp_ordered("<", e, limit, flags=_FM), exp2_neg(e), zero)
+        features(range(_HALF), ea, eb)
+        cd = [zero] * nrows
+        for c in range(3):
+            da = A(_D + c)
+            va = add(eps, A(_V + c))
+            for i in rows:
+                d = sub(da, B(i, _D + c))
+                cd[i] = add(cd[i], builder.fdiv(mul(d, d), add(va, B(i, _V + c)), flags=_FM))
+        la = A(_L)
+        ea2 = [mul(la, cd[i]) for i in rows]
+        eb2 = [mul(B(i, _L), cd[i]) for i in rows]
+        features(range(_HALF, FEATURE_CHANNELS), ea2, eb2)
+        ma = A(_M)
 
-            wa = [weight(add(ea[i], ea2[i]), B(i, _M)) for i in rows]
-            wb = [weight(add(eb[i], eb2[i]), ma) for i in rows]
-            acc = ld(paa, ia_v, 0)
+        def weight(e, limit):
+            return builder.select(builder.fcmp_ordered("<", e, limit, flags=_FM), exp2_neg(e), zero)
+
+        ea = [add(ea[i], ea2[i]) for i in rows]
+        eb = [add(eb[i], eb2[i]) for i in rows]
+        # one exponent scale: the exponents as they are (no multiply: the plain filter's bits)
+        scales = [None] if len(args) == 7 else [splat(builder.extract_value(args[7], j))
+                                                 for j in range(len(signature.args[7]))]
+        for j, sc in enumerate(scales):
+            wa = [weight(e if sc is None else mul(e, sc), B(i, _M)) for i, e in enumerate(ea)]
+            wb = [weight(e if sc is None else mul(e, sc), ma) for e in eb]
+            base = 4 * j
+            acc = ld(paa, ia_v, base * CA)
             for i in rows:
                 acc = add(acc, wa[i])
-            st(paa, ia_v, 0, acc)
+            st(paa, ia_v, base * CA, acc)
             for i in rows:
-                st(pabr, jb[i], 0, add(ld(pabr, jb[i], 0), wb[i]))
+                st(pabr, jb[i], base * CB, add(ld(pabr, jb[i], base * CB), wb[i]))
             for c in range(3):
                 ca = A(_C + c)
-                o = (1 + c) * CA
+                o = (base + 1 + c) * CA
                 acc = ld(paa, ia_v, o)
                 for i in rows:
                     acc = add(acc, mul(wa[i], B(i, _C + c)))
                 st(paa, ia_v, o, acc)
-                o = (1 + c) * CB
+                o = (base + 1 + c) * CB
                 for i in rows:
                     st(pabr, jb[i], o, add(ld(pabr, jb[i], o), mul(wb[i], ca)))
-            return context.get_dummy_value()
+        return context.get_dummy_value()
 
-        return sig, codegen
+    def accepts(ra, aa, ia, ring, abr, offs, s2s) -> bool:
+        return (all(_is_f32_vector(t) for t in (ra, aa, ring, abr)) and isinstance(ia, types.Integer)
+                and ia.bitwidth == 64 and _is_int64_tuple(offs, 2 * nrows) and isinstance(s2s, types.UniTuple)
+                and len(s2s) == nrows and s2s.dtype == types.float32)
+
+    if scaled:
+        @intrinsic
+        def scaled_block(typingctx, ra, aa, ia, ring, abr, offs, s2s, scales):
+            if not (accepts(ra, aa, ia, ring, abr, offs, s2s) and isinstance(scales, types.UniTuple)
+                    and scales.dtype == types.float32):
+                return None
+            return types.void(ra, aa, ia, ring, abr, offs, s2s, scales), codegen
+
+        return scaled_block
+
+    @intrinsic
+    def block(typingctx, ra, aa, ia, ring, abr, offs, s2s):
+        if not accepts(ra, aa, ia, ring, abr, offs, s2s):
+            return None
+        return types.void(ra, aa, ia, ring, abr, offs, s2s), codegen
 
     return block
 
 
 #: The bilateral kernel's pair pass for two partner rows at once.
 _pair_block2 = _make_pair_block(2)
+#: The same for several exponent scales (_filter_bilateral_scales), for two partner rows and for one.
+_pair_block2_scaled = _make_pair_block(2, scaled=True)
+_pair_block1_scaled = _make_pair_block(1, scaled=True)
 
 @njit(inline="always", error_model="numpy")
 def _aligned(n):
@@ -398,14 +424,14 @@ def _copy_row(dst, stride, pk, y, x0, n, nch, limit_ch):
 
 @njit(inline="always", error_model="numpy")
 def _flush(acc, row, src, stride, x0, n, w):
-    """acc[c, row, x0 + k] += src[c·stride + k] for the image columns among x0 .. x0 + n."""
-    for c in range(4):
+    """acc[c, row, x0 + k] += src[c·stride + k] for every channel c of acc, the image columns among x0 .. x0 + n."""
+    for c in range(acc.shape[0]):
         for x in range(max(0, x0), min(w, x0 + n)):
             acc[c, row, x] += src[c * stride + x - x0]
 
 
 @njit(**_BILATERAL_OPTS)
-def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
+def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs, scales=None):
     """"bilateral" variant, sums of bands [start, stop) of band_h rows into accs (bands, 4, band_h + radius, W).
 
     pk (_NCH, H, W) float32: the packed channels (_F.._D above). A band computes each pixel pair (p, p + o)
@@ -415,16 +441,24 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
     radius rows below that the band's pairs reach (_finish_bilateral adds them in a fixed order).
     Per band: 64-column chunks of first partners, then rows y, dy and dx; the partner rows y .. y + radius
     of a chunk are a ring of packed scratch rows (each row copied once per chunk), with their sums next to
-    them (flushed when the row leaves the ring)."""
+    them (flushed when the row leaves the ring).
+    ``scales`` (a tuple of K float32 > 0, or None: one, 1): the sums of the weights 2^(−s·e) for each exponent
+    scale s, scale j's at accs channels 4j .. 4j + 3 (accs (bands, 4K, ...)); None compiles the plain kernel
+    (numba prunes the branches on it)."""
     _prefer_512_bit()
     h, w = pk.shape[1], pk.shape[2]
     r = radius
     nring = r + 1
     zero = np.float32(0.0)
+    nacc = accs.shape[1]  # 4 per exponent scale
+    smin = np.float32(1.0)
+    if scales is not None:
+        for sc in scales:
+            smin = min(smin, sc)
     ra = _aligned(_NCH * CA)
-    aa = _aligned(4 * CA)
+    aa = _aligned(nacc * CA)
     ring = _aligned(nring * _NCH * CB)
-    abr = _aligned(nring * 4 * CB)
+    abr = _aligned(nring * nacc * CB)
     slot_row = np.empty(nring, np.int64)
     nchunk = (w + CA - 1) // CA
     nblk = (2 * r + DXB) // DXB
@@ -436,13 +470,14 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
         for i in range(acc.shape[1]):
             for x in range(w):
                 own = i < y1 - y0
-                acc[0, i, x] = np.float32(1.0) if own else zero  # the centre itself: e = 0, w = 1
-                for c in range(3):
-                    acc[1 + c, i, x] = pk[_C + c, y0 + i, x] if own else zero
+                for j in range(0, nacc, 4):
+                    acc[j, i, x] = np.float32(1.0) if own else zero  # the centre itself: e = 0, w = 1
+                    for c in range(3):
+                        acc[j + 1 + c, i, x] = pk[_C + c, y0 + i, x] if own else zero
         t0min = np.float32(np.inf)
         for y in range(y0, ye):
             for x in range(w):
-                t0min = min(t0min, pk[_T, y, x])
+                t0min = min(t0min, pk[_T, y, x] * smin)
         for blk in range(nblk):
             lo = -r + blk * DXB
             hi = min(r, lo + DXB - 1)
@@ -459,14 +494,14 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
                         if slot_row[s] == yb:
                             continue
                         if slot_row[s] >= 0:
-                            _flush(acc, slot_row[s] - y0, abr[s * 4 * CB:], CB, boff, CB, w)
+                            _flush(acc, slot_row[s] - y0, abr[s * nacc * CB:], CB, boff, CB, w)
                         _copy_row(ring[s * _NCH * CB:(s + 1) * _NCH * CB], CB, pk, yb, boff, CB, _NCH, _M)
-                        ab = abr[s * 4 * CB:(s + 1) * 4 * CB]
-                        for k in range(4 * CB):
+                        ab = abr[s * nacc * CB:(s + 1) * nacc * CB]
+                        for k in range(nacc * CB):
                             ab[k] = zero
                         slot_row[s] = yb
                     _copy_row(ra, CA, pk, y, c0, CA, _NCH, _M)
-                    for k in range(4 * CA):
+                    for k in range(nacc * CA):
                         aa[k] = zero
                     dymax = min(r, h - 1 - y)
                     # dy = 0 alone (dx > 0 only), then partner rows in twos (A's channels loaded once for both)
@@ -476,7 +511,7 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
                         s = (y + dy) % nring
                         s_next = (y + dy + 1) % nring
                         rb = ring[s * _NCH * CB:(s + 1) * _NCH * CB]
-                        ab = abr[s * 4 * CB:(s + 1) * 4 * CB]
+                        ab = abr[s * nacc * CB:(s + 1) * nacc * CB]
                         for dx in range(max(lo, 1) if dy == 0 else lo, hi + 1):
                             s2 = np.float32(dy * dy + dx * dx)
                             if t0min * s2 >= cutoff:
@@ -490,41 +525,55 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs):
                             ka = ((pa - c0) // _VEC) * _VEC
                             kn = min(CA, -(-(pb - c0) // _VEC) * _VEC) - ka
                             kb = ka + dx - lo
-                            if two:
+                            if scales is None:
+                                if two:
+                                    for j in range(0, kn, _VEC):
+                                        _pair_block2(ra, aa, ka + j, ring, abr,
+                                                     (s * _NCH * CB + kb + j, s_next * _NCH * CB + kb + j,
+                                                      s * 4 * CB + kb + j, s_next * 4 * CB + kb + j),
+                                                     (s2, np.float32((dy + 1) * (dy + 1) + dx * dx)))
+                                else:
+                                    _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2)
+                            elif two:
                                 for j in range(0, kn, _VEC):
-                                    _pair_block2(ra, aa, ka + j, ring, abr,
-                                                 (s * _NCH * CB + kb + j, s_next * _NCH * CB + kb + j,
-                                                  s * 4 * CB + kb + j, s_next * 4 * CB + kb + j),
-                                                 (s2, np.float32((dy + 1) * (dy + 1) + dx * dx)))
+                                    _pair_block2_scaled(ra, aa, ka + j, ring, abr,
+                                                        (s * _NCH * CB + kb + j, s_next * _NCH * CB + kb + j,
+                                                         s * nacc * CB + kb + j, s_next * nacc * CB + kb + j),
+                                                        (s2, np.float32((dy + 1) * (dy + 1) + dx * dx)), scales)
                             else:
-                                _pair_pass(ra[ka:], rb[kb:], aa[ka:], ab[kb:], kn, s2)
+                                for j in range(0, kn, _VEC):
+                                    _pair_block1_scaled(ra, aa, ka + j, ring, abr,
+                                                        (s * _NCH * CB + kb + j, s * nacc * CB + kb + j), (s2,),
+                                                        scales)
                         dy += 2 if two else 1
                     _flush(acc, y - y0, aa, CA, c0, CA, w)
                 for s in range(nring):
                     if slot_row[s] >= 0:
-                        _flush(acc, slot_row[s] - y0, abr[s * 4 * CB:], CB, boff, CB, w)
+                        _flush(acc, slot_row[s] - y0, abr[s * nacc * CB:], CB, boff, CB, w)
 
 
 @njit(**_KERNEL_OPTS)
 def _finish_bilateral(start, stop, accs, band_h, radius, out):
     """out rows of bands [start, stop): a band's own sums plus the partial sums the bands above it left in
-    their extra rows, in the fixed order band − 1, band − 2, ..., then out = Σw·c / Σw."""
-    h, w = out.shape[0], out.shape[1]
+    their extra rows, in the fixed order band − 1, band − 2, ..., then out = Σw·c / Σw. out (K, H, W, 3): one
+    image per exponent scale (accs channels 4k .. 4k + 3)."""
+    h, w = out.shape[1], out.shape[2]
     s = np.empty(4, np.float32)
-    for band in range(start, stop):
-        y0 = band * band_h
-        for y in range(y0, min(h, y0 + band_h)):
-            for x in range(w):
-                for c in range(4):
-                    s[c] = accs[band, c, y - y0, x]
-                j = band - 1
-                while j >= 0 and y - j * band_h < band_h + radius:
+    for k in range(out.shape[0]):
+        for band in range(start, stop):
+            y0 = band * band_h
+            for y in range(y0, min(h, y0 + band_h)):
+                for x in range(w):
                     for c in range(4):
-                        s[c] += accs[j, c, y - j * band_h, x]
-                    j -= 1
-                inv = np.float32(1.0) / s[0]
-                for c in range(3):
-                    out[y, x, c] = s[1 + c] * inv
+                        s[c] = accs[band, 4 * k + c, y - y0, x]
+                    j = band - 1
+                    while j >= 0 and y - j * band_h < band_h + radius:
+                        for c in range(4):
+                            s[c] += accs[j, 4 * k + c, y - j * band_h, x]
+                        j -= 1
+                    inv = np.float32(1.0) / s[0]
+                    for c in range(3):
+                        out[k, y, x, c] = s[1 + c] * inv
 
 
 # ---------------------------------------------------------------- mean sample positions: direct per-pixel sums
@@ -836,7 +885,7 @@ def _run_nlm(col, cvar, feat, coef, theta0, theta_nlm, radius: int, patch_r: int
     accs = np.empty((bands, 4, min(band_h + radius, h), w), np.float32)
     out = np.empty((h, w, 3), np.float32)
     run(_filter_nlm, bands, pk, col, cvar, radius, patch_r, band_h, accs)
-    run(_finish_bilateral, bands, accs, band_h, radius, out)
+    run(_finish_bilateral, bands, accs, band_h, radius, out[None])
     return out
 
 
@@ -905,6 +954,20 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     Raises ValueError on a shape mismatch, non-finite or negative theta, or (nlm) a patch radius above
     NLM_MAX_PATCH_RADIUS.
     """
+    theta = _checked_theta(inputs, theta, config)
+    noisy = inputs.color
+    theta, beta, config = without_blend(theta, config)
+    # the guard from the colour before demodulating
+    theta = guarded_theta(theta.astype(np.float32, copy=False), guard_color(inputs, config), config)
+    inputs, remodulation = demodulated(inputs, config)
+    out = _filter(inputs, theta, config)
+    if remodulation is not None:
+        np.multiply(out, remodulation, out=out)
+    return out if beta is None else blend(out, noisy, beta)
+
+
+def _checked_theta(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig) -> np.ndarray:
+    """``theta`` as an array after apply_filter's checks (shape, finite, >= 0)."""
     h, w = inputs.height, inputs.width
     k = config.num_theta
     wait_for("filter")  # a cold cache's compile helper may be compiling these kernels
@@ -916,15 +979,42 @@ def apply_filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
     if (theta < 0).any():
         # every exponent is then >= 0, which the fast exp and the cutoff rely on (LBFNet outputs are > 0)
         raise ValueError("theta has negative values; the filter parameters must be >= 0")
-    noisy = inputs.color
-    theta, beta, config = without_blend(theta, config)
-    # the guard from the colour before demodulating
-    theta = guarded_theta(theta.astype(np.float32, copy=False), guard_color(inputs, config), config)
+    return theta
+
+
+def scaled_config(config: FilterConfig, scale: float) -> FilterConfig:
+    """The config whose filter, given θ·scale, has every exponent times ``scale``: the guard off (it acted on the
+    unscaled θ) and, for "bilateral", the constant colour coefficient λ times ``scale`` (the other variants'
+    colour terms scale with θ)."""
+    lam = config.color_coefficient * scale if config.variant == "bilateral" else config.color_coefficient
+    return replace(config, color_guard_radius=0, color_coefficient=lam)
+
+
+def apply_filter_scales(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
+                        scales: tuple[float, ...]) -> np.ndarray:
+    """(K, H, W, 3) float32: the filter with every exponent multiplied by each of the K ``scales`` (> 0).
+
+    The colour guard raises θ_colour first, from the unscaled θ, so image k is ``apply_filter`` of the guarded θ
+    times ``scales[k]`` with scaled_config(config, scales[k]) (within float32 rounding: here the exponent is
+    scaled, there θ; bit for bit for powers of two).
+    The pair kernel ("bilateral" / "bilateral_color" with the "pixel" spatial term) computes all K in one pass
+    over the pixel pairs; "nlm" and "mean_position" run apply_filter once per scale. Not for the noisy blend.
+    """
+    scales = tuple(float(s) for s in scales)
+    if not scales or any(not np.isfinite(s) or s <= 0 for s in scales):
+        raise ValueError(f"exponent scales must be finite and > 0, got {scales}")
+    if config.noisy_blend:
+        raise ValueError("exponent scales are not defined with the noisy blend (its β is no exponent factor)")
+    theta = _checked_theta(inputs, theta, config).astype(np.float32, copy=False)
+    theta = guarded_theta(theta, guard_color(inputs, config), config)
+    if config.variant == "nlm" or config.spatial == "mean_position":
+        return np.stack([apply_filter(inputs, theta * np.float32(s), scaled_config(config, s)) for s in scales])
     inputs, remodulation = demodulated(inputs, config)
-    out = _filter(inputs, theta, config)
+    out = _run_bilateral(_pack_inputs(inputs, theta, color_coefficients(theta, config), config), config.radius,
+                         cutoff=config.exponent_cutoff, scales=scales)
     if remodulation is not None:
         np.multiply(out, remodulation, out=out)
-    return out if beta is None else blend(out, noisy, beta)
+    return out
 
 
 def _filter(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig) -> np.ndarray:
@@ -1045,18 +1135,26 @@ def _pack_inputs(inputs: FilterInputs, theta: np.ndarray, lam: np.ndarray, confi
     return pk
 
 
-def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H, cutoff: float = EXPONENT_CUTOFF) -> np.ndarray:
+def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H, cutoff: float = EXPONENT_CUTOFF,
+                   scales: tuple[float, ...] | None = None) -> np.ndarray:
+    """The bilateral kernel on packed channels: (H, W, 3) float32, or with ``scales`` (K,) the (K, H, W, 3)
+    images of the exponents times each scale, from one pass over the pairs."""
     h, w = pk.shape[1], pk.shape[2]
     radius, band_h = int(radius), int(band_h)
     if band_h < 1:
         raise ValueError(f"band height must be >= 1, got {band_h}")
     bands = -(-h // band_h)
+    k = 1 if scales is None else len(scales)
     # rows band_h .. band_h + radius of a band's sums: the partial sums of the rows below it
-    accs = np.empty((bands, 4, min(band_h + radius, h), w), np.float32)
-    out = np.empty((h, w, 3), np.float32)
-    run(_filter_bilateral, bands, pk, radius, band_h, _cutoff2(cutoff), accs)
+    accs = np.empty((bands, 4 * k, min(band_h + radius, h), w), np.float32)
+    out = np.empty((k, h, w, 3), np.float32)
+    if scales is None:
+        run(_filter_bilateral, bands, pk, radius, band_h, _cutoff2(cutoff), accs)
+    else:
+        run(_filter_bilateral, bands, pk, radius, band_h, _cutoff2(cutoff), accs,
+            tuple(np.float32(s) for s in scales))
     run(_finish_bilateral, bands, accs, band_h, radius, out)
-    return out
+    return out[0] if scales is None else out
 
 
 def color_coefficients(theta: np.ndarray, config: FilterConfig) -> np.ndarray:

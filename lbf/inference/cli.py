@@ -16,11 +16,11 @@ from lbf.buffers import BufferError, mean_spp
 from lbf.errors import LbfError, UsageError
 from lbf.fsutil import check_outputs
 from lbf.inference.tiling import DEFAULT_TILE
-from lbf.methods import METHODS, NO_KERNEL_METHODS, method_class, method_reads
+from lbf.methods import METHODS, MODEL_METHODS, NO_KERNEL_METHODS, method_class, method_reads
 
 PROG = "lbf denoise"
 #: Methods that are tiled and take --tile.
-TILED_METHODS = ("lbf", "cbf")
+TILED_METHODS = ("lbf", "lbf-select", "cbf")
 
 DESCRIPTION = """\
 Denoise a noisy lbf buffer file (an EXR with per-pixel feature statistics, as written
@@ -30,14 +30,18 @@ by `lbf render` / `lbf datagen`) and write the result as an RGB float32 EXR.
 (onnxruntime, CPU) -> cross-bilateral filter -> spike removal. The network is
 --model, or the model shipped with the package. Large images are processed in
 tiles (--tile) with a halo, so the result equals the untiled one and memory stays
-bounded. Other methods: cbf (the same filter with fixed parameters), the classical
-baselines nfor, rdfc, gem, nlm, sure, lwr, rpf, amld (needs the 'amld' extra,
-scikit-image) and rhf (rpf and rhf need the .samples.npz sidecar), oidn (Intel
-Open Image Denoise) and noisy (the input colour unchanged).
+bounded. --method lbf-select is the same network with a per-pixel refinement: its
+θ and two scaled copies (x0.5: smoother, x2: sharper) are each filtered, and the
+outputs blended by an error estimate from the colour's two half buffers (better on
+scenes unlike the training data; about 9x the filter's time). Other methods: cbf
+(the same filter with fixed parameters), the classical baselines nfor, rdfc, gem,
+nlm, sure, lwr, rpf, amld (needs the 'amld' extra, scikit-image) and rhf (rpf and
+rhf need the .samples.npz sidecar), oidn (Intel Open Image Denoise) and noisy (the
+input colour unchanged).
 
 Only the channels the method uses are read and checked for NaN/Inf (noisy: the
-colour mean; oidn: colour, albedo and normal means; lbf and cbf: all but the
-screen positions); every channel must be in the file.
+colour mean; oidn: colour, albedo and normal means; lbf, lbf-select and cbf: all
+but the screen positions); every channel must be in the file.
 
 Negative colour values (which no renderer of radiance produces) are accepted
 with one warning on stderr; the methods treat them as they come (oidn clamps
@@ -63,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", dest="out", help=argparse.SUPPRESS)  # deprecated spelling of --out
     p.add_argument("--method", default="lbf", choices=list(METHODS), help="denoiser (default: lbf)")
     p.add_argument("--model", metavar="MODEL.onnx", default=None,
-                   help="exported LBF network (default: the shipped lbf/models/default.onnx); --method lbf only")
+                   help="exported LBF network (default: the shipped lbf/models/default.onnx); --method lbf and "
+                        "lbf-select only")
     p.add_argument("--tile", type=_tile_arg, default=None, metavar="N",
                    help="tile size in pixels for lbf/cbf (a halo is added around each), 0 = untiled, or auto "
                         f"(default): untiled up to {AUTO_UNTILED_MAX_PIXELS / 1e6:.1f} MP, which is faster (at 720p "
@@ -111,8 +116,8 @@ def auto_tile(height: int, width: int) -> int:
 
 
 def _method_options(name: str, args: argparse.Namespace) -> dict:
-    if args.model is not None and name != "lbf":
-        raise UsageError(f"--model applies to --method lbf only, not {name!r}")
+    if args.model is not None and name not in MODEL_METHODS:
+        raise UsageError(f"--model applies to --method {' and '.join(MODEL_METHODS)} only, not {name!r}")
     if args.tile is not None and args.tile < 0:
         raise UsageError(f"--tile {args.tile}: must be >= 0")
     if args.threads is not None and args.threads < 1:
@@ -120,7 +125,7 @@ def _method_options(name: str, args: argparse.Namespace) -> dict:
     opts: dict = {}
     if name in TILED_METHODS:
         opts.update(tile=args.tile, progress=not args.quiet)
-    if name == "lbf":
+    if name in MODEL_METHODS:
         opts.update(model=args.model, threads=args.threads)
     return opts
 
@@ -186,7 +191,7 @@ def run(args: argparse.Namespace) -> str:
         raise DenoiseOutputError(f"{inp}: method {args.method} produced {bad} NaN/Inf output values "
                                  f"(input colour up to {info.color_absmax:.3g}); nothing written")
     attrs = {"lbf_method": args.method, "source": inp.name, "spp": info.spp}
-    if args.method == "lbf":
+    if args.method in MODEL_METHODS:
         attrs["lbf_model"] = Path(method.model.path).name
         attrs["lbf_model_train_sha256"] = method.model.info.train_config_sha256
     exr.write_rgb(out, image, attrs)

@@ -230,6 +230,52 @@ class LBFDenoiser(_FilterDenoiser):
         return self.model.predict(inputs.secondary)
 
 
+class SelectingLBFDenoiser(LBFDenoiser):
+    """LBF whose θ is refined per pixel: the network's θ and scaled copies (lbf.filter.selection) are each
+    filtered, and their outputs blended by the cross half-buffer estimate of their error. Three passes of the
+    filter (the full buffers and each half), each computing every candidate (lbf.filter.fast.apply_filter_scales)."""
+
+    name = "lbf-select"
+
+    def __init__(self, *, scales: tuple[float, ...] | None = None, radius: int | None = None,
+                 tau: float | None = None, **options: Any) -> None:
+        from lbf.filter.selection import SelectionConfig
+
+        super().__init__(**options)
+        given = {k: v for k, v in (("scales", scales), ("radius", radius), ("tau", tau)) if v is not None}
+        self.selection = SelectionConfig(**given)
+
+    @property
+    def halo(self) -> int:
+        return pipeline_halo(self.config, self.feature_config) + int(self.selection.radius)
+
+    def denoise_untiled(self, buffers: PixelBuffers) -> np.ndarray:
+        """(H, W, 3) float32: lbf.filter.selection.blend_candidates of the scaled θ's filtered images."""
+        from lbf.features import prepare_inputs
+        from lbf.features.spikes import remove_output_spikes
+        from lbf.filter.fast import apply_filter_scales
+        from lbf.filter.selection import blend_candidates
+
+        inputs = prepare_inputs(buffers, self.feature_config)
+        theta = self.theta_for(inputs)
+        config, scales = self.config, self.selection.scales
+
+        def candidates(filter_inputs: Any) -> np.ndarray:  # (K, H, W, 3), each through the output spike removal
+            return np.stack([remove_output_spikes(img, ddof=config.output_spike_ddof,
+                                                  min_neighbours=config.output_spike_min_neighbours)
+                             for img in apply_filter_scales(filter_inputs, theta, config, scales)])
+
+        full = candidates(inputs)
+        if len(scales) == 1:
+            return np.asarray(full[0], np.float32)
+        color = buffers[ch.COLOR]
+        halves = [np.ascontiguousarray(h, np.float32) for h in (color.half0, color.half1)]
+        # each half's mean has twice the variance of the full mean; the features stay those of all samples
+        half_var = np.ascontiguousarray(2.0 * inputs.color_var, np.float32)
+        outs = [candidates(replace(inputs, color=h, color_var=half_var)) for h in halves]
+        return blend_candidates(full, outs[0], outs[1], halves[0], halves[1], self.selection)
+
+
 @dataclass(frozen=True)
 class CBFParams:
     """Fixed filter parameters of the ablation, one theta for every pixel.
