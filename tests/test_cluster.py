@@ -193,6 +193,27 @@ def test_evaluate_rows_as_tasks_match_local_and_keep_input_identity(tmp_path, mo
     assert new[("0001_synthetic", 4, "noisy")].input_sha256 == b[("0001_synthetic", 4, "noisy")].input_sha256
 
 
+def test_evaluate_as_tasks_gives_the_model_to_the_network_methods_only(tmp_path, monkeypatch):
+    """With --model, the task path passes the model to lbf / lbf-select and to no other method (noisy has no
+    model option: it failed with a TypeError before)."""
+    import lbf.executor
+    from lbf.evaluate.config import EvaluateConfig
+    from lbf.evaluate.runner import run_evaluation
+    from lbf.executor import LocalExecutor
+    from lbf.inference.method import DEFAULT_MODEL
+    from lbf.synthetic import write_synthetic_dataset
+
+    monkeypatch.setattr(lbf.executor, "make_executor", lambda workers=1, ray_address=None, *a, **k: LocalExecutor(1))
+    data = tmp_path / "data"
+    write_synthetic_dataset(data, scenes=1, size=16, spp_levels=(4,))
+    cfg = EvaluateConfig(data=str(data), out=str(tmp_path / "out"), methods=("noisy", "lbf-select"), spp=(4,),
+                         border=1, progress=False, equal_time=False, warmup=False, ray_address="fake:1",
+                         model=str(DEFAULT_MODEL))
+    rows = {r.method: r for r in run_evaluation(cfg).rows}
+    assert rows["noisy"].status == "ok", rows["noisy"].error
+    assert rows["lbf-select"].status == "ok", rows["lbf-select"].error
+
+
 # ----------------------------------------------------------------- rank-aware sampling (no process group)
 
 def test_rank_shares_are_disjoint_and_weights_give_the_global_mean(rng):

@@ -125,7 +125,7 @@ def run_rows(cfg: EvaluateConfig, tasks: list[tuple[SceneEntry, int, str]], say:
         row.note = "output reused from the cache"
         yield finish(row, ref, *got)
 
-    from lbf.methods import method_class
+    from lbf.methods import MODEL_METHODS, method_class
 
     def needs_samples(name: str) -> bool:
         try:
@@ -163,8 +163,8 @@ def run_rows(cfg: EvaluateConfig, tasks: list[tuple[SceneEntry, int, str]], say:
                     failed_input[k] = f"could not create method: model file not found: {paths[name]}"
                     bufs = None
                 yield ("lbf", named[name], bufs, cfg.warmup)
-            else:
-                yield (name, blob, bufs, cfg.warmup)
+            else:  # --model is for the network methods only: the others take no model option
+                yield (name, blob if name in MODEL_METHODS else None, bufs, cfg.warmup)
 
     own = executor is None
     if own:
