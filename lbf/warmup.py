@@ -24,7 +24,7 @@ from lbf.errors import UsageError
 
 PROG = "lbf warmup"
 #: Methods with numba kernels (noisy and oidn have none).
-NUMBA_METHODS = ("lbf", "cbf", "sure", "lwr", "nlm", "rpf", "amld", "rhf", "gem", "rdfc", "nfor")
+NUMBA_METHODS = ("lbf", "lbf-select", "cbf", "sure", "lwr", "nlm", "rpf", "amld", "rhf", "gem", "rdfc", "nfor")
 _SIZE = 40   # pixels per side of the warm-up image
 _TILE = 24   # lbf/cbf also run tiled, so the tiled path's kernels are cached too
 TRAIN_VARIANTS = ("bilateral", "bilateral_color", "nlm")
@@ -58,7 +58,7 @@ def warm(method: str) -> tuple[float, float, int]:
     t0 = time.perf_counter()
     cls = method_class(method)
     buffers, _ = synthetic_buffers(_SIZE, _SIZE, spp=8, seed=0, with_samples=bool(cls.needs_samples))
-    tiles = (0, _TILE) if method in ("lbf", "cbf") else (None,)
+    tiles = (0, _TILE) if method in ("lbf", "lbf-select", "cbf") else (None,)
     with CompileTimer() as timer:
         for tile in tiles:
             den = create_method(method) if tile is None else create_method(method, tile=tile)

@@ -392,7 +392,7 @@ def test_warmup_refuses_methods_without_kernels():
     proc = subprocess.run(LBF + ["warmup", "--methods", "oidn"], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip() == ("lbf warmup: error: --methods oidn: no numba kernels to warm; "
-                                   "choose from lbf cbf sure lwr nlm rpf amld rhf gem rdfc nfor")
+                                   "choose from lbf lbf-select cbf sure lwr nlm rpf amld rhf gem rdfc nfor")
 
 
 def test_warmup_work_items_and_bad_jobs():
