@@ -33,9 +33,9 @@ def steps(out: Path) -> list[tuple[str, list[str]]]:
         ("export it to ONNX", ["export", str(run), "--out", str(model), "--force"]),
         ("denoise one test image", ["denoise", "FIRST_TEST_IMAGE", "--out", str(out / "denoised.exr"),
                                     "--model", str(model), "--force"]),
-        ("evaluate every method", ["evaluate", "--data", str(test_data), "--methods", "lbf", "cbf", "nfor", "rdfc",
-                                   "rpf", "rhf", "sure", "lwr", "amld", "gem", "nlm", "oidn", "noisy", "--spp", *SPP, "--out", str(out / "report"),
-                                   "--model", str(model)]),
+        ("evaluate every method", ["evaluate", "--data", str(test_data), "--methods", "lbf", "lbf-select", "cbf",
+                                   "nfor", "rdfc", "rpf", "rhf", "sure", "lwr", "amld", "gem", "nlm", "oidn", "noisy",
+                                   "--spp", *SPP, "--out", str(out / "report"), "--model", str(model)]),
     ]
 
 

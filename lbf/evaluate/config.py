@@ -7,7 +7,8 @@ from typing import Optional
 
 from lbf.errors import UsageError
 
-DEFAULT_METHODS = ("lbf", "nfor", "rdfc", "rpf", "rhf", "sure", "lwr", "amld", "gem", "nlm", "oidn", "noisy")
+DEFAULT_METHODS = ("lbf", "lbf-select", "nfor", "rdfc", "rpf", "rhf", "sure", "lwr", "amld", "gem", "nlm", "oidn",
+                   "noisy")
 
 
 class EvaluateConfigError(UsageError, ValueError):
