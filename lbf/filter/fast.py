@@ -13,7 +13,8 @@ Same filter as lbf.filter.torch_filter (see its docstring), evaluated at every p
   which LLVM's loop vectoriser does not produce from a numba loop); work items are bands of BAND_H rows
   that compute the pairs whose first partner they hold (no pair twice) and keep the sums that reach the
   rows below them, added in a fixed order (_finish_bilateral), so the result does not depend on the
-  thread count;
+  thread count; with ``scales`` (apply_filter_scales, for lbf-select) the same pass also sums the weights
+  2^(−s·e) of each exponent scale s, from the one exponent per pair;
 - its weights are 2^(−e·log2 e) (log2 e folded into the packed coefficients), a polynomial +
   exponent-bit construction because numba has no vectorised libm exp here; neighbours with
   e >= EXPONENT_CUTOFF get weight 0 (as in the torch version, a select), and a whole offset is skipped
@@ -388,7 +389,7 @@ def _make_pair_block(nrows: int, scaled: bool = False):
 
 #: The bilateral kernel's pair pass for two partner rows at once.
 _pair_block2 = _make_pair_block(2)
-#: The same for several exponent scales (_filter_bilateral_scales), for two partner rows and for one.
+#: The same for several exponent scales (_filter_bilateral's ``scales``), for two partner rows and for one.
 _pair_block2_scaled = _make_pair_block(2, scaled=True)
 _pair_block1_scaled = _make_pair_block(1, scaled=True)
 
