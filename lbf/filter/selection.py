@@ -17,6 +17,7 @@ weighted by a soft minimum, exp(-(e_k - min e) / (tau * mean |e|)).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 import numpy as np
 
 #: Candidate scales of θ (the first is the network's own), the estimate's smoothing radius and the

@@ -33,7 +33,7 @@ tiles (--tile) with a halo, so the result equals the untiled one and memory stay
 bounded. --method lbf-select is the same network with a per-pixel refinement: its
 θ and two scaled copies (x0.5: smoother, x2: sharper) are each filtered, and the
 outputs blended by an error estimate from the colour's two half buffers (better on
-scenes unlike the training data; about 9x the filter's time). Other methods: cbf
+scenes unlike the training data; 2-3x lbf's time). Other methods: cbf
 (the same filter with fixed parameters), the classical baselines nfor, rdfc, gem,
 nlm, sure, lwr, rpf, amld (needs the 'amld' extra, scikit-image) and rhf (rpf and
 rhf need the .samples.npz sidecar), oidn (Intel Open Image Denoise) and noisy (the

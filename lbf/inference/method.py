@@ -93,6 +93,16 @@ def _single_thread_if_small(npix: int):
         numba.set_num_threads(before)
 
 
+def half_buffer_inputs(buffers: PixelBuffers, inputs: Any) -> tuple[Any, Any]:
+    """``inputs`` (FilterInputs of ``buffers``) with the colour of each half buffer in turn: its mean (H, W, 3)
+    float32 and twice the full mean's variance (a half holds half the samples); the features stay those of all
+    samples."""
+    color = buffers[ch.COLOR]
+    half_var = np.ascontiguousarray(2.0 * inputs.color_var, np.float32)
+    return tuple(replace(inputs, color=np.ascontiguousarray(h, np.float32), color_var=half_var)
+                 for h in (color.half0, color.half1))
+
+
 class _FilterDenoiser:
     """Shared tiled pipeline; subclasses provide ``config`` and ``theta_for(inputs)``."""
 
@@ -194,14 +204,9 @@ class _FilterDenoiser:
         # half's 2-spp colour would differ between them and its differences would count as variance)
         theta = guarded_theta(self.theta_for(inputs), guard_color(inputs, config), config)
         config = replace(config, color_guard_radius=0)
-        c = buffers[ch.COLOR]
-        halves = []
-        for half in (c.half0, c.half1):
-            hin = replace(inputs, color=np.ascontiguousarray(half, np.float32),
-                          color_var=np.ascontiguousarray(2.0 * inputs.color_var, np.float32))
-            halves.append(np.asarray(remove_output_spikes(
-                apply_filter(hin, theta, config), ddof=config.output_spike_ddof,
-                min_neighbours=config.output_spike_min_neighbours), np.float64))
+        halves = [np.asarray(remove_output_spikes(apply_filter(hin, theta, config), ddof=config.output_spike_ddof,
+                                                  min_neighbours=config.output_spike_min_neighbours), np.float64)
+                  for hin in half_buffer_inputs(buffers, inputs)]
         return relative_error((halves[0] - halves[1]) ** 2 / 4.0, (halves[0] + halves[1]) / 2.0)
 
 
@@ -233,7 +238,8 @@ class LBFDenoiser(_FilterDenoiser):
 class SelectingLBFDenoiser(LBFDenoiser):
     """LBF whose θ is refined per pixel: the network's θ and scaled copies (lbf.filter.selection) are each
     filtered, and their outputs blended by the cross half-buffer estimate of their error. Three passes of the
-    filter (the full buffers and each half), each computing every candidate (lbf.filter.fast.apply_filter_scales)."""
+    filter (the full buffers and each half), each computing every candidate (lbf.filter.fast.apply_filter_scales).
+    ``error_estimate`` (adaptive sampling) is LBF's: the dual-buffer estimate of the network's own θ."""
 
     name = "lbf-select"
 
@@ -268,12 +274,9 @@ class SelectingLBFDenoiser(LBFDenoiser):
         full = candidates(inputs)
         if len(scales) == 1:
             return np.asarray(full[0], np.float32)
-        color = buffers[ch.COLOR]
-        halves = [np.ascontiguousarray(h, np.float32) for h in (color.half0, color.half1)]
-        # each half's mean has twice the variance of the full mean; the features stay those of all samples
-        half_var = np.ascontiguousarray(2.0 * inputs.color_var, np.float32)
-        outs = [candidates(replace(inputs, color=h, color_var=half_var)) for h in halves]
-        return blend_candidates(full, outs[0], outs[1], halves[0], halves[1], self.selection)
+        half_a, half_b = half_buffer_inputs(buffers, inputs)
+        return blend_candidates(full, candidates(half_a), candidates(half_b), half_a.color, half_b.color,
+                                self.selection)
 
 
 @dataclass(frozen=True)
