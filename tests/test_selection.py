@@ -1,14 +1,15 @@
-"""'lbf-select' (lbf.filter.selection, lbf.inference.method.SelectingLBFDenoiser): the estimate and the weights
-by hand, the better candidate preferred on seeded noise, one scale equal to plain LBF, tiles equal to untiled,
-bad settings refused, the command."""
+"""'lbf-select' (lbf.filter.selection, lbf.inference.method.SelectingLBFDenoiser): the estimates and the weights
+by hand, the better candidate preferred on seeded noise, the kernel's weight sums as the output's derivative,
+one scale equal to plain LBF, tiles equal to untiled, bad settings refused, the command."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from lbf.filter.selection import SelectionConfig, blend_candidates, blend_weights, cross_half_error
+from lbf.filter.selection import SelectionConfig, blend_candidates, blend_weights, cross_half_error, sure_error
 
 
 def test_cross_half_error_by_hand():
@@ -22,6 +23,17 @@ def test_cross_half_error_by_hand():
     got = cross_half_error(fa, fb, ca, cb, out)
     assert got.shape == (1, 1)
     assert got[0, 0] == pytest.approx(want, rel=1e-12)
+
+
+def test_sure_error_by_hand():
+    f = np.array([[[1.0, 0.5, 2.0]]])
+    c = np.array([[[0.0, 0.5, 1.0]]])
+    v = np.array([[[0.1, 0.2, 0.4]]])
+    inv_w = np.array([[0.25]])
+    out = np.array([[[1.0, 0.0, 3.0]]])
+    # per channel (f - c)^2 + v (1 + 2/Σw): 1 + 0.15, 0 + 0.3, 1 + 0.6
+    want = (1.15 / 1.01 + 0.3 / 0.01 + 1.6 / 9.01) / 3.0
+    assert sure_error(f, c, v, inv_w, out)[0, 0] == pytest.approx(want, rel=1e-12)
 
 
 def test_blend_weights_by_hand():
@@ -52,13 +64,17 @@ def test_blend_candidates_prefers_the_unbiased_candidate(rng):
     half_a = truth + rng.normal(0.0, 0.2, truth.shape).astype(np.float32)
     half_b = truth + rng.normal(0.0, 0.2, truth.shape).astype(np.float32)
     cands = np.stack([truth, truth + np.float32(0.3)])
-    out = blend_candidates(cands, cands, cands, half_a, half_b, SelectionConfig(scales=(1.0, 2.0), radius=3))
+    errors = np.stack([cross_half_error(c, c, half_a, half_b, cands[0]) for c in cands])
+    out = blend_candidates(cands, errors, SelectionConfig(scales=(1.0, 2.0), radius=3))
     assert out.dtype == np.float32 and out.shape == (h, w, 3)
     assert float(np.abs(out - truth).mean()) < 0.01  # the biased candidate is 0.3 off everywhere
-    np.testing.assert_array_equal(blend_candidates(cands[:1], cands[:1], cands[:1], half_a, half_b,
-                                                   SelectionConfig(scales=(1.0,))), truth)
+    # SURE from the full noisy colour (the mean of the halves, variance 0.02) says the same
+    color = (half_a + half_b) / 2
+    sure = np.stack([sure_error(c, color, np.full_like(color, 0.02), np.full((h, w), 0.1), cands[0]) for c in cands])
+    assert float(np.abs(blend_candidates(cands, sure, SelectionConfig(radius=3)) - truth).mean()) < 0.01
+    np.testing.assert_array_equal(blend_candidates(cands[:1], errors[:1], SelectionConfig(scales=(1.0,))), truth)
     with pytest.raises(ValueError):
-        blend_candidates(cands, cands[:1], cands, half_a, half_b, SelectionConfig())
+        blend_candidates(cands, errors[:1], SelectionConfig())
 
 
 @pytest.mark.parametrize("variant,spatial", [("bilateral_color", "pixel"), ("bilateral", "pixel"),
@@ -95,11 +111,46 @@ def test_filter_scales_equal_one_filter_per_scaled_theta(rng, variant, spatial):
     assert fast.scaled_config(cfg, 2.0).color_guard_radius == 0
     with pytest.raises(ValueError):
         fast.apply_filter_scales(inp, theta, cfg, (1.0, -1.0))
+    if fast.has_pair_kernel(cfg):
+        inv = np.empty((4, h, w), f32)
+        again = fast.apply_filter_scales(inp, theta, cfg, scales, inverse_weights=inv)
+        np.testing.assert_array_equal(again, got)
+        assert ((inv > 0) & (inv <= 1)).all()  # the centre's own weight is 1 of Σw >= 1
+    else:
+        with pytest.raises(ValueError):
+            fast.apply_filter_scales(inp, theta, cfg, scales, inverse_weights=np.empty((4, h, w), f32))
+
+
+def test_inverse_weight_sums_are_the_outputs_derivative(rng):
+    """With the colour term off (θ_colour = 0) the weights do not depend on the colour, so raising one pixel's
+    colour by δ raises its own output by δ·w_qq/Σw = δ/Σw: the inverse weight sum apply_filter_scales reports."""
+    from lbf.filter import fast
+    from lbf.filter.config import FilterConfig
+    from lbf.filter_inputs import FilterInputs
+
+    h, w, f32 = 23, 31, np.float32
+    cfg = FilterConfig(radius=4, variant="bilateral_color")
+    inp = FilterInputs(rng.uniform(0.1, 1.0, (h, w, 3)).astype(f32), np.full((h, w, 3), 0.01, f32),
+                       rng.normal(0.0, 0.1, (h, w, 13)).astype(f32), rng.uniform(0.01, 0.1, (h, w, 13)).astype(f32),
+                       np.zeros((h, w, 36), f32), 8)
+    theta = rng.uniform(0.001, 0.01, (h, w, 7)).astype(f32)
+    theta[..., 0] = 0.05
+    theta[..., 6] = 0.0
+    inv = np.empty((2, h, w), f32)
+    base = fast.apply_filter_scales(inp, theta, cfg, (1.0, 2.0), inverse_weights=inv)
+    q, delta = (11, 13), 0.5
+    color = inp.color.copy()
+    color[q] += delta
+    moved = fast.apply_filter_scales(replace(inp, color=color), theta, cfg, (1.0, 2.0))
+    assert 0.02 < inv[0][q] < 0.5  # many neighbours take part
+    for k in range(2):
+        np.testing.assert_allclose((moved[k][q] - base[k][q]) / delta, inv[k][q], rtol=1e-3)
+    assert inv[1][q] > inv[0][q]  # the sharper scale keeps more of the pixel's own colour
 
 
 def test_selection_config_refuses_bad_settings():
     for bad in ({"scales": ()}, {"scales": (1.0, 0.0)}, {"scales": (1.0, float("nan"))}, {"radius": -1},
-                {"radius": 1.5}, {"tau": 0.0}, {"tau": float("inf")}):
+                {"radius": 1.5}, {"tau": 0.0}, {"tau": float("inf")}, {"estimate": "oracle"}):
         with pytest.raises(ValueError):
             SelectionConfig(**bad)
 
@@ -117,6 +168,9 @@ def test_one_scale_is_plain_lbf_and_tiles_equal_untiled():
     assert whole.shape == (36, 44, 3) and whole.dtype == np.float32 and np.isfinite(whole).all()
     assert not np.array_equal(whole, plain)
     np.testing.assert_array_equal(SelectingLBFDenoiser(tile=16).denoise(bufs), whole)
+    cross = SelectingLBFDenoiser(tile=0, estimate="cross").denoise(bufs)
+    assert np.isfinite(cross).all() and not np.array_equal(cross, whole)
+    np.testing.assert_array_equal(SelectingLBFDenoiser(tile=16, estimate="cross").denoise(bufs), cross)
 
 
 def test_lbf_select_command(tmp_path):

@@ -554,10 +554,11 @@ def _filter_bilateral(start, stop, pk, radius, band_h, cutoff, accs, scales=None
 
 
 @njit(**_KERNEL_OPTS)
-def _finish_bilateral(start, stop, accs, band_h, radius, out):
+def _finish_bilateral(start, stop, accs, band_h, radius, out, inverse_weights=None):
     """out rows of bands [start, stop): a band's own sums plus the partial sums the bands above it left in
     their extra rows, in the fixed order band − 1, band − 2, ..., then out = Σw·c / Σw. out (K, H, W, 3): one
-    image per exponent scale (accs channels 4k .. 4k + 3)."""
+    image per exponent scale (accs channels 4k .. 4k + 3); ``inverse_weights`` (K, H, W), if given, gets 1 / Σw
+    (the centre's own weight in its output: ∂out/∂c of the pixel with the weights held fixed)."""
     h, w = out.shape[1], out.shape[2]
     s = np.empty(4, np.float32)
     for k in range(out.shape[0]):
@@ -575,6 +576,8 @@ def _finish_bilateral(start, stop, accs, band_h, radius, out):
                     inv = np.float32(1.0) / s[0]
                     for c in range(3):
                         out[k, y, x, c] = s[1 + c] * inv
+                    if inverse_weights is not None:
+                        inverse_weights[k, y, x] = inv
 
 
 # ---------------------------------------------------------------- mean sample positions: direct per-pixel sums
@@ -983,6 +986,12 @@ def _checked_theta(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig
     return theta
 
 
+def has_pair_kernel(config: FilterConfig) -> bool:
+    """True when ``config``'s filter runs on the symmetric pair kernel (_filter_bilateral): the "bilateral" and
+    "bilateral_color" variants with the "pixel" spatial term, no noisy blend. Only it gives the weight sums."""
+    return config.variant != "nlm" and config.spatial != "mean_position" and not config.noisy_blend
+
+
 def scaled_config(config: FilterConfig, scale: float) -> FilterConfig:
     """The config whose filter, given θ·scale, has every exponent times ``scale``: the guard off (it acted on the
     unscaled θ) and, for "bilateral", the constant colour coefficient λ times ``scale`` (the other variants'
@@ -992,7 +1001,7 @@ def scaled_config(config: FilterConfig, scale: float) -> FilterConfig:
 
 
 def apply_filter_scales(inputs: FilterInputs, theta: np.ndarray, config: FilterConfig,
-                        scales: tuple[float, ...]) -> np.ndarray:
+                        scales: tuple[float, ...], inverse_weights: np.ndarray | None = None) -> np.ndarray:
     """(K, H, W, 3) float32: the filter with every exponent multiplied by each of the K ``scales`` (> 0).
 
     The colour guard raises θ_colour first, from the unscaled θ, so image k is ``apply_filter`` of the guarded θ
@@ -1000,6 +1009,8 @@ def apply_filter_scales(inputs: FilterInputs, theta: np.ndarray, config: FilterC
     scaled, there θ; bit for bit for powers of two).
     The pair kernel ("bilateral" / "bilateral_color" with the "pixel" spatial term) computes all K in one pass
     over the pixel pairs; "nlm" and "mean_position" run apply_filter once per scale. Not for the noisy blend.
+    ``inverse_weights`` ((K, H, W) float32, pair kernel only) receives each pixel's 1 / Σw, the derivative of its
+    output by its own colour with the weights held fixed (the demodulation's factor cancels).
     """
     scales = tuple(float(s) for s in scales)
     if not scales or any(not np.isfinite(s) or s <= 0 for s in scales):
@@ -1008,11 +1019,13 @@ def apply_filter_scales(inputs: FilterInputs, theta: np.ndarray, config: FilterC
         raise ValueError("exponent scales are not defined with the noisy blend (its β is no exponent factor)")
     theta = _checked_theta(inputs, theta, config).astype(np.float32, copy=False)
     theta = guarded_theta(theta, guard_color(inputs, config), config)
-    if config.variant == "nlm" or config.spatial == "mean_position":
+    if not has_pair_kernel(config):
+        if inverse_weights is not None:
+            raise ValueError("the weight sums come from the pair kernel only (not 'nlm', not 'mean_position')")
         return np.stack([apply_filter(inputs, theta * np.float32(s), scaled_config(config, s)) for s in scales])
     inputs, remodulation = demodulated(inputs, config)
     out = _run_bilateral(_pack_inputs(inputs, theta, color_coefficients(theta, config), config), config.radius,
-                         cutoff=config.exponent_cutoff, scales=scales)
+                         cutoff=config.exponent_cutoff, scales=scales, inverse_weights=inverse_weights)
     if remodulation is not None:
         np.multiply(out, remodulation, out=out)
     return out
@@ -1137,9 +1150,10 @@ def _pack_inputs(inputs: FilterInputs, theta: np.ndarray, lam: np.ndarray, confi
 
 
 def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H, cutoff: float = EXPONENT_CUTOFF,
-                   scales: tuple[float, ...] | None = None) -> np.ndarray:
+                   scales: tuple[float, ...] | None = None, inverse_weights: np.ndarray | None = None) -> np.ndarray:
     """The bilateral kernel on packed channels: (H, W, 3) float32, or with ``scales`` (K,) the (K, H, W, 3)
-    images of the exponents times each scale, from one pass over the pairs."""
+    images of the exponents times each scale, from one pass over the pairs; ``inverse_weights`` ((K, H, W)
+    float32, with ``scales``) receives each pixel's 1 / Σw."""
     h, w = pk.shape[1], pk.shape[2]
     radius, band_h = int(radius), int(band_h)
     if band_h < 1:
@@ -1154,7 +1168,12 @@ def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H, cutoff: fl
     else:
         run(_filter_bilateral, bands, pk, radius, band_h, _cutoff2(cutoff), accs,
             tuple(np.float32(s) for s in scales))
-    run(_finish_bilateral, bands, accs, band_h, radius, out)
+    if inverse_weights is None:
+        run(_finish_bilateral, bands, accs, band_h, radius, out)
+    else:
+        if scales is None or inverse_weights.shape != (k, h, w) or inverse_weights.dtype != np.float32:
+            raise ValueError(f"inverse_weights must be float32 {(k, h, w)} (with scales)")
+        run(_finish_bilateral, bands, accs, band_h, radius, out, inverse_weights)
     return out[0] if scales is None else out
 
 

@@ -3,16 +3,22 @@
 The network predicts one θ per pixel; on scenes unlike its training data that θ smooths too much or too
 little. Scaling every parameter of a pixel by s multiplies its whole exponent by s, so the weights become
 w^s: s < 1 smooths more, s > 1 less. The method filters the image with each candidate scale and blends the
-candidates per pixel by how small their error is expected to be.
+candidates per pixel by how small their error is expected to be. Two estimates of that error:
 
-The error estimate is the cross half-buffer one of NFOR (Bitterli et al. 2016, "Nonlinearly Weighted
-First-order Regression for Denoising Monte Carlo Renderings"): the colour's two half buffers A and B hold
-independent samples, so a filter run on A alone, f_A, is independent of B's colour, and
-E[(f_A - c_B)^2] = MSE(f_A) + Var(c_B). The variance term is the same for every candidate, so only the
-differences between candidates matter. f_A has twice the noise of the full filter; subtracting
-(f_A - f_B)^2 / 4 (an estimate of half f_A's variance) turns it into an estimate for the full-sample filter.
-The per-pixel estimates are noisy: each is box-averaged over a (2r+1)^2 window before the candidates are
-weighted by a soft minimum, exp(-(e_k - min e) / (tau * mean |e|)).
+- "sure" (the default): Stein's unbiased risk estimate, as SURE-based reconstruction uses it (Li, Wu and
+  Chuang 2012, "SURE-based Optimization for Adaptive Sampling and Reconstruction"):
+  MSE ≈ (f - c)^2 - σ^2 + 2 σ^2 ∂f/∂c, with ∂f/∂c = 1/Σw, the pixel's own weight in its output, when the weights
+  are held fixed (their dependence on the colour, through the colour term, is left out). It needs only the
+  full-buffer filter and its weight sums.
+- "cross": the cross half-buffer estimate of NFOR (Bitterli et al. 2016, "Nonlinearly Weighted First-order
+  Regression for Denoising Monte Carlo Renderings"): the colour's two half buffers A and B hold independent
+  samples, so the filter run on A alone, f_A, is independent of B's colour and
+  E[(f_A - c_B)^2] = MSE(f_A) + Var(c_B); subtracting (f_A - f_B)^2 / 4 (half of f_A's variance) makes it an
+  estimate for the full-sample filter. It needs the filter on each half buffer too (three passes, not one).
+
+Both carry a term common to all candidates (the cross estimate's Var(c_B) = 2 σ^2; SURE gets the same added),
+which the soft minimum's scale sees. The per-pixel estimates are noisy: each is box-averaged over a
+(2r+1)^2 window before the candidates are weighted by exp(-(e_k - min e) / (tau * mean |e|)).
 """
 from __future__ import annotations
 
@@ -30,10 +36,17 @@ DEFAULT_TAU = 0.05
 _EPS = 0.01
 
 
+#: The error estimates ("sure" needs only the full-buffer filter; "cross" also the filter on each half buffer).
+ESTIMATES: tuple[str, ...] = ("sure", "cross")
+
+
 @dataclass(frozen=True)
 class SelectionConfig:
     """How 'lbf-select' picks among scaled θ per pixel."""
 
+    estimate: str = field(default="sure", metadata={
+        "help": "error estimate: 'sure' (Stein's, from the full-buffer filter alone) or 'cross' (NFOR's cross "
+                "half-buffer estimate, two more filter passes)", "choices": ESTIMATES})
     scales: tuple[float, ...] = field(default=DEFAULT_SCALES, metadata={
         "help": "candidate factors of the network's θ (1 = the network's own; < 1 smooths more)"})
     radius: int = field(default=DEFAULT_RADIUS, metadata={
@@ -42,6 +55,8 @@ class SelectionConfig:
         "help": "soft-minimum temperature, relative to the mean |estimate| at the pixel (-> 0: the argmin)"})
 
     def __post_init__(self) -> None:
+        if self.estimate not in ESTIMATES:
+            raise ValueError(f"selection estimate {self.estimate!r}: choose from {', '.join(ESTIMATES)}")
         scales = tuple(float(s) for s in self.scales)
         object.__setattr__(self, "scales", scales)
         if not scales or any(not np.isfinite(s) or s <= 0 for s in scales):
@@ -69,6 +84,23 @@ def cross_half_error(out_a: np.ndarray, out_b: np.ndarray, half_a: np.ndarray, h
     return (err / den).mean(axis=2)
 
 
+def sure_error(output: np.ndarray, color: np.ndarray, color_var: np.ndarray, inverse_weight: np.ndarray,
+               reference_output: np.ndarray) -> np.ndarray:
+    """(H, W) float64 relative SURE of one candidate, plus the 2 σ² the cross estimate also carries.
+
+    ``output``: (H, W, 3) the candidate's filtered image; ``color`` / ``color_var``: (H, W, 3) the colour mean
+    it averaged and that mean's variance σ²; ``inverse_weight``: (H, W) 1/Σw of its filter (the derivative of a
+    pixel's output by its own colour, weights held fixed); ``reference_output`` as in cross_half_error.
+    Returns the mean over RGB of [(f - c)² - σ² + 2 σ²/Σw + 2 σ²] / (out² + 0.01), i.e. of
+    [(f - c)² + σ² (1 + 2/Σw)] / (out² + 0.01).
+    """
+    f, c = np.asarray(output, np.float64), np.asarray(color, np.float64)
+    v = np.asarray(color_var, np.float64)
+    inv = np.asarray(inverse_weight, np.float64)[..., None]
+    den = np.asarray(reference_output, np.float64) ** 2 + _EPS
+    return (((f - c) ** 2 + v * (1.0 + 2.0 * inv)) / den).mean(axis=2)
+
+
 def blend_weights(errors: np.ndarray, radius: int, tau: float) -> np.ndarray:
     """(K, H, W) float64 per-pixel weights of K candidates (summing to 1) from their (K, H, W) estimates.
 
@@ -87,23 +119,15 @@ def blend_weights(errors: np.ndarray, radius: int, tau: float) -> np.ndarray:
     return w / w.sum(axis=0)
 
 
-def blend_candidates(outputs: np.ndarray, outputs_a: np.ndarray, outputs_b: np.ndarray, half_a: np.ndarray,
-                     half_b: np.ndarray, config: SelectionConfig) -> np.ndarray:
-    """(H, W, 3) float32: the K candidates blended by blend_weights of their cross half-buffer estimates.
-
-    ``outputs``: (K, H, W, 3) each candidate's filter on the full buffers (candidate 0 the network's own θ, the
-    estimates' reference); ``outputs_a`` / ``outputs_b``: (K, H, W, 3) the same on half buffer A / B alone;
-    ``half_a`` / ``half_b``: (H, W, 3) the half buffers' colour means. One candidate: it, unchanged.
-    """
+def blend_candidates(outputs: np.ndarray, errors: np.ndarray, config: SelectionConfig) -> np.ndarray:
+    """(H, W, 3) float32: the K candidates ``outputs`` (K, H, W, 3) blended per pixel by blend_weights of their
+    error estimates ``errors`` (K, H, W) (cross_half_error or sure_error). One candidate: it, unchanged."""
     outputs = np.asarray(outputs)
-    if outputs.ndim != 4 or outputs.shape[3] != 3 or np.shape(outputs_a) != outputs.shape \
-            or np.shape(outputs_b) != outputs.shape:
-        raise ValueError(f"candidates must be three (K, H, W, 3) stacks of one shape, got {outputs.shape}, "
-                         f"{np.shape(outputs_a)} and {np.shape(outputs_b)}")
+    if outputs.ndim != 4 or outputs.shape[3] != 3 or np.shape(errors) != outputs.shape[:3]:
+        raise ValueError(f"candidates must be (K, H, W, 3) with errors (K, H, W), got {outputs.shape} and "
+                         f"{np.shape(errors)}")
     if len(outputs) == 1:
         return np.asarray(outputs[0], np.float32)
-    errors = np.stack([cross_half_error(outputs_a[k], outputs_b[k], half_a, half_b, outputs[0])
-                       for k in range(len(outputs))])
     weights = blend_weights(errors, config.radius, config.tau)
     blended = np.zeros(outputs.shape[1:], np.float64)
     for k in range(len(outputs)):

@@ -31,9 +31,9 @@ by `lbf render` / `lbf datagen`) and write the result as an RGB float32 EXR.
 --model, or the model shipped with the package. Large images are processed in
 tiles (--tile) with a halo, so the result equals the untiled one and memory stays
 bounded. --method lbf-select is the same network with a per-pixel refinement: its
-θ and two scaled copies (x0.5: smoother, x2: sharper) are each filtered, and the
-outputs blended by an error estimate from the colour's two half buffers (better on
-scenes unlike the training data; 2-3x lbf's time). Other methods: cbf
+θ and two scaled copies (x0.5: smoother, x2: sharper) are filtered in one pass and
+blended by the filter's own error estimate (SURE; better on scenes unlike the
+training data; about 1.3x lbf's time). Other methods: cbf
 (the same filter with fixed parameters), the classical baselines nfor, rdfc, gem,
 nlm, sure, lwr, rpf, amld (needs the 'amld' extra, scikit-image) and rhf (rpf and
 rhf need the .samples.npz sidecar), oidn (Intel Open Image Denoise) and noisy (the

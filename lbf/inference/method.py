@@ -237,19 +237,26 @@ class LBFDenoiser(_FilterDenoiser):
 
 class SelectingLBFDenoiser(LBFDenoiser):
     """LBF whose θ is refined per pixel: the network's θ and scaled copies (lbf.filter.selection) are each
-    filtered, and their outputs blended by the cross half-buffer estimate of their error. Three passes of the
-    filter (the full buffers and each half), each computing every candidate (lbf.filter.fast.apply_filter_scales).
-    ``error_estimate`` (adaptive sampling) is LBF's: the dual-buffer estimate of the network's own θ."""
+    filtered, in one pass of the filter (lbf.filter.fast.apply_filter_scales), and their outputs blended by an
+    estimate of their error: SURE from that pass's weight sums (default), or the cross half-buffer estimate
+    (two more passes, on each half buffer). ``error_estimate`` (adaptive sampling) is LBF's: the dual-buffer
+    estimate of the network's own θ."""
 
     name = "lbf-select"
 
-    def __init__(self, *, scales: tuple[float, ...] | None = None, radius: int | None = None,
-                 tau: float | None = None, **options: Any) -> None:
+    def __init__(self, *, estimate: str | None = None, scales: tuple[float, ...] | None = None,
+                 radius: int | None = None, tau: float | None = None, **options: Any) -> None:
+        from lbf.filter.fast import has_pair_kernel
         from lbf.filter.selection import SelectionConfig
 
         super().__init__(**options)
-        given = {k: v for k, v in (("scales", scales), ("radius", radius), ("tau", tau)) if v is not None}
+        given = {k: v for k, v in (("estimate", estimate), ("scales", scales), ("radius", radius), ("tau", tau))
+                 if v is not None}
         self.selection = SelectionConfig(**given)
+        if self.selection.estimate == "sure" and not has_pair_kernel(self.config):
+            raise ModelError(f"lbf-select's 'sure' estimate needs the pair kernel's weight sums, which the model's "
+                             f"filter ({self.config.variant!r}, spatial {self.config.spatial!r}) does not have; "
+                             "use estimate='cross'")
 
     @property
     def halo(self) -> int:
@@ -260,23 +267,34 @@ class SelectingLBFDenoiser(LBFDenoiser):
         from lbf.features import prepare_inputs
         from lbf.features.spikes import remove_output_spikes
         from lbf.filter.fast import apply_filter_scales
-        from lbf.filter.selection import blend_candidates
+        from lbf.filter.selection import blend_candidates, cross_half_error, sure_error
 
         inputs = prepare_inputs(buffers, self.feature_config)
         theta = self.theta_for(inputs)
-        config, scales = self.config, self.selection.scales
+        config, sel = self.config, self.selection
+        k = len(sel.scales)
 
-        def candidates(filter_inputs: Any) -> np.ndarray:  # (K, H, W, 3), each through the output spike removal
+        def candidates(filter_inputs: Any, inverse_weights: np.ndarray | None = None) -> np.ndarray:
+            """(K, H, W, 3): every scale's image, each through the output spike removal."""
             return np.stack([remove_output_spikes(img, ddof=config.output_spike_ddof,
                                                   min_neighbours=config.output_spike_min_neighbours)
-                             for img in apply_filter_scales(filter_inputs, theta, config, scales)])
+                             for img in apply_filter_scales(filter_inputs, theta, config, sel.scales,
+                                                            inverse_weights=inverse_weights)])
 
-        full = candidates(inputs)
-        if len(scales) == 1:
-            return np.asarray(full[0], np.float32)
-        half_a, half_b = half_buffer_inputs(buffers, inputs)
-        return blend_candidates(full, candidates(half_a), candidates(half_b), half_a.color, half_b.color,
-                                self.selection)
+        if k == 1:
+            return np.asarray(candidates(inputs)[0], np.float32)
+        if sel.estimate == "sure":
+            inverse_weights = np.empty((k,) + theta.shape[:2], np.float32)
+            full = candidates(inputs, inverse_weights)
+            errors = np.stack([sure_error(full[j], inputs.color, inputs.color_var, inverse_weights[j], full[0])
+                               for j in range(k)])
+        else:
+            full = candidates(inputs)
+            half_a, half_b = half_buffer_inputs(buffers, inputs)
+            out_a, out_b = candidates(half_a), candidates(half_b)
+            errors = np.stack([cross_half_error(out_a[j], out_b[j], half_a.color, half_b.color, full[0])
+                               for j in range(k)])
+        return blend_candidates(full, errors, sel)
 
 
 @dataclass(frozen=True)
