@@ -1160,6 +1160,9 @@ def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H, cutoff: fl
         raise ValueError(f"band height must be >= 1, got {band_h}")
     bands = -(-h // band_h)
     k = 1 if scales is None else len(scales)
+    if inverse_weights is not None and (scales is None or inverse_weights.shape != (k, h, w)
+                                        or inverse_weights.dtype != np.float32):
+        raise ValueError(f"inverse_weights must be float32 {(k, h, w)} (with scales)")
     # rows band_h .. band_h + radius of a band's sums: the partial sums of the rows below it
     accs = np.empty((bands, 4 * k, min(band_h + radius, h), w), np.float32)
     out = np.empty((k, h, w, 3), np.float32)
@@ -1171,8 +1174,6 @@ def _run_bilateral(pk: np.ndarray, radius: int, band_h: int = BAND_H, cutoff: fl
     if inverse_weights is None:
         run(_finish_bilateral, bands, accs, band_h, radius, out)
     else:
-        if scales is None or inverse_weights.shape != (k, h, w) or inverse_weights.dtype != np.float32:
-            raise ValueError(f"inverse_weights must be float32 {(k, h, w)} (with scales)")
         run(_finish_bilateral, bands, accs, band_h, radius, out, inverse_weights)
     return out[0] if scales is None else out
 

@@ -50,6 +50,7 @@ def pipeline_halo(config: Any, feature_config: Any = None) -> int:
     started at the top row of a band, so the first band of a tile must lie in rows whose inputs equal the
     untiled ones for the bits to match (with r = 27 the rounded halo is 128 either way)."""
     from lbf.features import preprocess_halo
+    from lbf.features.prefilter import PREFILTER_REACH
 
     if config.variant == "nlm":
         from lbf.filter.fast import BAND_H
@@ -60,14 +61,10 @@ def pipeline_halo(config: Any, feature_config: Any = None) -> int:
     if config.color_distance == "compressed_local":
         extra += 1  # the compared variance looks at the 8 neighbours (lbf.filter.config.local_level)
     elif config.color_distance == "compressed_prefiltered":
-        from lbf.features.prefilter import PREFILTER_REACH
-
         extra += PREFILTER_REACH  # the compared colour is NL-means prefiltered (lbf.filter.config.prefiltered_guide)
     guard = int(getattr(config, "color_guard_radius", 0))
     extra += guard  # the guard looks this far for a brighter pixel
     if guard and getattr(config, "color_guard_source", "color") == "prefiltered":
-        from lbf.features.prefilter import PREFILTER_REACH
-
         extra += PREFILTER_REACH  # ... in its NL-means prefiltered colour
     return int(preprocess_halo(feature_config)) + int(config.radius) + int(extra) + SPIKE_HALO
 
@@ -91,6 +88,15 @@ def _single_thread_if_small(npix: int):
         yield
     finally:
         numba.set_num_threads(before)
+
+
+def spikes_removed(image: np.ndarray, config: Any) -> np.ndarray:
+    """lbf.features.spikes.remove_output_spikes of a filtered (H, W, 3) image with ``config``'s (the model's
+    FilterConfig) test settings."""
+    from lbf.features.spikes import remove_output_spikes
+
+    return remove_output_spikes(image, ddof=config.output_spike_ddof,
+                                min_neighbours=config.output_spike_min_neighbours)
 
 
 def half_buffer_inputs(buffers: PixelBuffers, inputs: Any) -> tuple[Any, Any]:
@@ -126,14 +132,11 @@ class _FilterDenoiser:
     def denoise_untiled(self, buffers: PixelBuffers) -> np.ndarray:
         """The whole pipeline on ``buffers`` at once: (H, W, 3) float32."""
         from lbf.features import prepare_inputs
-        from lbf.features.spikes import remove_output_spikes
         from lbf.filter.fast import apply_filter
 
         inputs = prepare_inputs(buffers, self.feature_config)
         theta = self.theta_for(inputs)
-        filtered = apply_filter(inputs, theta, self.config)
-        return np.asarray(remove_output_spikes(filtered, ddof=self.config.output_spike_ddof,
-                                               min_neighbours=self.config.output_spike_min_neighbours), np.float32)
+        return np.asarray(spikes_removed(apply_filter(inputs, theta, self.config), self.config), np.float32)
 
     def denoise(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W, 3) float32 denoised colour, tiled when the image exceeds ``tile``."""
@@ -194,7 +197,6 @@ class _FilterDenoiser:
     def _dual_buffer_estimate(self, buffers: PixelBuffers, config: Any) -> np.ndarray:
         """The dual-buffer estimate of ``error_estimate`` on ``buffers`` with filter ``config``."""
         from lbf.features import prepare_inputs
-        from lbf.features.spikes import remove_output_spikes
         from lbf.filter.color_guard import guard_color, guarded_theta
         from lbf.filter.fast import apply_filter
         from lbf.sampling import relative_error
@@ -204,8 +206,7 @@ class _FilterDenoiser:
         # half's 2-spp colour would differ between them and its differences would count as variance)
         theta = guarded_theta(self.theta_for(inputs), guard_color(inputs, config), config)
         config = replace(config, color_guard_radius=0)
-        halves = [np.asarray(remove_output_spikes(apply_filter(hin, theta, config), ddof=config.output_spike_ddof,
-                                                  min_neighbours=config.output_spike_min_neighbours), np.float64)
+        halves = [np.asarray(spikes_removed(apply_filter(hin, theta, config), config), np.float64)
                   for hin in half_buffer_inputs(buffers, inputs)]
         return relative_error((halves[0] - halves[1]) ** 2 / 4.0, (halves[0] + halves[1]) / 2.0)
 
@@ -265,7 +266,6 @@ class SelectingLBFDenoiser(LBFDenoiser):
     def denoise_untiled(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W, 3) float32: lbf.filter.selection.blend_candidates of the scaled θ's filtered images."""
         from lbf.features import prepare_inputs
-        from lbf.features.spikes import remove_output_spikes
         from lbf.filter.fast import apply_filter_scales
         from lbf.filter.selection import blend_candidates, cross_half_error, sure_error
 
@@ -276,10 +276,8 @@ class SelectingLBFDenoiser(LBFDenoiser):
 
         def candidates(filter_inputs: Any, inverse_weights: np.ndarray | None = None) -> np.ndarray:
             """(K, H, W, 3): every scale's image, each through the output spike removal."""
-            return np.stack([remove_output_spikes(img, ddof=config.output_spike_ddof,
-                                                  min_neighbours=config.output_spike_min_neighbours)
-                             for img in apply_filter_scales(filter_inputs, theta, config, sel.scales,
-                                                            inverse_weights=inverse_weights)])
+            return np.stack([spikes_removed(img, config) for img in apply_filter_scales(
+                filter_inputs, theta, config, sel.scales, inverse_weights=inverse_weights)])
 
         if k == 1:
             return np.asarray(candidates(inputs)[0], np.float32)
