@@ -67,11 +67,12 @@ def render_reference(scene_path: str | os.PathLike, spp: int = 1024, seed: int =
     return ref
 
 
-def denoise(buffers: "PixelBuffers | str | os.PathLike", method: str = "lbf", **options: Any) -> np.ndarray:
+def denoise(buffers: "PixelBuffers | str | os.PathLike", method: str = "lbf-select", **options: Any) -> np.ndarray:
     """Denoise ``buffers`` (PixelBuffers, or the path of a buffer file) with ``method``.
 
-    ``method`` is any name of ``lbf denoise --method`` (lbf, cbf, oidn, nlm, sure, lwr, rpf); ``options``
-    are that method's keyword options (e.g. ``model="model.onnx"`` for lbf, ``k=0.6`` for nlm).
+    ``method`` is any name of ``lbf denoise --method`` (lbf-select, the default, lbf, cbf, oidn, nlm, sure, lwr,
+    rpf, ...); ``options`` are that method's keyword options (e.g. ``model="model.onnx"`` for lbf and lbf-select,
+    ``k=0.6`` for nlm).
     Returns the denoised colour, (H, W, 3) float32.
     """
     from lbf.buffers import PixelBuffers

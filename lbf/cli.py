@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "datagen": ("lbf.datagen.datagen:main", "render a randomised procedural dataset (noisy buffers + references)"),
     "render": ("lbf.datagen.render_cli:main", "render a Mitsuba 3 XML scene into the lbf buffer format"),
     "train": ("lbf.train.cli:main", "train the LBF network through the differentiable filter"),
+    "train-selector": ("lbf.train.selector:main", "train lbf-select's learned blend for a model (small, minutes)"),
     "export": ("lbf.export.cli:main", "export a trained run to ONNX with its feature standardisation"),
     "denoise": ("lbf.inference.cli:main", "denoise a buffer file with LBF (onnxruntime) or any baseline"),
     "evaluate": ("lbf.evaluate.cli:main", "compare methods on a test set: results.csv, report.html, figures"),
@@ -27,11 +28,12 @@ NEEDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "datagen": ("rendering", ("mitsuba", "drjit")),
     "render": ("rendering", ("mitsuba", "drjit")),
     "train": ("training", ("torch",)),
+    "train-selector": ("training", ("torch",)),
     "export": ("ONNX export", ("torch", "onnx")),
 }
 
 #: subcommands whose first run may compile numba kernels (they get the one-line notice)
-_COMPILES = ("denoise", "evaluate", "train")
+_COMPILES = ("denoise", "evaluate", "train", "train-selector")
 
 #: distributions `lbf --version` reports (distribution name, as printed)
 VERSION_OF = (("mitsuba", "mitsuba"), ("drjit", "drjit"), ("torch", "torch"), ("onnxruntime", "onnxruntime"),
@@ -40,7 +42,7 @@ VERSION_OF = (("mitsuba", "mitsuba"), ("drjit", "drjit"), ("torch", "torch"), ("
 
 def _usage() -> str:
     lines = ["usage: lbf <command> [options]", "", "commands:"]
-    lines += [f"  {name:<10} {desc}" for name, (_, desc) in SUBCOMMANDS.items()]
+    lines += [f"  {name:<15} {desc}" for name, (_, desc) in SUBCOMMANDS.items()]
     lines += ["", "Run 'lbf <command> --help' for a command's options."]
     return "\n".join(lines)
 
@@ -79,9 +81,9 @@ def _runs_no_kernel(name: str, argv: list[str]) -> bool:
     """True for `lbf denoise --method M` with a method that compiles no numba kernel (numba stays unimported)."""
     if name != "denoise":
         return False
-    from lbf.methods import NO_KERNEL_METHODS
+    from lbf.methods import DEFAULT_METHOD, NO_KERNEL_METHODS
 
-    return _option(argv, "--method", "lbf") in NO_KERNEL_METHODS
+    return _option(argv, "--method", DEFAULT_METHOD) in NO_KERNEL_METHODS
 
 
 def _dist_version(dist: str) -> str:
@@ -163,8 +165,9 @@ def main(argv: list[str] | None = None) -> int:
         from numba.core import event
 
         from lbf._numba import notify_first_compile
+        from lbf.methods import DEFAULT_METHOD
 
-        listener = notify_first_compile(_option(rest_argv, "--method", "lbf") if name == "denoise" else None)
+        listener = notify_first_compile(_option(rest_argv, "--method", DEFAULT_METHOD) if name == "denoise" else None)
         try:
             return getattr(importlib.import_module(module), func)(rest_argv)
         finally:  # one command, one listener: in-process callers (tests, scripts) must not collect them

@@ -93,6 +93,9 @@ def method_reads(method: object) -> tuple[str, ...] | None:
     return None if reads is None else tuple(reads)
 
 
+#: What ``lbf denoise`` and lbf.api.denoise run when no method is named: the network with the learned per-pixel
+#: blend of scaled θ (1.5x lbf's time at 720p; lbf's error is 10-21 % higher on held-out scenes; docs/benchmarks.md).
+DEFAULT_METHOD = "lbf-select"
 #: Methods that run an exported LBF network: they take the ``model`` option (None: the shipped model).
 MODEL_METHODS: tuple[str, ...] = ("lbf", "lbf-select")
 #: Methods whose ``denoise`` runs no numba kernel (the CLI then never imports numba).

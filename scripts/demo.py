@@ -31,6 +31,8 @@ def steps(out: Path) -> list[tuple[str, list[str]]]:
                                  "--val-scenes", "2", "--epochs", "8", "--steps-per-epoch", "50",
                                  "--batch-pixels", "2048", "--images-per-batch", "4", "--lr", "0.01"]),
         ("export it to ONNX", ["export", str(run), "--out", str(model), "--force"]),
+        ("train lbf-select's blend for it", ["train-selector", "--data", str(train_data), "--out", str(out / "selector"),
+                                             "--model", str(model), "--steps", "300", "--install"]),
         ("denoise one test image", ["denoise", "FIRST_TEST_IMAGE", "--out", str(out / "denoised.exr"),
                                     "--model", str(model), "--force"]),
         ("evaluate every method", ["evaluate", "--data", str(test_data), "--methods", "lbf", "lbf-select", "cbf",

@@ -44,7 +44,8 @@ def main() -> None:
     check(REPO not in cwd.parents and cwd != REPO, f"run outside the checkout (cwd {cwd})")
 
     names = set(zipfile.ZipFile(WHEEL).namelist())
-    for want in ("lbf/models/default.onnx", "lbf/models/default.json", "lbf/datagen/__init__.py",
+    for want in ("lbf/models/default.onnx", "lbf/models/default.json", "lbf/models/default.selector.json",
+                 "lbf/datagen/__init__.py",
                  "lbf/train/__init__.py", "lbf/export/__init__.py", "lbf/warmup.py", "lbf/_numba.py"):
         check(want in names, f"{want} in the wheel")
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith((".dist-info", ".data"))}

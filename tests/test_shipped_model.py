@@ -75,3 +75,15 @@ def test_set_color_distance_rewrites_a_copy_in_models_dir(shipped, tmp_path):
     assert info["filter_config"]["color_distance"] == "compressed_local"
     assert info["changes"][-1]["color_distance"] == [shipped["filter_config"]["color_distance"], "compressed_local"]
     assert info["changes"][-1]["why"] == "a test"
+
+
+def test_shipped_selector_belongs_to_the_shipped_model(shipped):
+    """lbf-select's learned blend was trained for exactly this model file (a re-shipped model needs a new one:
+    lbf train-selector --install) and lbf-select picks it up."""
+    from lbf.filter.selector import load_selector, selector_path_for
+    from lbf.inference.method import SelectingLBFDenoiser
+
+    path = selector_path_for(MODELS / "default.onnx")
+    assert path.is_file(), f"{path} is missing: train one with `lbf train-selector --install`"
+    selector = load_selector(path, MODELS / "default.onnx")  # raises if the model's SHA-256 differs
+    assert SelectingLBFDenoiser(tile=0).selector.scales == selector.scales

@@ -16,7 +16,7 @@ from lbf.buffers import BufferError, mean_spp
 from lbf.errors import LbfError, UsageError
 from lbf.fsutil import check_outputs
 from lbf.inference.tiling import DEFAULT_TILE
-from lbf.methods import METHODS, MODEL_METHODS, NO_KERNEL_METHODS, method_class, method_reads
+from lbf.methods import DEFAULT_METHOD, METHODS, MODEL_METHODS, NO_KERNEL_METHODS, method_class, method_reads
 
 PROG = "lbf denoise"
 #: Methods that are tiled and take --tile.
@@ -26,14 +26,16 @@ DESCRIPTION = """\
 Denoise a noisy lbf buffer file (an EXR with per-pixel feature statistics, as written
 by `lbf render` / `lbf datagen`) and write the result as an RGB float32 EXR.
 
---method lbf (default) runs the learned filter: secondary features -> network
-(onnxruntime, CPU) -> cross-bilateral filter -> spike removal. The network is
---model, or the model shipped with the package. Large images are processed in
-tiles (--tile) with a halo, so the result equals the untiled one and memory stays
-bounded. --method lbf-select is the same network with a per-pixel refinement: its
-θ and two scaled copies (x0.5: smoother, x2: sharper) are filtered in one pass and
-blended by the filter's own error estimate (SURE; better on scenes unlike the
-training data; about 1.3x lbf's time). Other methods: cbf
+--method lbf-select (default) runs the learned filter: secondary features ->
+network (onnxruntime, CPU) -> cross-bilateral filter with the network's θ and four
+scaled copies (x0.25 .. x4, one pass) -> spike removal -> a per-pixel blend of the
+five, weighted by a small learned selector from the filter's own error estimate
+(SURE). --method lbf is the network's θ alone: about 1.5x faster at 720p, with
+10-21 % more error on held-out scenes. The network is --model (its selector, if any, is the
+NAME.selector.json beside it; without one lbf-select blends three copies by the
+estimate's soft minimum), or the model shipped with the package. Large images are
+processed in tiles (--tile) with a halo, so the result equals the untiled one and
+memory stays bounded. Other methods: cbf
 (the same filter with fixed parameters), the classical baselines nfor, rdfc, gem,
 nlm, sure, lwr, rpf, amld (needs the 'amld' extra, scikit-image) and rhf (rpf and
 rhf need the .samples.npz sidecar), oidn (Intel Open Image Denoise) and noisy (the
@@ -65,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", metavar="OUT.exr", dest="out", default=None,
                    help="denoised RGB EXR to write (required)")
     p.add_argument("--output", dest="out", help=argparse.SUPPRESS)  # deprecated spelling of --out
-    p.add_argument("--method", default="lbf", choices=list(METHODS), help="denoiser (default: lbf)")
+    p.add_argument("--method", default=DEFAULT_METHOD, choices=list(METHODS),
+                   help=f"denoiser (default: {DEFAULT_METHOD}; lbf: the network's θ alone, faster)")
     p.add_argument("--model", metavar="MODEL.onnx", default=None,
                    help="exported LBF network (default: the shipped lbf/models/default.onnx); --method lbf and "
                         "lbf-select only")

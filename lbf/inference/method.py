@@ -236,38 +236,89 @@ class LBFDenoiser(_FilterDenoiser):
         return self.model.predict(inputs.secondary)
 
 
+@dataclass(frozen=True)
+class SelectionInputs:
+    """What 'lbf-select' blends, for one image: the K candidates and what the blend is decided from."""
+
+    outputs: np.ndarray          # (K, H, W, 3) float32: the filter with θ times each scale, spikes removed
+    errors: np.ndarray           # (K, H, W) float64: their per-pixel error estimates (lbf.filter.selection)
+    inverse_weights: np.ndarray | None  # (K, H, W) float32 1/Σw of each ("sure" only)
+    color_var: np.ndarray        # (H, W, 3) float32: the colour mean's variance
+    spp: np.ndarray | float      # samples per pixel: the (H, W) map of an adaptive render, else a number
+
+
 class SelectingLBFDenoiser(LBFDenoiser):
     """LBF whose θ is refined per pixel: the network's θ and scaled copies (lbf.filter.selection) are each
     filtered, in one pass of the filter (lbf.filter.fast.apply_filter_scales), and their outputs blended by an
     estimate of their error: SURE from that pass's weight sums (default), or the cross half-buffer estimate
-    (two more passes, on each half buffer). ``error_estimate`` (adaptive sampling) is LBF's: the dual-buffer
-    estimate of the network's own θ."""
+    (two more passes, on each half buffer). The blend is the learned selector trained for the model
+    (lbf.filter.selector; the file beside the model, ``NAME.selector.json``) when there is one and the estimate
+    is SURE, else the soft minimum of the box-averaged estimates. ``selector``: None picks as just said (and
+    the soft minimum when ``scales``, ``radius`` or ``tau``, its settings, are given), "softmin" always blends by
+    the soft minimum, a path names a selector file (checked against the model; those settings must then be the
+    ones it was trained with).
+    ``error_estimate`` (adaptive sampling) is LBF's: the dual-buffer estimate of the network's own θ."""
 
     name = "lbf-select"
 
     def __init__(self, *, estimate: str | None = None, scales: tuple[float, ...] | None = None,
-                 radius: int | None = None, tau: float | None = None, **options: Any) -> None:
+                 radius: int | None = None, tau: float | None = None, selector: str | os.PathLike | None = None,
+                 **options: Any) -> None:
         from lbf.filter.fast import has_pair_kernel
         from lbf.filter.selection import SelectionConfig
 
         super().__init__(**options)
         given = {k: v for k, v in (("estimate", estimate), ("scales", scales), ("radius", radius), ("tau", tau))
                  if v is not None}
+        self.selector = self._find_selector(selector, given)
+        if self.selector is not None:
+            learned = SelectionConfig(scales=self.selector.scales, radius=self.selector.soft_radius,
+                                      tau=self.selector.tau)
+            asked = SelectionConfig(**given)
+            clash = [k for k in ("scales", "radius", "tau") if k in given and getattr(asked, k) != getattr(learned, k)]
+            if clash:
+                raise ModelError(f"lbf-select: {', '.join(f'{k}={getattr(asked, k)}' for k in clash)} given, but the "
+                                 f"selector was trained with {', '.join(f'{k}={getattr(learned, k)}' for k in clash)}; "
+                                 "leave them out or blend by the soft minimum (selector='softmin')")
+            given.update(scales=learned.scales, radius=learned.radius, tau=learned.tau)
         self.selection = SelectionConfig(**given)
         if self.selection.estimate == "sure" and not has_pair_kernel(self.config):
             raise ModelError(f"lbf-select's 'sure' estimate needs the pair kernel's weight sums, which the model's "
                              f"filter ({self.config.variant!r}, spatial {self.config.spatial!r}) does not have; "
                              "use estimate='cross'")
 
+    def _find_selector(self, selector: str | os.PathLike | None, given: dict) -> Any:
+        """The lbf.filter.selector.Selector to blend with, or None for the soft minimum."""
+        from lbf.filter.selector import SelectorError, load_selector, selector_path_for
+
+        sure = given.get("estimate", "sure") == "sure"
+        soft_minimum_asked = any(k in given for k in ("scales", "radius", "tau"))
+        try:
+            if selector is None:  # the model's own, unless the soft minimum's settings were given
+                path = selector_path_for(self.model.path)
+                use = sure and not soft_minimum_asked and path.is_file()
+                return load_selector(path, self.model.path) if use else None
+            if str(selector) == "softmin":
+                return None
+            if not sure:
+                raise ModelError("lbf-select: a learned selector blends by the SURE estimate; it cannot be used "
+                                 "with estimate='cross'")
+            return load_selector(selector, self.model.path)
+        except SelectorError as e:
+            raise ModelError(str(e)) from None
+
     @property
     def halo(self) -> int:
-        return pipeline_halo(self.config, self.feature_config) + int(self.selection.radius)
+        from lbf.filter.selector import DETAIL_RADIUS
 
-    def denoise_untiled(self, buffers: PixelBuffers) -> np.ndarray:
-        """(H, W, 3) float32: lbf.filter.selection.blend_candidates of the scaled θ's filtered images."""
+        reach = self.selection.radius if self.selector is None else max(*self.selector.radii, DETAIL_RADIUS)
+        return pipeline_halo(self.config, self.feature_config) + int(reach)
+
+    def selection_inputs(self, buffers: PixelBuffers) -> SelectionInputs:
+        """The candidates of ``buffers`` and their error estimates (what denoise_untiled blends)."""
         from lbf.features import prepare_inputs
         from lbf.filter.fast import apply_filter_scales
-        from lbf.filter.selection import blend_candidates, cross_half_error, sure_error
+        from lbf.filter.selection import cross_half_error, sure_error
 
         inputs = prepare_inputs(buffers, self.feature_config)
         theta = self.theta_for(inputs)
@@ -279,8 +330,7 @@ class SelectingLBFDenoiser(LBFDenoiser):
             return np.stack([spikes_removed(img, config) for img in apply_filter_scales(
                 filter_inputs, theta, config, sel.scales, inverse_weights=inverse_weights)])
 
-        if k == 1:
-            return np.asarray(candidates(inputs)[0], np.float32)
+        inverse_weights = None
         if sel.estimate == "sure":
             inverse_weights = np.empty((k,) + theta.shape[:2], np.float32)
             full = candidates(inputs, inverse_weights)
@@ -292,7 +342,29 @@ class SelectingLBFDenoiser(LBFDenoiser):
             out_a, out_b = candidates(half_a), candidates(half_b)
             errors = np.stack([cross_half_error(out_a[j], out_b[j], half_a.color, half_b.color, full[0])
                                for j in range(k)])
-        return blend_candidates(full, errors, sel)
+        spp = buffers.spp_map if buffers.spp_map is not None else float(buffers.spp)
+        return SelectionInputs(full, errors, inverse_weights, inputs.color_var, spp)
+
+    def denoise_untiled(self, buffers: PixelBuffers) -> np.ndarray:
+        """(H, W, 3) float32: the scaled θ's filtered images blended by the selector or the soft minimum."""
+        from lbf.filter.selection import blend_candidates
+        from lbf.filter.selector import blend_with_selector
+
+        if len(self.selection.scales) == 1:
+            return self.denoise_single(buffers)
+        s = self.selection_inputs(buffers)
+        if self.selector is None:
+            return blend_candidates(s.outputs, s.errors, self.selection)
+        return blend_with_selector(s.outputs, s.errors, s.inverse_weights, s.color_var, s.spp, self.selector)
+
+    def denoise_single(self, buffers: PixelBuffers) -> np.ndarray:
+        """One scale: the network's θ times it, filtered (scale 1: lbf's output bit for bit)."""
+        from lbf.features import prepare_inputs
+        from lbf.filter.fast import apply_filter_scales
+
+        inputs = prepare_inputs(buffers, self.feature_config)
+        out = apply_filter_scales(inputs, self.theta_for(inputs), self.config, self.selection.scales)[0]
+        return np.asarray(spikes_removed(out, self.config), np.float32)
 
 
 @dataclass(frozen=True)
