@@ -33,6 +33,7 @@ PAPER_FILTER: Final[dict[str, Any]] = {
     "color_coefficient": 0.01,         #    and the colour coefficient 0.01 (ours 1/98)
     "color_distance": "linear",        # 7. the colour term on the linear colour (ours: compressed, trained with auto)
     "albedo_demodulation": False,      # 8. the colour itself is filtered (ours: divided by the albedo first)
+    "output_spike_space": "output",    #    and its spikes tested there (ours: in the demodulated output)
     "variant": "bilateral",            # 9. the constant colour coefficient (ours: a learned per-pixel weight,
     "color_guard_radius": 0,           #    floored and guarded near bright pixels)
 }
@@ -42,7 +43,7 @@ PAPER_NETWORK: Final[dict[str, Any]] = {"hidden": (10,)}
 #: or method that does not ask for them (the fixed-θ ablation, models exported before them) runs without them;
 #: lbf train's default recipe turns them on.
 OURS_FILTER: Final[dict[str, Any]] = {"albedo_demodulation": True, "variant": "bilateral_color",
-                                      "color_guard_radius": 6}
+                                      "color_guard_radius": 6, "output_spike_space": "demodulated"}
 
 
 def _check(name: str) -> None:

@@ -142,8 +142,7 @@ def test_dual_buffer_estimate_guards_both_halves_with_the_full_colour():
     """The LBF error estimate filters each half buffer with one θ: the network's, raised by the guard mask of
     the full buffers' colour (a mask per 2-spp half would differ between the halves and count as variance)."""
     from lbf.features import prepare_inputs
-    from lbf.features.spikes import remove_output_spikes
-    from lbf.inference.method import LBFDenoiser
+    from lbf.inference.method import LBFDenoiser, spikes_removed
     from lbf.sampling import relative_error
     from lbf.synthetic import synthetic_buffers
     from lbf import channels as ch
@@ -165,9 +164,7 @@ def test_dual_buffer_estimate_guards_both_halves_with_the_full_colour():
     for half in (bufs[ch.COLOR].half0, bufs[ch.COLOR].half1):
         hin = replace(inputs, color=np.ascontiguousarray(half, np.float32),
                       color_var=np.ascontiguousarray(2.0 * inputs.color_var, np.float32))
-        halves.append(np.asarray(remove_output_spikes(fast.apply_filter(hin, theta, once),
-                                                      ddof=once.output_spike_ddof,
-                                                      min_neighbours=once.output_spike_min_neighbours), np.float64))
+        halves.append(np.asarray(spikes_removed(fast.apply_filter(hin, theta, once), once, hin.features), np.float64))
     want = relative_error((halves[0] - halves[1]) ** 2 / 4.0, (halves[0] + halves[1]) / 2.0)
     np.testing.assert_array_equal(d.error_estimate(bufs), want)
 

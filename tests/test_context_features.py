@@ -101,9 +101,8 @@ def test_model_with_extra_inputs_exports_and_denoises_tiled(tmp_path, flags, ext
     import json
 
     from lbf.export.onnx_export import export_checkpoint
-    from lbf.features.spikes import remove_output_spikes
     from lbf.filter.fast import apply_filter
-    from lbf.inference.method import LBFDenoiser, pipeline_halo
+    from lbf.inference.method import LBFDenoiser, pipeline_halo, spikes_removed
     from lbf.inference.onnx_model import KEY_FEATURES
 
     config = FeatureConfig(**flags)
@@ -116,7 +115,7 @@ def test_model_with_extra_inputs_exports_and_denoises_tiled(tmp_path, flags, ext
     b = synthetic_buffers(150, 140, 8, seed=3)[0]
     whole = den.denoise(b)
     inp = prepare_inputs(b, config)
-    want = remove_output_spikes(apply_filter(inp, den.model.predict(inp.secondary), fcfg))
+    want = spikes_removed(apply_filter(inp, den.model.predict(inp.secondary), fcfg), fcfg, inp.features)
     np.testing.assert_array_equal(whole, want)
     np.testing.assert_array_equal(LBFDenoiser(model=tmp_path / "m.onnx", tile=64).denoise(b), whole)
 

@@ -131,3 +131,31 @@ def test_image_tensors_built_for_another_config_are_refused(rng):
         tf.filter_pixels(tf.image_tensors(inp, torch.float32), ys, xs, theta, demod)
     with pytest.raises(ValueError, match="does not demodulate"):
         tf.filter_pixels(tf.image_tensors(inp, torch.float32, demod), ys, xs, theta, plain)
+
+
+def test_output_spikes_in_the_demodulated_space_keep_fine_texture_and_remove_fireflies(rng):
+    """A pixel-fine random texture under smooth light: the output-space spike test takes some texture pixels for
+    spikes and replaces them; in the demodulated space (FilterConfig.output_spike_space) only the firefly in
+    the light is a spike, and every other pixel comes back exactly."""
+    from lbf.inference.method import spikes_removed
+
+    h, w = 24, 28
+    albedo = np.where(rng.uniform(size=(h, w, 1)) < 0.3, 0.9, 0.15).astype(np.float32) * np.ones(3, np.float32)
+    features = np.zeros((h, w, 13), np.float32)
+    features[..., group_slices()[ch.TEXTURE1]] = albedo
+    m = dm.remodulation_factor(features)
+    light = np.linspace(1.0, 1.5, w, dtype=np.float32)[None, :, None] * np.ones((h, 1, 3), np.float32)
+    light[10, 12] = 40.0  # a firefly left in the filtered light
+    image = light * m
+    cfg = FilterConfig(albedo_demodulation=True, output_spike_space="demodulated")
+    out = spikes_removed(image, cfg, features)
+    changed = np.any(out != image, axis=2)
+    assert changed[10, 12] and changed.sum() == 1
+    np.testing.assert_allclose(out[10, 12], np.median(light[9:12, 11:14].reshape(-1, 3), axis=0) * m[10, 12],
+                               rtol=1e-6)
+    plain = spikes_removed(image, replace(cfg, output_spike_space="output"), features)
+    assert np.any(plain != image, axis=2).sum() > 1  # texture taken for spikes
+    with pytest.raises(ValueError, match="features"):
+        spikes_removed(image, cfg)
+    with pytest.raises(ValueError, match="output_spike_space"):
+        FilterConfig(output_spike_space="albedo")

@@ -40,7 +40,8 @@ def _random_inputs(rng: np.random.Generator, h: int, w: int) -> FilterInputs:
 
 def test_paper_preset_sets_every_listed_difference():
     assert presets.feature_config("ours") == FeatureConfig()
-    ours = FilterConfig(albedo_demodulation=True, variant="bilateral_color", color_guard_radius=6)
+    ours = FilterConfig(albedo_demodulation=True, variant="bilateral_color", color_guard_radius=6,
+                        output_spike_space="demodulated")
     assert presets.filter_config("ours") == ours  # lbf train's recipe
     fc, gc = presets.feature_config("paper"), presets.filter_config("paper")
     assert (fc.color_spike_test, fc.spike_ddof, fc.mad, fc.prefilter_count_outside) == \
@@ -52,6 +53,7 @@ def test_paper_preset_sets_every_listed_difference():
     assert presets.preset_of(FeatureConfig(), ours) == "ours"
     assert presets.preset_of(FeatureConfig(), FilterConfig()) == "custom"  # a model trained before demodulation
     assert presets.preset_of(FeatureConfig(), FilterConfig(albedo_demodulation=True)) == "custom"  # before the guard
+    assert presets.preset_of(FeatureConfig(), replace(ours, output_spike_space="output")) == "custom"
     assert gc.albedo_demodulation is False and (gc.variant, gc.color_guard_radius) == ("bilateral", 0)
     assert presets.preset_of(replace(fc, mad="group"), gc) == "custom"
     assert {r[1] for r in presets.differences("paper")} == {*presets.PAPER_FEATURES, *presets.PAPER_FILTER}
@@ -85,10 +87,10 @@ def test_train_config_preset_and_override(tmp_path):
     assert cfg.feature_config() == presets.feature_config("paper", mad="group")
     assert cfg.hidden == (10,) and TrainConfig().hidden == (20,)  # the paper's network, ours twice as wide
     # "ours" trains the learned colour weight with the compressed distance (--color-distance auto) on the
-    # prefiltered guide (--color-guide), demodulated and guarded
+    # prefiltered guide (--color-guide), demodulated (its output spikes tested there too) and guarded
     assert filter_config_of(TrainConfig()) == FilterConfig(color_distance="compressed_prefiltered",
                                                            albedo_demodulation=True, variant="bilateral_color",
-                                                           color_guard_radius=6)
+                                                           color_guard_radius=6, output_spike_space="demodulated")
     assert TrainConfig().feature_config() == FeatureConfig()
     assert with_preset(cfg, "ours") == replace(TrainConfig(), preset="ours")
 

@@ -241,3 +241,24 @@ def test_a_changed_model_file_recomputes_its_rows(tmp_path, registry, monkeypatc
     noisy = read_rgb(Path(other) / "outputs" / s.id / "spp0004" / "noisy.exr")
     np.testing.assert_allclose(read_rgb(Path(other) / "outputs" / s.id / "spp0004" / "lbf.exr"), noisy * 0.25,
                                rtol=1e-6)
+
+
+def test_a_changed_selector_recomputes_the_lbf_select_rows(tmp_path, registry, monkeypatch):
+    """lbf-select blends with the selector beside its model: a new NAME.selector.json recomputes its rows (and
+    only its rows)."""
+    import lbf.inference.method as inference_method
+    from lbf.filter.selector import selector_path_for
+
+    monkeypatch.setitem(methods_mod.METHODS, "lbf-select", f"{__name__}:Scaled")
+    data = make_dataset(tmp_path / "data")
+    shipped = tmp_path / "shipped.onnx"
+    shipped.write_text("1.0")
+    monkeypatch.setattr(inference_method, "DEFAULT_MODEL", shipped)
+    cfg = EvaluateConfig(data=str(data.root), out=str(tmp_path / "ev"), methods=("lbf", "lbf-select"), spp=SPPS,
+                         border=4, progress=False, equal_time=False)
+    rows_per_method = len(data.scenes) * len(SPPS)
+    assert run_evaluation(cfg).ran == 2 * rows_per_method
+    selector_path_for(shipped).write_text("{}")  # a selector appears beside the model
+    ev = run_evaluation(cfg)
+    assert (ev.ran, ev.kept) == (rows_per_method, rows_per_method)
+    assert run_evaluation(cfg).ran == 0

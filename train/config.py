@@ -127,6 +127,10 @@ class TrainConfig:
     output_spike_ddof: int = field(default=0, metadata=_h("post-filter spike test's std: 1/(n - ddof), 0 or 1"))
     output_spike_min_neighbours: int = field(default=5, metadata=_h(
         "post-filter spike test: pixels with fewer in-image neighbours are not tested (3: every pixel)"))
+    output_spike_space: str = field(default="demodulated", metadata=_h(
+        "what the post-filter spike removal (validation and the exported model's inference) tests: the output, "
+        "or with --albedo-demodulation the output divided by the albedo factor, so texture finer than a pixel is "
+        "not taken for fireflies (docs/filter.md)", choices=("output", "demodulated")))
     progress: bool = field(default=True, metadata=_h("show progress bars"))
     world_size: int = field(default=0, metadata=_h(
         "training processes; set by torchrun (0: take it from the environment, 1 without torchrun); "

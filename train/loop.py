@@ -66,7 +66,8 @@ def filter_config_of(cfg: TrainConfig) -> FilterConfig:
                         color_guard_threshold=cfg.color_guard_threshold, color_guard_source=cfg.color_guard_source,
                         color_guard_floor=cfg.color_guard_floor, noisy_blend=cfg.noisy_blend,
                         output_spike_ddof=cfg.output_spike_ddof,
-                        output_spike_min_neighbours=cfg.output_spike_min_neighbours)
+                        output_spike_min_neighbours=cfg.output_spike_min_neighbours,
+                        output_spike_space=cfg.output_spike_space)
 
 
 @contextlib.contextmanager
@@ -200,8 +201,8 @@ class _ImageBank:
 def _validate(net: LBFNet, images: list[TrainingImage], fcfg: FilterConfig) -> dict[str, float]:
     """Mean relMSE / PSNR / SSIM of the whole-image fast filter on the validation images."""
     from lbf import metrics
-    from lbf.features.spikes import remove_output_spikes
     from lbf.filter.fast import apply_filter
+    from lbf.inference.method import spikes_removed
 
     if not images:
         return {"val_relmse": math.nan, "val_psnr": math.nan, "val_ssim": math.nan, "val_relmse_geo": math.nan}
@@ -211,8 +212,8 @@ def _validate(net: LBFNet, images: list[TrainingImage], fcfg: FilterConfig) -> d
         for im in images:
             h, w = im.inputs.height, im.inputs.width
             theta = net(torch.from_numpy(im.inputs.secondary.reshape(h * w, -1))).numpy().reshape(h, w, -1)
-            out = remove_output_spikes(apply_filter(im.inputs, np.ascontiguousarray(theta, np.float32), fcfg),
-                                       ddof=fcfg.output_spike_ddof, min_neighbours=fcfg.output_spike_min_neighbours)
+            out = spikes_removed(apply_filter(im.inputs, np.ascontiguousarray(theta, np.float32), fcfg), fcfg,
+                                 im.inputs.features)
             rel.append(metrics.relmse(out, im.reference))
             ps.append(metrics.psnr(out, im.reference))
             ss.append(metrics.ssim(out, im.reference))
@@ -254,9 +255,11 @@ def _plot(path: Path, rows: list[dict[str, Any]]) -> None:
 # --- set-up and resume -------------------------------------------------------------------------------------------
 
 #: What a run folder whose config.json lacks a field was trained with: the linear colour term (auto now means
-#: compressed), no albedo demodulation, no colour-weight floor, no colour guard, no prefiltered colour guide.
+#: compressed), no albedo demodulation, no colour-weight floor, no colour guard, no prefiltered colour guide, the
+#: output spike test on the output itself.
 BEFORE_THE_OPTION: dict[str, Any] = {"color_distance": "linear", "albedo_demodulation": False,
-                                     "color_weight_floor": 0.0, "color_guard_radius": 0, "color_guide": False}
+                                     "color_weight_floor": 0.0, "color_guard_radius": 0, "color_guide": False,
+                                     "output_spike_space": "output"}
 
 
 def check_run_folder(cfg: TrainConfig) -> RunPaths:

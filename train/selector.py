@@ -278,7 +278,9 @@ def train_selector(cfg: SelectorTrainConfig) -> dict:
     if cfg.val_data:
         val = [_image_tensors(p, cfg) for p in cached_images(cfg.val_data, cache / "val", cfg)]
         metrics["val"] = score(net, val)
-    provenance = {"config": config_to_dict(cfg), "model": str(model_path), "train_images": len(images),
+    # the model as given (not this machine's absolute path: the file may ship)
+    provenance = {"config": config_to_dict(cfg), "model": cfg.model or "the shipped lbf/models/default.onnx",
+                  "train_images": len(images),
                   "train_metrics": metrics["train"]}
     selector = net.selector(cfg, model_sha, provenance)
     save_selector(out / SELECTOR_NAME, selector)

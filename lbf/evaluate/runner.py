@@ -324,7 +324,8 @@ class _EvalRun:
         return hashlib.sha256((self.digests[key] + model).encode()).hexdigest()[:16]
 
     def _model_digest(self, name: str) -> str:
-        """sha256 of the model file row ``name`` runs ('' for rows without one or a missing file)."""
+        """sha256 of the model file row ``name`` runs ('' for rows without one or a missing file); for lbf-select
+        also of the selector beside it (NAME.selector.json), which it blends with when there is one."""
         if name in self.model_digests:
             return self.model_digests[name]
         path: str | Path | None = self.cfg.model_file(name)
@@ -335,6 +336,12 @@ class _EvalRun:
         h = hashlib.sha256()
         if path is not None and Path(path).is_file():
             _file_sha256(h, Path(path))
+            if name == "lbf-select":
+                from lbf.filter.selector import selector_path_for
+
+                selector = selector_path_for(path)
+                if selector.is_file():
+                    _file_sha256(h, selector)
             self.model_digests[name] = h.hexdigest()
         else:
             self.model_digests[name] = ""

@@ -102,6 +102,11 @@ class FilterConfig:
     output_spike_min_neighbours: int = field(default=5, metadata={
         "help": "post-filter spike test: pixels with fewer in-image neighbours are not tested (5: image corners "
                 "are skipped; 3: every pixel, as in the LBF authors' code)"})
+    output_spike_space: str = field(default="output", metadata={
+        "help": "what the post-filter spike removal tests and replaces: the output, or with albedo demodulation "
+                "the demodulated output (output / albedo factor, multiplied back after), so texture finer than a "
+                "pixel is not taken for fireflies (docs/filter.md; not in the LBF paper)",
+        "choices": ("output", "demodulated")})
 
     def __post_init__(self) -> None:
         if not isinstance(self.radius, int) or self.radius < 0:
@@ -146,6 +151,8 @@ class FilterConfig:
                              f"got {self.color_guard_source!r}")
         if not (isinstance(self.color_guard_floor, (int, float)) and 0 < self.color_guard_floor < float("inf")):
             raise ValueError(f"color_guard_floor must be a finite number > 0, got {self.color_guard_floor!r}")
+        if self.output_spike_space not in ("output", "demodulated"):
+            raise ValueError(f"output_spike_space must be 'output' or 'demodulated', got {self.output_spike_space!r}")
         if self.output_spike_ddof not in (0, 1):
             raise ValueError(f"output_spike_ddof must be 0 or 1, got {self.output_spike_ddof!r}")
         if not isinstance(self.output_spike_min_neighbours, int) or not 2 <= self.output_spike_min_neighbours <= 8:

@@ -90,13 +90,26 @@ def _single_thread_if_small(npix: int):
         numba.set_num_threads(before)
 
 
-def spikes_removed(image: np.ndarray, config: Any) -> np.ndarray:
+def spikes_removed(image: np.ndarray, config: Any, features: np.ndarray | None = None) -> np.ndarray:
     """lbf.features.spikes.remove_output_spikes of a filtered (H, W, 3) image with ``config``'s (the model's
-    FilterConfig) test settings."""
+    FilterConfig) test settings. With ``config.output_spike_space`` "demodulated" (and albedo demodulation) the
+    test and the replacement run on the image divided by the albedo factor m of ``features``
+    (FilterInputs.features, (H, W, 13), required then; lbf.filter.demodulation.remodulation_factor), and the
+    result is multiplied by m again."""
     from lbf.features.spikes import remove_output_spikes
 
-    return remove_output_spikes(image, ddof=config.output_spike_ddof,
-                                min_neighbours=config.output_spike_min_neighbours)
+    def removed(img: np.ndarray) -> np.ndarray:
+        return remove_output_spikes(img, ddof=config.output_spike_ddof,
+                                    min_neighbours=config.output_spike_min_neighbours)
+
+    if getattr(config, "output_spike_space", "output") == "demodulated" and config.albedo_demodulation:
+        from lbf.filter.demodulation import remodulation_factor
+
+        if features is None:
+            raise ValueError("the output spike removal in the demodulated space needs the filter inputs' features")
+        m = remodulation_factor(features)
+        return removed(np.asarray(image, np.float32) / m) * m
+    return removed(image)
 
 
 def half_buffer_inputs(buffers: PixelBuffers, inputs: Any) -> tuple[Any, Any]:
@@ -136,7 +149,8 @@ class _FilterDenoiser:
 
         inputs = prepare_inputs(buffers, self.feature_config)
         theta = self.theta_for(inputs)
-        return np.asarray(spikes_removed(apply_filter(inputs, theta, self.config), self.config), np.float32)
+        return np.asarray(spikes_removed(apply_filter(inputs, theta, self.config), self.config, inputs.features),
+                          np.float32)
 
     def denoise(self, buffers: PixelBuffers) -> np.ndarray:
         """(H, W, 3) float32 denoised colour, tiled when the image exceeds ``tile``."""
@@ -206,7 +220,7 @@ class _FilterDenoiser:
         # half's 2-spp colour would differ between them and its differences would count as variance)
         theta = guarded_theta(self.theta_for(inputs), guard_color(inputs, config), config)
         config = replace(config, color_guard_radius=0)
-        halves = [np.asarray(spikes_removed(apply_filter(hin, theta, config), config), np.float64)
+        halves = [np.asarray(spikes_removed(apply_filter(hin, theta, config), config, hin.features), np.float64)
                   for hin in half_buffer_inputs(buffers, inputs)]
         return relative_error((halves[0] - halves[1]) ** 2 / 4.0, (halves[0] + halves[1]) / 2.0)
 
@@ -327,7 +341,7 @@ class SelectingLBFDenoiser(LBFDenoiser):
 
         def candidates(filter_inputs: Any, inverse_weights: np.ndarray | None = None) -> np.ndarray:
             """(K, H, W, 3): every scale's image, each through the output spike removal."""
-            return np.stack([spikes_removed(img, config) for img in apply_filter_scales(
+            return np.stack([spikes_removed(img, config, filter_inputs.features) for img in apply_filter_scales(
                 filter_inputs, theta, config, sel.scales, inverse_weights=inverse_weights)])
 
         inverse_weights = None
@@ -364,7 +378,7 @@ class SelectingLBFDenoiser(LBFDenoiser):
 
         inputs = prepare_inputs(buffers, self.feature_config)
         out = apply_filter_scales(inputs, self.theta_for(inputs), self.config, self.selection.scales)[0]
-        return np.asarray(spikes_removed(out, self.config), np.float32)
+        return np.asarray(spikes_removed(out, self.config, inputs.features), np.float32)
 
 
 @dataclass(frozen=True)
