@@ -3,15 +3,18 @@
 Each method runs as its own `python -m lbf denoise` process (interpreter start,
 imports, EXR read, denoise, EXR write: what a user waits for), on one synthetic
 noisy buffer file. Reported per method: wall seconds, the CLI's own read/denoise/
-write split, and the process's peak RSS (os.wait4). The ratio lbf/oidn is the
-result; absolute seconds only orient (the machine is shared).
+write split, and the process's peak RSS (os.wait4). The ratios lbf-select/oidn
+(lbf denoise's default method) and lbf/oidn are the result; absolute seconds only
+orient (the machine is shared).
 
 Inputs larger than the 720x1280 toy scene are made by repeating it (screen
 positions rewritten), which costs the same per pixel as real content.
 
 Without --model a seeded, freshly initialised LBFNet is exported (θ near
 the LBF paper's typical values): the speed of the network and filter does not depend
-on the weights. Example:
+on the weights. Such a model has no selector, so lbf-select then blends three candidates
+by the soft minimum instead of the shipped five with the learned blend: time the
+shipped pair with --model lbf/models/default.onnx. Example:
 
     nice .venv/bin/python bench/bench_denoise.py --width 1280 --height 720
     nice .venv/bin/python bench/bench_denoise.py --width 3840 --height 2160 --methods lbf
@@ -115,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--spp", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default=None, help="ONNX model (default: export a seeded fresh LBFNet)")
-    p.add_argument("--methods", nargs="+", default=["lbf", "oidn"], help="methods to run (default: lbf oidn)")
+    p.add_argument("--methods", nargs="+", default=["lbf-select", "lbf", "oidn"],
+                   help="methods to run (default: lbf-select, lbf denoise's default, lbf and oidn)")
     p.add_argument("--tile", default="auto", help="--tile for lbf/cbf (default auto, as lbf denoise)")
     p.add_argument("--workdir", default=None, help="where inputs/outputs go (default: a temporary folder)")
     p.add_argument("--record", default=None, help="append the result as one JSON line to this file")
@@ -148,13 +152,16 @@ def main(argv: list[str] | None = None) -> int:
     by = {r["method"]: r for r in results}
     summary = {"height": args.height, "width": args.width, "spp": args.spp, "tile": args.tile, "repo": str(repo),
                "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0], "results": results}
-    if "lbf" in by and "oidn" in by:
-        summary["ratio_wall_lbf_over_oidn"] = by["lbf"]["wall_s"] / by["oidn"]["wall_s"]
-        if "denoise_s" in by["lbf"] and "denoise_s" in by["oidn"]:
-            summary["ratio_denoise_lbf_over_oidn"] = by["lbf"]["denoise_s"] / by["oidn"]["denoise_s"]
-        print(f"lbf / oidn: wall {summary['ratio_wall_lbf_over_oidn']:.1f}x"
-              + (f", denoise stage {summary['ratio_denoise_lbf_over_oidn']:.1f}x"
-                 if "ratio_denoise_lbf_over_oidn" in summary else ""))
+    for name in ("lbf-select", "lbf"):  # lbf denoise's default method first, then the network's θ alone
+        if name not in by or "oidn" not in by:
+            continue
+        key = name.replace("-", "_")
+        summary[f"ratio_wall_{key}_over_oidn"] = by[name]["wall_s"] / by["oidn"]["wall_s"]
+        if "denoise_s" in by[name] and "denoise_s" in by["oidn"]:
+            summary[f"ratio_denoise_{key}_over_oidn"] = by[name]["denoise_s"] / by["oidn"]["denoise_s"]
+        print(f"{name} / oidn: wall {summary[f'ratio_wall_{key}_over_oidn']:.1f}x"
+              + (f", denoise stage {summary[f'ratio_denoise_{key}_over_oidn']:.1f}x"
+                 if f"ratio_denoise_{key}_over_oidn" in summary else ""))
     print(f"load average (1 min) at the end: {summary['load_avg_1min']:.1f} on {os.cpu_count()} cores")
     if args.record:
         with open(args.record, "a") as f:
