@@ -84,7 +84,7 @@ def main() -> None:
     check(len(list(cache.rglob("*.nbi"))) > 0, f"numba cache written under {cache}")
     site = [p for p in VENV.rglob("*.nbi")]
     check(not site, f"nothing cached inside site-packages ({site[:2]})")
-    out = run(LBF, "warmup", "--methods", "lbf").stderr
+    out = run(LBF, "warmup", "--methods", "lbf-select").stderr  # the method lbf denoise ran (its default)
     check("already cached" in out, f"lbf warmup finds the kernels cached:\n{out}")
 
     print("lbf evaluate (tiny synthetic set)", flush=True)
