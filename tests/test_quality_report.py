@@ -214,15 +214,20 @@ def test_markdown_oracle_columns_use_the_grid_peer():
     assert psnr["mean"] == ["29.00 (1/2)", "30.50"]
 
 
-def test_a_changed_model_file_recomputes_its_rows(tmp_path, registry, monkeypatch):
-    """Rows of a model-backed method (lbf with --model or the shipped default, --models rows) are tied to the
-    model file's bytes: a newly shipped default or an edited --model file recomputes exactly those rows."""
+def _data_and_shipped_model(tmp_path, monkeypatch):
+    """A tiny dataset and a stand-in for the shipped default model (the registry's Scaled reads its factor)."""
     import lbf.inference.method as inference_method
 
-    data = make_dataset(tmp_path / "data")
     shipped = tmp_path / "shipped.onnx"
     shipped.write_text("1.0")
     monkeypatch.setattr(inference_method, "DEFAULT_MODEL", shipped)
+    return make_dataset(tmp_path / "data"), shipped
+
+
+def test_a_changed_model_file_recomputes_its_rows(tmp_path, registry, monkeypatch):
+    """Rows of a model-backed method (lbf with --model or the shipped default, --models rows) are tied to the
+    model file's bytes: a newly shipped default or an edited --model file recomputes exactly those rows."""
+    data, shipped = _data_and_shipped_model(tmp_path, monkeypatch)
     cfg = EvaluateConfig(data=str(data.root), out=str(tmp_path / "ev"), methods=("noisy", "lbf"), spp=SPPS,
                          border=4, progress=False, equal_time=False)
     rows_per_method = len(data.scenes) * len(SPPS)
@@ -246,14 +251,10 @@ def test_a_changed_model_file_recomputes_its_rows(tmp_path, registry, monkeypatc
 def test_a_changed_selector_recomputes_the_lbf_select_rows(tmp_path, registry, monkeypatch):
     """lbf-select blends with the selector beside its model: a new NAME.selector.json recomputes its rows (and
     only its rows)."""
-    import lbf.inference.method as inference_method
     from lbf.filter.selector import selector_path_for
 
     monkeypatch.setitem(methods_mod.METHODS, "lbf-select", f"{__name__}:Scaled")
-    data = make_dataset(tmp_path / "data")
-    shipped = tmp_path / "shipped.onnx"
-    shipped.write_text("1.0")
-    monkeypatch.setattr(inference_method, "DEFAULT_MODEL", shipped)
+    data, shipped = _data_and_shipped_model(tmp_path, monkeypatch)
     cfg = EvaluateConfig(data=str(data.root), out=str(tmp_path / "ev"), methods=("lbf", "lbf-select"), spp=SPPS,
                          border=4, progress=False, equal_time=False)
     rows_per_method = len(data.scenes) * len(SPPS)
