@@ -185,3 +185,26 @@ def test_shipped_selector_tiles_equal_untiled():
     whole = method.denoise(bufs)
     assert np.isfinite(whole).all()
     np.testing.assert_array_equal(SelectingLBFDenoiser(tile=16).denoise(bufs), whole)
+
+
+def test_denoise_command_defaults_to_lbf_select_and_says_when_a_model_has_no_selector(tmp_path, capsys):
+    from lbf import exr
+    from lbf.cli import main
+    from lbf.inference.method import DEFAULT_MODEL, SelectingLBFDenoiser
+    from lbf.synthetic import synthetic_buffers
+
+    bufs, _ = synthetic_buffers(32, 36, 8, seed=6)
+    src = tmp_path / "in.exr"
+    exr.write_buffers(src, bufs)
+    assert main(["denoise", str(src), "-o", str(tmp_path / "a.exr")]) == 0  # no --method: lbf-select
+    assert "no selector" not in capsys.readouterr().err  # the shipped model has its selector
+    np.testing.assert_array_equal(exr.read_rgb(tmp_path / "a.exr"),
+                                  SelectingLBFDenoiser(tile=0).denoise(exr.read_buffers(src)))
+    bare = tmp_path / "bare.onnx"
+    shutil.copyfile(DEFAULT_MODEL, bare)  # the same network without a selector beside it
+    assert main(["denoise", str(src), "-o", str(tmp_path / "b.exr"), "--model", str(bare)]) == 0
+    err = capsys.readouterr().err
+    assert "no selector beside" in err and "lbf train-selector" in err
+    np.testing.assert_array_equal(exr.read_rgb(tmp_path / "b.exr"),
+                                  SelectingLBFDenoiser(model=bare, tile=0, selector="softmin").denoise(
+                                      exr.read_buffers(src)))

@@ -164,6 +164,10 @@ def run(args: argparse.Namespace) -> str:
         if args.method not in NO_KERNEL_METHODS:
             _limit_numba_threads(args.threads)
     method = cls(**options)  # load and validate the model before reading a large input
+    if args.method == "lbf-select" and getattr(method, "selector", None) is None and not args.quiet:
+        print(f"{PROG}: note: no selector beside {method.model.path} (NAME.selector.json): lbf-select blends three "
+              "scaled θ by the soft minimum of their estimates; `lbf train-selector --model MODEL --install` "
+              "trains the learned blend for it", file=sys.stderr)
     tm = time.perf_counter()
     reads = method_reads(method)  # the instance: a model's pipeline may read more (the screen positions)
     bands = _band_rows(cls, args, inp, method)
