@@ -8,7 +8,12 @@ Input: lbf.synthetic.synthetic_buffers(720, 1280, 8). numba kernels are compiled
 cache) and OIDN initialised on a 64×64 input first, not timed. Peak memory: resident set size sampled
 every 2 ms (/proc/self/statm) during the timed LBF run, and the part added above the loaded input.
 
+``--shipped lbf lbf-select`` also times those methods whole with the shipped model (and its selector):
+``create_method(name, tile=0).denoise(buffers)`` in the same process, best of --repeats, with the ratio to
+the OIDN call.
+
 Usage: nice python bench/bench_inference.py [--size 1280x720] [--variant bilateral|nlm] [--repeats 1]
+                                            [--shipped lbf lbf-select]
 """
 from __future__ import annotations
 
@@ -56,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radius", type=int, default=27, help="filter radius (default 27: 55x55)")
     p.add_argument("--repeats", type=int, default=1, help="timed repetitions, best reported (default 1)")
     p.add_argument("--json", help="also write the results to this JSON file")
+    p.add_argument("--shipped", nargs="*", default=[], choices=["lbf", "lbf-select"],
+                   help="also time these methods whole with the shipped model (lbf-select: lbf denoise's default)")
     args = p.parse_args(argv)
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
@@ -94,6 +101,18 @@ def main(argv: list[str] | None = None) -> int:
         oidn_out = oidn.denoise(buffers)
         oidn_times.append(time.perf_counter() - s)
     oidn_s = min(oidn_times)
+    from lbf.methods import create_method
+
+    shipped: dict[str, float] = {}
+    for name in args.shipped:
+        method = create_method(name, tile=0)
+        method.denoise(small)  # its own kernels (the five-scale filter, the selector's box means) loaded first
+        times = []
+        for _ in range(args.repeats):
+            s = time.perf_counter()
+            method.denoise(buffers)
+            times.append(time.perf_counter() - s)
+        shipped[name] = min(times)
     res = {"size": f"{width}x{height}", "spp": 8, "variant": config.variant, "radius": config.radius,
            "threads": int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count() or 1)),
            "stages_s": {k: round(v, 3) for k, v in best.items()}, "oidn_s": round(oidn_s, 3),
@@ -103,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
            "relmse_lbf_untrained": round(float(metrics.relmse(out, ref.mean)), 5),
            "relmse_oidn": round(float(metrics.relmse(oidn_out, ref.mean)), 5),
            "relmse_noisy": round(float(metrics.relmse(buffers.color, ref.mean)), 5)}
+    for name, seconds in shipped.items():
+        res[f"shipped_{name}_s"] = round(seconds, 3)
+        res[f"ratio_shipped_{name}_to_oidn"] = round(seconds / oidn_s, 2)
     print(json.dumps(res, indent=1))
     if args.json:
         with open(args.json, "w") as f:
