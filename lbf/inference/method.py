@@ -91,25 +91,31 @@ def _single_thread_if_small(npix: int):
 
 
 def spikes_removed(image: np.ndarray, config: Any, features: np.ndarray | None = None) -> np.ndarray:
-    """lbf.features.spikes.remove_output_spikes of a filtered (H, W, 3) image with ``config``'s (the model's
-    FilterConfig) test settings. With ``config.output_spike_space`` "demodulated" (and albedo demodulation) the
-    test and the replacement run on the image divided by the albedo factor m of ``features``
-    (FilterInputs.features, (H, W, 13), required then; lbf.filter.demodulation.remodulation_factor), and the
-    result is multiplied by m again."""
+    """lbf.features.spikes.remove_output_spikes of a filtered (H, W, 3) image, or of each of a (K, H, W, 3)
+    stack of them (lbf-select's candidates), with ``config``'s (the model's FilterConfig) test settings. With
+    ``config.output_spike_space`` "demodulated" (and albedo demodulation) the test and the replacement run on
+    the image divided by the albedo factor m of ``features`` (FilterInputs.features, (H, W, 13), required then;
+    lbf.filter.demodulation.remodulation_factor, computed once for the stack), and the result is multiplied by m
+    again."""
     from lbf.features.spikes import remove_output_spikes
 
-    def removed(img: np.ndarray) -> np.ndarray:
-        return remove_output_spikes(img, ddof=config.output_spike_ddof,
-                                    min_neighbours=config.output_spike_min_neighbours)
-
+    image = np.asarray(image)
+    m = None
     if getattr(config, "output_spike_space", "output") == "demodulated" and config.albedo_demodulation:
         from lbf.filter.demodulation import remodulation_factor
 
         if features is None:
             raise ValueError("the output spike removal in the demodulated space needs the filter inputs' features")
         m = remodulation_factor(features)
-        return removed(np.asarray(image, np.float32) / m) * m
-    return removed(image)
+
+    def removed(img: np.ndarray) -> np.ndarray:
+        if m is not None:
+            return remove_output_spikes(np.asarray(img, np.float32) / m, ddof=config.output_spike_ddof,
+                                        min_neighbours=config.output_spike_min_neighbours) * m
+        return remove_output_spikes(img, ddof=config.output_spike_ddof,
+                                    min_neighbours=config.output_spike_min_neighbours)
+
+    return removed(image) if image.ndim == 3 else np.stack([removed(img) for img in image])
 
 
 def half_buffer_inputs(buffers: PixelBuffers, inputs: Any) -> tuple[Any, Any]:
@@ -341,11 +347,14 @@ class SelectingLBFDenoiser(LBFDenoiser):
 
         def candidates(filter_inputs: Any, inverse_weights: np.ndarray | None = None) -> np.ndarray:
             """(K, H, W, 3): every scale's image, each through the output spike removal."""
-            return np.stack([spikes_removed(img, config, filter_inputs.features) for img in apply_filter_scales(
-                filter_inputs, theta, config, sel.scales, inverse_weights=inverse_weights)])
+            return spikes_removed(apply_filter_scales(filter_inputs, theta, config, sel.scales,
+                                                      inverse_weights=inverse_weights), config, filter_inputs.features)
 
         inverse_weights = None
-        if sel.estimate == "sure":
+        if k == 1:  # nothing to choose between: no estimate
+            full = candidates(inputs)
+            errors = np.zeros(full.shape[:3])
+        elif sel.estimate == "sure":
             inverse_weights = np.empty((k,) + theta.shape[:2], np.float32)
             full = candidates(inputs, inverse_weights)
             errors = np.stack([sure_error(full[j], inputs.color, inputs.color_var, inverse_weights[j], full[0])
@@ -364,21 +373,10 @@ class SelectingLBFDenoiser(LBFDenoiser):
         from lbf.filter.selection import blend_candidates
         from lbf.filter.selector import blend_with_selector
 
-        if len(self.selection.scales) == 1:
-            return self.denoise_single(buffers)
         s = self.selection_inputs(buffers)
-        if self.selector is None:
+        if self.selector is None:  # (one scale: blend_candidates returns it, so scale 1 is lbf's output bit for bit)
             return blend_candidates(s.outputs, s.errors, self.selection)
         return blend_with_selector(s.outputs, s.errors, s.inverse_weights, s.color_var, s.spp, self.selector)
-
-    def denoise_single(self, buffers: PixelBuffers) -> np.ndarray:
-        """One scale: the network's θ times it, filtered (scale 1: lbf's output bit for bit)."""
-        from lbf.features import prepare_inputs
-        from lbf.filter.fast import apply_filter_scales
-
-        inputs = prepare_inputs(buffers, self.feature_config)
-        out = apply_filter_scales(inputs, self.theta_for(inputs), self.config, self.selection.scales)[0]
-        return np.asarray(spikes_removed(out, self.config, inputs.features), np.float32)
 
 
 @dataclass(frozen=True)
