@@ -5,7 +5,7 @@ from dataclasses import dataclass, field
 
 from lbf.errors import UsageError
 from lbf.features.config import MAX_CONTEXT_RADIUS
-from lbf.filter.config import COLOR_DISTANCES
+from lbf.filter.config import COLOR_DISTANCES, OUTPUT_SPIKE_SPACES
 
 # Fields that may differ when resuming a run folder (everything else must match the saved config).
 RESUMABLE_FIELDS = ("epochs", "threads", "cache", "progress", "world_size")
@@ -130,7 +130,7 @@ class TrainConfig:
     output_spike_space: str = field(default="demodulated", metadata=_h(
         "what the post-filter spike removal (validation and the exported model's inference) tests: the output, "
         "or with --albedo-demodulation the output divided by the albedo factor, so texture finer than a pixel is "
-        "not taken for fireflies (docs/filter.md)", choices=("output", "demodulated")))
+        "not taken for fireflies (docs/filter.md)", choices=OUTPUT_SPIKE_SPACES))
     progress: bool = field(default=True, metadata=_h("show progress bars"))
     world_size: int = field(default=0, metadata=_h(
         "training processes; set by torchrun (0: take it from the environment, 1 without torchrun); "

@@ -39,7 +39,7 @@ from lbf.errors import LbfError, one_line
 from lbf.evaluate.config import EQUAL_TIME, RESULT_DEFINING_FIELDS, EvaluateConfig
 from lbf.evaluate.results import FAILED, OK, RESULTS_NAME, SKIPPED, ResultRow, read_results, write_results
 from lbf.exr import read_buffers, read_header, read_image_size, read_reference, read_rgb, samples_path, write_rgb
-from lbf.fsutil import check_result_folder
+from lbf.fsutil import check_result_folder, hash_file
 from lbf.methods import MODEL_METHODS, Denoiser, create_method
 from lbf.metrics import crop_border, psnr, relmse, ssim
 
@@ -75,9 +75,7 @@ def _file_sha256(h: "hashlib._Hash", path: Path) -> None:
     if not path.exists():
         h.update(b"<missing>")
         return
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    hash_file(h, path)
 
 
 def input_digest(scene: SceneEntry, spp: int) -> str:

@@ -23,6 +23,8 @@ EXTRA_THETA: Final[dict[str, str]] = {"nlm": ch.THETA_NLM_COLOR, "bilateral_colo
 #: "compressed_prefiltered" (the same u and variance, NL-means prefiltered like the features: the term compares
 #: a less noisy guide colour, as the cross filters of RDFC and NFOR do; the filter still averages the noisy colour).
 COLOR_DISTANCES: Final[tuple[str, ...]] = ("linear", "compressed", "compressed_local", "compressed_prefiltered")
+#: Where the post-filter spike test runs (FilterConfig.output_spike_space)
+OUTPUT_SPIKE_SPACES: Final[tuple[str, ...]] = ("output", "demodulated")
 
 #: A neighbour whose exponent is >= this gets weight 0 in both implementations (FilterConfig.exponent_cutoff's
 #: default). The centre pixel always has exponent 0 (weight 1), so skipping changes an output by at most
@@ -106,7 +108,7 @@ class FilterConfig:
         "help": "what the post-filter spike removal tests and replaces: the output, or with albedo demodulation "
                 "the demodulated output (output / albedo factor, multiplied back after), so texture finer than a "
                 "pixel is not taken for fireflies (docs/filter.md; not in the LBF paper)",
-        "choices": ("output", "demodulated")})
+        "choices": OUTPUT_SPIKE_SPACES})
 
     def __post_init__(self) -> None:
         if not isinstance(self.radius, int) or self.radius < 0:
@@ -151,8 +153,9 @@ class FilterConfig:
                              f"got {self.color_guard_source!r}")
         if not (isinstance(self.color_guard_floor, (int, float)) and 0 < self.color_guard_floor < float("inf")):
             raise ValueError(f"color_guard_floor must be a finite number > 0, got {self.color_guard_floor!r}")
-        if self.output_spike_space not in ("output", "demodulated"):
-            raise ValueError(f"output_spike_space must be 'output' or 'demodulated', got {self.output_spike_space!r}")
+        if self.output_spike_space not in OUTPUT_SPIKE_SPACES:
+            raise ValueError(f"output_spike_space must be one of {', '.join(OUTPUT_SPIKE_SPACES)}, "
+                             f"got {self.output_spike_space!r}")
         if self.output_spike_ddof not in (0, 1):
             raise ValueError(f"output_spike_ddof must be 0 or 1, got {self.output_spike_ddof!r}")
         if not isinstance(self.output_spike_min_neighbours, int) or not 2 <= self.output_spike_min_neighbours <= 8:

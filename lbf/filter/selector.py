@@ -186,10 +186,10 @@ class Selector:
 
 def file_sha256(path: str | os.PathLike) -> str:
     """Hex SHA-256 of a file's bytes."""
+    from lbf.fsutil import hash_file
+
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    hash_file(h, path)
     return h.hexdigest()
 
 
