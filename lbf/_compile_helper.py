@@ -3,7 +3,8 @@
 numba compiles on the calling thread, one kernel at a time (a process-wide lock), so a cold first
 ``lbf denoise`` uses one core. On a cold cache, :func:`start` launches
 ``python -m lbf._compile_helper PART`` once: that process runs the later stages of the method's
-pipeline (for lbf and cbf: the secondary features, the filter and the output spike removal) on a
+pipeline (for lbf and cbf: the secondary features, the filter and the output spike removal; for lbf-select
+also its error estimates and selector descriptors) on a
 tiny synthetic input, which compiles their kernels into the shared on-disk cache
 (NUMBA_CACHE_DIR, inherited) while the main process compiles the early stages (robust variance,
 spike removal, NL-means prefilter). The helper reports on its stdout when it starts and ends
@@ -159,6 +160,15 @@ def compile_filter_part() -> None:
     if _stage("output_spikes"):
         remove_output_spikes(out)
         _say("done output_spikes")
+    if _stage("selection"):  # lbf-select's estimates and selector descriptors (float32, as in the method)
+        from lbf.filter.selection import sure_errors
+        from lbf.filter.selector import selector_features
+
+        cands = np.stack([hwc(3) for _ in range(5)])
+        weights = rng.random((5, h, w), dtype=np.float32) + np.float32(0.1)
+        errors = sure_errors(cands, hwc(3), hwc(3), weights)
+        selector_features(cands, errors, weights, hwc(3), 8.0)
+        _say("done selection")
 
 
 _skip: set[str] = set()  # in the helper: stages the main process compiles itself

@@ -493,7 +493,7 @@ def test_compile_helper_compiles_the_kernels_the_pipeline_calls(tmp_path):
     out = subprocess.run([sys.executable, "-m", "lbf._compile_helper", "filter"], env=env, capture_output=True,
                          stdin=subprocess.DEVNULL,
                          text=True, check=True).stdout.split("\n")
-    stages = ["secondary", "filter", "output_spikes"]
+    stages = ["secondary", "filter", "output_spikes", "selection"]
     assert [line for line in out if line] == [f"{w} {s}" for s in stages for w in ("start", "done")]
     code = """
 from numba.core import event
@@ -507,12 +507,19 @@ from lbf.synthetic import synthetic_buffers
 b, _ = synthetic_buffers(24, 24, spp=4, seed=0)
 create_method("cbf").denoise(b)
 print(" ".join(names))
+names.clear()
+create_method("lbf-select", tile=0).denoise(b)
+print(" ".join(names))
 """
-    compiled = set(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                  check=True).stdout.split())
+    lines = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                           check=True).stdout.split("\n")
+    compiled, compiled_select = set(lines[0].split()), set(lines[1].split())
     assert "_nlm" in compiled  # an early stage: not the helper's
     helped = {"_block_stats", "_mad16", "_group_mean", "_avg2", "_dilate3", "_filter_bilateral", "_filter_nlm", "_flag_neighbours_rows"}
     assert not compiled & helped
+    # lbf-select then compiles its five-scale filter pass, not its estimates' and selector's kernels
+    assert "_filter_bilateral" in compiled_select
+    assert not compiled_select & {"sure_rows", "detail_rows", "descriptor_rows"}
 
 
 def test_first_run_kernels_are_serial():
@@ -521,7 +528,7 @@ def test_first_run_kernels_are_serial():
     from numba.core.registry import CPUDispatcher
 
     names = ["lbf.features._kernels", "lbf.features.prefilter", "lbf.features.secondary", "lbf.features.spikes",
-             "lbf.features.variance", "lbf.filter.fast", "lbf.baselines._common", "lbf.baselines.sure",
+             "lbf.features.variance", "lbf.filter.fast", "lbf.filter._selector_kernels", "lbf.baselines._common", "lbf.baselines.sure",
              "lbf.baselines.nlm", "lbf.baselines._lwr_kernels", "lbf.baselines._rpf_kernels"]
     parallel, checked = [], 0
     for name in names:

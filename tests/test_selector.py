@@ -51,6 +51,61 @@ def test_features_by_hand():
     np.testing.assert_allclose(selector_features(outputs, errors, inverse_weights, color_var, spp_map)[0][..., -1], 1.5)
 
 
+def _features_numpy(outputs, errors, inverse_weights, color_var, spp, radii=(2, 5, 10), soft_radius=5, tau=0.05):
+    """selector_features written as whole-array numpy (the formulation the kernels replaced), the reference."""
+    from lbf.features._kernels import box_mean
+
+    def box(a, r):
+        return box_mean(np.ascontiguousarray(a, np.float32), int(r))
+
+    k = len(outputs)
+    first = np.asarray(outputs[0], np.float32)
+    den = first * first + np.float32(0.01)
+    feats, base = [], None
+    for r in radii:
+        e = box(errors, r)
+        level = np.maximum(np.abs(e).mean(axis=0), np.float32(1e-12))
+        feats += [np.clip((e[j] - e[0]) / level, -5.0, 5.0) for j in range(1, k)]
+        if r == soft_radius:
+            base = (e.min(axis=0) - e) / (np.float32(tau) * level)
+            feats.append(np.log10(level + np.float32(1e-6)))
+    feats.append(np.log10(box(inverse_weights[0], 2) + np.float32(1e-6)))
+    for j in range(1, k):
+        feats.append(np.log10(box(((np.asarray(outputs[j], np.float32) - first) ** 2 / den).mean(axis=2), 2)
+                              + np.float32(1e-8)))
+    feats.append(np.log10(box((np.asarray(color_var, np.float32) / den).mean(axis=2), 2) + np.float32(1e-8)))
+    feats.append(np.broadcast_to(np.log2(np.maximum(np.asarray(spp, np.float32), np.float32(1.0)))
+                                 - np.float32(3.5), den.shape[:2]))
+    return np.stack(feats, axis=-1).astype(np.float32), base.astype(np.float32)
+
+
+@pytest.mark.parametrize("k", [2, 5])
+def test_features_kernel_equals_the_numpy_formulation(rng, k):
+    """The one-pass kernels against whole-array numpy on random candidates (an spp map, one candidate far worse
+    in places), float32 rounding apart; the SURE kernel against sure_error, bit for bit after rounding."""
+    from lbf.filter.selection import sure_error, sure_errors
+
+    h, w = 23, 31
+    outputs = rng.gamma(1.0, 0.5, size=(k, h, w, 3)).astype(np.float32)
+    color = rng.gamma(1.0, 0.5, size=(h, w, 3)).astype(np.float32)
+    color_var = rng.uniform(0.0, 0.2, size=(h, w, 3)).astype(np.float32)
+    inverse_weights = rng.uniform(0.01, 1.0, size=(k, h, w)).astype(np.float32)
+    errors = sure_errors(outputs, color, color_var, inverse_weights)
+    assert errors.dtype == np.float32 and errors.shape == (k, h, w)
+    for j in range(k):  # the same float64 arithmetic, rounded once
+        np.testing.assert_array_equal(errors[j], sure_error(outputs[j], color, color_var, inverse_weights[j],
+                                                             outputs[0]).astype(np.float32))
+    errors[-1, :5] *= 100.0  # a far worse candidate in the first rows
+    spp = rng.choice([4.0, 8.0, 16.0], size=(h, w)).astype(np.float32)
+    feats, base = selector_features(outputs, errors, inverse_weights, color_var, spp)
+    want_feats, want_base = _features_numpy(outputs, errors, inverse_weights, color_var, spp)
+    assert feats.shape == want_feats.shape and base.shape == want_base.shape == (k, h, w)
+    np.testing.assert_allclose(feats, want_feats, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(base, want_base, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError):
+        selector_features(outputs, errors[:, :-1], inverse_weights, color_var, 8)
+
+
 def test_untrained_selector_is_the_soft_minimum(rng):
     k, h, w = 3, 20, 24
     outputs = rng.uniform(0.1, 2.0, size=(k, h, w, 3)).astype(np.float32)

@@ -101,6 +101,29 @@ def sure_error(output: np.ndarray, color: np.ndarray, color_var: np.ndarray, inv
     return (((f - c) ** 2 + v * (1.0 + 2.0 * inv)) / den).mean(axis=2)
 
 
+def sure_errors(outputs: np.ndarray, color: np.ndarray, color_var: np.ndarray,
+                inverse_weights: np.ndarray) -> np.ndarray:
+    """(K, H, W) float32: sure_error of each of the K candidates ``outputs`` (K, H, W, 3) with its
+    ``inverse_weights`` (K, H, W), relative to candidate 0's output, in one pass over the pixels (the same
+    float64 arithmetic, rounded to float32). ``color`` / ``color_var`` (H, W, 3) as in sure_error."""
+    from lbf._compile_helper import wait_for
+    from lbf._parallel import run
+    from lbf.filter._selector_kernels import sure_rows
+
+    wait_for("selection")  # a cold cache's compile helper may be compiling these kernels
+    outputs = np.ascontiguousarray(outputs)
+    k, h, w = outputs.shape[:3]
+    if outputs.shape[3:] != (3,) or np.shape(color) != (h, w, 3) or np.shape(color_var) != (h, w, 3) \
+            or np.shape(inverse_weights) != (k, h, w):
+        raise ValueError(f"candidates (K, H, W, 3) with colour and variance (H, W, 3) and inverse weights "
+                         f"(K, H, W), got {outputs.shape}, {np.shape(color)}, {np.shape(color_var)} and "
+                         f"{np.shape(inverse_weights)}")
+    out = np.empty((k, h, w), np.float32)
+    run(sure_rows, h, outputs, np.ascontiguousarray(color), np.ascontiguousarray(color_var),
+        np.ascontiguousarray(inverse_weights), _EPS, out)
+    return out
+
+
 def blend_weights(errors: np.ndarray, radius: int, tau: float) -> np.ndarray:
     """(K, H, W) float64 per-pixel weights of K candidates (summing to 1) from their (K, H, W) estimates.
 

@@ -68,36 +68,52 @@ def selector_features(outputs: np.ndarray, errors: np.ndarray, inverse_weights: 
     Returns ((H, W, F) float32 features named by feature_names, (K, H, W) float32 logits
     -(ē_k - min ē) / (τ mean |ē|) of the estimates box-averaged over ``soft_radius``, which must be in ``radii``).
     """
+    from lbf._compile_helper import wait_for
+    from lbf._parallel import run
     from lbf.features._kernels import box_mean
+    from lbf.filter._selector_kernels import descriptor_rows, detail_rows
 
-    def box(a: np.ndarray, r: int) -> np.ndarray:
-        return box_mean(np.ascontiguousarray(a, np.float32), int(r))
+    wait_for("selection")  # a cold cache's compile helper may be compiling these kernels
 
     k = len(outputs)
     if soft_radius not in radii:
         raise ValueError(f"the soft minimum's radius {soft_radius} must be one of the feature radii {radii}")
+    outputs = np.ascontiguousarray(outputs, np.float32)
+    h, w = outputs.shape[1:3]
+    if outputs.shape != (k, h, w, 3) or np.shape(errors) != (k, h, w) or np.shape(inverse_weights) != (k, h, w) \
+            or np.shape(color_var) != (h, w, 3):
+        raise ValueError(f"candidates (K, H, W, 3) with errors and inverse weights (K, H, W) and colour variance "
+                         f"(H, W, 3), got {outputs.shape}, {np.shape(errors)}, {np.shape(inverse_weights)} and "
+                         f"{np.shape(color_var)}")
     # float32 throughout: the features are logs and clipped ratios, far coarser than its rounding
-    first = np.asarray(outputs[0], np.float32)
-    den = first * first + np.float32(_EPS)
-    feats: list[np.ndarray] = []
-    base = None
-    for r in radii:
-        e = box(errors, r)
-        level = np.maximum(np.abs(e).mean(axis=0), np.float32(1e-12))
-        feats += [np.clip((e[j] - e[0]) / level, -DIFFERENCE_CLIP, DIFFERENCE_CLIP) for j in range(1, k)]
-        if r == soft_radius:
-            base = (e.min(axis=0) - e) / (np.float32(tau) * level)
-            feats.append(np.log10(level + np.float32(1e-6)))
-    feats.append(np.log10(box(inverse_weights[0], DETAIL_RADIUS) + np.float32(1e-6)))
-    for j in range(1, k):
-        diff = ((np.asarray(outputs[j], np.float32) - first) ** 2 / den).mean(axis=2)
-        feats.append(np.log10(box(diff, DETAIL_RADIUS) + np.float32(1e-8)))
-    noise = (np.asarray(color_var, np.float32) / den).mean(axis=2)
-    feats.append(np.log10(box(noise, DETAIL_RADIUS) + np.float32(1e-8)))
+    errors = np.ascontiguousarray(errors, np.float32)
+    boxed = np.stack([box_mean(errors, int(r)) for r in radii])
+    maps = np.empty((k + 1, h, w), np.float32)
+    run(detail_rows, h, outputs, np.ascontiguousarray(color_var, np.float32),
+        np.ascontiguousarray(inverse_weights, np.float32), np.float32(_EPS), maps)
+    detail = box_mean(maps, DETAIL_RADIUS)
     spp_feature = np.log2(np.maximum(np.asarray(spp, np.float32), np.float32(1.0))) - np.float32(3.5)
-    feats.append(np.broadcast_to(spp_feature, den.shape[:2]))
-    assert base is not None
-    return np.stack(feats, axis=-1).astype(np.float32), base.astype(np.float32)
+    names = feature_names(k, radii, soft_radius)
+    feats = np.empty((h, w, len(names)), np.float32)
+    base = np.empty((k, h, w), np.float32)
+    run(descriptor_rows, h, boxed, list(radii).index(soft_radius), detail,
+        np.ascontiguousarray(np.broadcast_to(spp_feature, (h, w)), np.float32), np.float32(tau),
+        np.float32(DIFFERENCE_CLIP), feats, base)
+    logs = [i for i, name in enumerate(names) if name.startswith("log_")]
+    for lo, hi in _runs(logs):  # in place on column ranges (a fancy index would copy them out and back)
+        np.log10(feats[..., lo:hi], out=feats[..., lo:hi])
+    return feats, base
+
+
+def _runs(indices: list[int]) -> list[tuple[int, int]]:
+    """Sorted ``indices`` as half-open ranges of consecutive values: [8, 13, 14, 15] -> [(8, 9), (13, 16)]."""
+    runs: list[tuple[int, int]] = []
+    for i in indices:
+        if runs and runs[-1][1] == i:
+            runs[-1] = (runs[-1][0], i + 1)
+        else:
+            runs.append((i, i + 1))
+    return runs
 
 
 @dataclass(frozen=True)

@@ -338,7 +338,7 @@ class SelectingLBFDenoiser(LBFDenoiser):
         """The candidates of ``buffers`` and their error estimates (what denoise_untiled blends)."""
         from lbf.features import prepare_inputs
         from lbf.filter.fast import apply_filter_scales
-        from lbf.filter.selection import cross_half_error, sure_error
+        from lbf.filter.selection import cross_half_error, sure_errors
 
         inputs = prepare_inputs(buffers, self.feature_config)
         theta = self.theta_for(inputs)
@@ -357,8 +357,7 @@ class SelectingLBFDenoiser(LBFDenoiser):
         elif sel.estimate == "sure":
             inverse_weights = np.empty((k,) + theta.shape[:2], np.float32)
             full = candidates(inputs, inverse_weights)
-            errors = np.stack([sure_error(full[j], inputs.color, inputs.color_var, inverse_weights[j], full[0])
-                               for j in range(k)])
+            errors = sure_errors(full, inputs.color, inputs.color_var, inverse_weights)
         else:
             full = candidates(inputs)
             half_a, half_b = half_buffer_inputs(buffers, inputs)
