@@ -4,7 +4,7 @@ numba compiles on the calling thread, one kernel at a time (a process-wide lock)
 ``lbf denoise`` uses one core. On a cold cache, :func:`start` launches
 ``python -m lbf._compile_helper PART`` once: that process runs the later stages of the method's
 pipeline (for lbf and cbf: the secondary features, the filter and the output spike removal; for lbf-select
-also its error estimates and selector descriptors) on a
+those and its error estimates and selector descriptors) on a
 tiny synthetic input, which compiles their kernels into the shared on-disk cache
 (NUMBA_CACHE_DIR, inherited) while the main process compiles the early stages (robust variance,
 spike removal, NL-means prefilter). The helper reports on its stdout when it starts and ends
@@ -33,7 +33,7 @@ import threading
 import numpy as np
 
 #: method -> the part of its kernels the helper compiles
-PARTS: dict[str, str] = {"lbf": "filter", "lbf-select": "filter", "cbf": "filter"}
+PARTS: dict[str, str] = {"lbf": "filter", "lbf-select": "select", "cbf": "filter"}
 _started: subprocess.Popen | None = None
 _stages: dict[str, str] = {}   # stage -> "start" | "done", as the helper reported
 _cond = threading.Condition()
@@ -160,14 +160,23 @@ def compile_filter_part() -> None:
     if _stage("output_spikes"):
         remove_output_spikes(out)
         _say("done output_spikes")
-    if _stage("selection"):  # lbf-select's estimates and selector descriptors (float32, as in the method)
+
+
+def compile_select_part() -> None:
+    """compile_filter_part, then lbf-select's error estimates and selector descriptors (float32 inputs, as
+    the method passes them)."""
+    compile_filter_part()
+    if _stage("selection"):
         from lbf.filter.selection import sure_errors
         from lbf.filter.selector import selector_features
 
-        cands = np.stack([hwc(3) for _ in range(5)])
+        rng = np.random.default_rng(0)
+        h = w = 16
+        cands = rng.random((5, h, w, 3), dtype=np.float32) + np.float32(0.1)
+        pixels = rng.random((h, w, 3), dtype=np.float32) + np.float32(0.1)
         weights = rng.random((5, h, w), dtype=np.float32) + np.float32(0.1)
-        errors = sure_errors(cands, hwc(3), hwc(3), weights)
-        selector_features(cands, errors, weights, hwc(3), 8.0)
+        errors = sure_errors(cands, pixels, pixels, weights)
+        selector_features(cands, errors, weights, pixels, 8.0)
         _say("done selection")
 
 
@@ -193,7 +202,7 @@ def _say(line: str) -> None:
     print(line, flush=True)
 
 
-PART_FUNCTIONS = {"filter": compile_filter_part}
+PART_FUNCTIONS = {"filter": compile_filter_part, "select": compile_select_part}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -490,11 +490,11 @@ def test_compile_helper_compiles_the_kernels_the_pipeline_calls(tmp_path):
     """On an empty cache the helper compiles its stages; a later lbf pipeline run then compiles none of them
     (same argument types), only the early stages' kernels."""
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "LBF_COMPILE_HELPER": "0"}
-    out = subprocess.run([sys.executable, "-m", "lbf._compile_helper", "filter"], env=env, capture_output=True,
-                         stdin=subprocess.DEVNULL,
-                         text=True, check=True).stdout.split("\n")
-    stages = ["secondary", "filter", "output_spikes", "selection"]
-    assert [line for line in out if line] == [f"{w} {s}" for s in stages for w in ("start", "done")]
+    for part, stages in (("filter", ["secondary", "filter", "output_spikes"]),  # lbf's and cbf's
+                         ("select", ["secondary", "filter", "output_spikes", "selection"])):  # lbf-select's
+        out = subprocess.run([sys.executable, "-m", "lbf._compile_helper", part], env=env, capture_output=True,
+                             stdin=subprocess.DEVNULL, text=True, check=True).stdout.split("\n")
+        assert [line for line in out if line] == [f"{w} {s}" for s in stages for w in ("start", "done")]
     code = """
 from numba.core import event
 names = []
